@@ -1,0 +1,1 @@
+"""Device code only: Taichi and Warp kernels. No file I/O, no stage logic."""

@@ -1,0 +1,93 @@
+"""The StageContext every stage's `run(ctx, params)` receives."""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, TypeVar
+
+import numpy as np
+
+from pipeline.progress import RunProgress, Task
+from pipeline.viz import StageLog
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class InputArtifact:
+    """One upstream stage instance's artifact folder."""
+
+    name: str
+    """Instance name, e.g. 'depth@threshold=15'."""
+    path: Path
+    labels: dict[str, Any]
+    """Its matrix values, e.g. {'threshold': 15}."""
+
+
+@dataclass
+class StageContext:
+    name: str
+    """This instance's name (e.g. 'depth@threshold=15')."""
+    kind: str
+    out: Path
+    """Where the stage writes its artifacts: a temporary folder, promoted when `run` returns."""
+    root: Path
+    """The stages file's folder; relative paths in parameters are taken from here."""
+    seed: int
+    """The pipeline seed ([pipeline] seed)."""
+    device: str
+    """The configured device: 'auto', 'cpu' or 'cuda'."""
+    log: StageLog
+    """Rerun logging for this stage, under /<stage name>/."""
+    labels: dict[str, Any] = field(default_factory=dict)
+    """This instance's matrix values."""
+    _inputs: dict[str, list[InputArtifact]] = field(default_factory=dict)
+    _progress: RunProgress | None = None
+
+    def inputs(self, ref: str) -> list[InputArtifact]:
+        """All instances behind one entry of `inputs` (a matrix stage gives several)."""
+        if ref not in self._inputs:
+            raise KeyError(f"stage {self.name} has no input {ref!r} (its inputs: {', '.join(self._inputs) or 'none'})")
+        return self._inputs[ref]
+
+    def input(self, ref: str) -> Path:
+        """The artifact folder of a single-instance input."""
+        found = self.inputs(ref)
+        if len(found) != 1:
+            raise ValueError(f"input {ref!r} of stage {self.name} has {len(found)} instances; use ctx.inputs({ref!r})")
+        return found[0].path
+
+    def rng(self) -> np.random.Generator:
+        """A generator seeded by the pipeline seed and this stage's name: reproducible, and
+        different for each stage and matrix instance."""
+        return np.random.default_rng([self.seed, zlib.crc32(self.name.encode())])
+
+    def progress(self, total: float | None, description: str) -> Task:
+        """A progress bar for an inner loop: `with ctx.progress(n, "training") as bar: bar.advance()`."""
+        return self._progress.task(description, total) if self._progress else Task(None, None)
+
+    def track(self, items: Iterable[T], description: str, total: float | None = None) -> Iterator[T]:
+        """Iterate with a progress bar."""
+        if self._progress is None:
+            yield from items
+        else:
+            yield from self._progress.track(items, description, total)
+
+    def write_metrics(self, metrics: dict[str, Any], name: str = "metrics.json") -> Path:
+        """Write a JSON metrics file into the artifact (shown by `pipeline show`)."""
+        path = self.out / name
+        path.write_text(json.dumps(metrics, indent=1, sort_keys=True, default=_jsonable))
+        return path
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return value.as_posix()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")

@@ -1,0 +1,406 @@
+"""stages.toml -> a validated DAG of stage instances, and the selections the CLI makes on it.
+
+A `[stages.NAME]` table names a `kind`, its `inputs` and the kind's parameters. `matrix`
+expands one table into an instance per combination of values (`depth@threshold=15`);
+`foreach = "UP"` makes one instance per instance of the upstream stage UP. An input that
+names a matrix stage by its base name receives all of its instances.
+
+Every mistake is reported as a `UserError` naming the file, line, table and key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import itertools
+import pkgutil
+import re
+import tomllib
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline import params as P
+from pipeline.errors import UserError
+
+STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
+KIND_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
+PIPELINE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+RESERVED_PIPELINE_NAMES = {"cache", "objects", "tmp"}
+STAGE_KEYS = {"kind", "inputs", "matrix", "foreach"}
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class InputSlot:
+    """One entry of a stage's `inputs`: the reference as written and the instances it means."""
+
+    ref: str
+    instances: tuple[str, ...]
+
+
+@dataclass
+class Stage:
+    """One stage instance: a kind with validated parameters and resolved inputs."""
+
+    name: str
+    base: str
+    kind: str
+    module: types.ModuleType
+    params: Any
+    params_json: dict[str, Any]
+    inputs: list[InputSlot]
+    labels: dict[str, Any] = field(default_factory=dict)
+    """Matrix values (own and inherited through foreach) that name this instance."""
+
+    @property
+    def upstream(self) -> list[str]:
+        return list(dict.fromkeys(n for slot in self.inputs for n in slot.instances))
+
+
+@dataclass
+class Graph:
+    file: Path
+    root: Path
+    name: str
+    outputs: Path
+    device: str
+    seed: int
+    stages: dict[str, Stage]
+    """Instances in dependency order (file order among independent stages)."""
+    bases: dict[str, list[str]]
+    """Table name -> its instance names."""
+
+    def resolve(self, ref: str, what: str = "stage") -> list[str]:
+        """Instance names meant by `ref`: a table name, an instance name or `base@key=value`."""
+        base, _, selector = ref.partition("@")
+        if base not in self.bases:
+            raise UserError(f"unknown {what} {ref!r}" + P.did_you_mean(base, self.bases))
+        if not selector:
+            return list(self.bases[base])
+        wanted = _parse_selector(selector)
+        if wanted is None:
+            raise UserError(f"{what} {ref!r}: expected NAME@key=value[,key=value]")
+        hits = [n for n in self.bases[base] if _matches(self.stages[n].labels, wanted)]
+        if not hits:
+            raise UserError(f"{what} {ref!r} matches no instance of {base!r} "
+                            f"(instances: {', '.join(self.bases[base])})")
+        return hits
+
+    def downstream(self, names: set[str]) -> set[str]:
+        """`names` and every instance that depends on them, directly or not."""
+        out = set(names)
+        for name, stage in self.stages.items():
+            if any(u in out for u in stage.upstream):
+                out.add(name)
+        return out
+
+    def upstream_closure(self, names: set[str]) -> set[str]:
+        """`names` and every instance they depend on."""
+        out = set(names)
+        for name in reversed(list(self.stages)):
+            if name in out:
+                out.update(self.stages[name].upstream)
+        return out
+
+
+def load(path: str | Path) -> Graph:
+    """Read, validate and expand a stages file."""
+    file = Path(path)
+    where = _Where(file)
+    try:
+        text = file.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{file}: no such stages file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"{file}: cannot read: {e}") from None
+    where.text = text
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        msg = str(e)
+        m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
+        if m:
+            msg = msg[: m.start()].strip()
+            raise UserError(f"{file}:{m.group(1)}:{m.group(2)}: invalid TOML: {msg}") from None
+        raise UserError(f"{file}: invalid TOML: {msg}") from None
+
+    for key in doc:
+        if key not in ("pipeline", "stages"):
+            raise where.error(None, key, "unknown top-level key (expected [pipeline] and [stages.NAME] tables)")
+    root = file.resolve().parent
+    settings = _pipeline_settings(doc.get("pipeline", {}), file, where)
+    tables = doc.get("stages", {})
+    if not isinstance(tables, dict):
+        raise where.error(None, "stages", "expected [stages.NAME] tables")
+    for name, table in tables.items():
+        if not STAGE_NAME.match(name):
+            raise where.error(name, None, "stage names are letters, digits, '_' and '-', starting with a letter")
+        if not isinstance(table, dict):
+            raise where.error(name, None, f"expected a table, got {P.describe(table)}")
+
+    specs = {name: _read_table(name, table, where) for name, table in tables.items()}
+    order = _dependency_order(specs, where)
+    stages: dict[str, Stage] = {}
+    bases: dict[str, list[str]] = {}
+    for base in order:
+        for stage in _expand(specs[base], stages, bases, root, where):
+            stages[stage.name] = stage
+            bases.setdefault(base, []).append(stage.name)
+    return Graph(file=file, root=root, stages=stages, bases=bases,
+                 outputs=(root / settings["outputs"]).resolve(), **{k: settings[k] for k in ("name", "device", "seed")})
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Table:
+    """A [stages.NAME] table split into its parts, before expansion."""
+
+    name: str
+    kind: str
+    module: types.ModuleType
+    inputs: list[str]
+    matrix: dict[str, list[Any]]
+    foreach: str | None
+    params: dict[str, Any]
+
+
+class _Where:
+    """Builds 'file:line: [stages.NAME] key: message' errors."""
+
+    def __init__(self, file: Path):
+        self.file = file
+        self.text = ""
+
+    def line_of(self, table: str | None, key: str | None) -> int | None:
+        lines = self.text.splitlines()
+        header = re.compile(r"^\s*\[\s*" + re.escape(table or "") + r"\s*\]") if table else None
+        start = 0
+        if header:
+            for i, line in enumerate(lines):
+                if header.match(line):
+                    start = i
+                    break
+            else:
+                return None
+        if key:
+            key_re = re.compile(r"^\s*" + re.escape(key.split(".")[0].split("[")[0]) + r"\s*=")
+            for i in range(start + (1 if header else 0), len(lines)):
+                if header and re.match(r"^\s*\[", lines[i]):
+                    break
+                if key_re.match(lines[i]):
+                    return i + 1
+        return start + 1 if header else None
+
+    def error(self, stage: str | None, key: str | None, message: str, table: str | None = None) -> UserError:
+        table = table or (f"stages.{stage}" if stage else None)
+        line = self.line_of(table, key)
+        loc = f"{self.file}:{line}" if line else f"{self.file}"
+        parts = [loc]
+        if table:
+            parts.append(f"[{table}]")
+        if key:
+            parts.append(f"{key}:")
+        elif table:
+            parts[-1] += ":"
+        return UserError(" ".join(parts) + " " + message)
+
+
+def _pipeline_settings(table: Any, file: Path, where: _Where) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise where.error(None, "pipeline", "expected a [pipeline] table")
+    out = {"name": file.stem, "outputs": "outputs", "device": "auto", "seed": 0}
+    for key, value in table.items():
+        err = lambda msg: where.error(None, key, msg, table="pipeline")  # noqa: E731
+        if key not in out:
+            raise err("unknown key" + P.did_you_mean(key, out))
+        if key == "seed":
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise err(f"expected integer, got {P.describe(value)}")
+        elif not isinstance(value, str) or not value:
+            raise err(f"expected string, got {P.describe(value)}")
+        if key == "device" and value not in DEVICES:
+            raise err(f"expected one of {', '.join(DEVICES)}, got {value!r}")
+        if key == "name" and (not PIPELINE_NAME.match(value) or value in RESERVED_PIPELINE_NAMES):
+            raise err(f"{value!r} is not a usable pipeline name (letters, digits, '_', '-', '.'; "
+                      f"not {', '.join(sorted(RESERVED_PIPELINE_NAMES))})")
+        out[key] = value
+    return out
+
+
+def known_kinds() -> list[str]:
+    import pipeline.stages
+
+    return sorted(m.name for m in pkgutil.iter_modules(pipeline.stages.__path__) if not m.name.startswith("_"))
+
+
+def load_kind(kind: str) -> types.ModuleType:
+    """Import a kind's module: `NAME` is pipeline/stages/NAME.py; a dotted name is any module."""
+    modname = kind if "." in kind else f"pipeline.stages.{kind}"
+    try:
+        module = importlib.import_module(modname)
+    except ModuleNotFoundError as e:
+        if e.name and (modname == e.name or modname.startswith(e.name + ".")):
+            raise UserError(f"unknown kind {kind!r}" + P.did_you_mean(kind, known_kinds())
+                            + f" (known kinds: {', '.join(known_kinds()) or 'none'})") from None
+        raise UserError(f"kind {kind!r} could not be imported: {e}") from None
+    except Exception as e:  # a broken kind module is reported, not dumped
+        raise UserError(f"kind {kind!r} failed to import: {type(e).__name__}: {e}") from None
+    if not (isinstance(getattr(module, "Params", None), type) and dataclasses.is_dataclass(module.Params)):
+        raise UserError(f"kind {kind!r} ({module.__file__}) has no `Params` dataclass")
+    if not callable(getattr(module, "run", None)):
+        raise UserError(f"kind {kind!r} ({module.__file__}) has no `run(ctx, params)` function")
+    return module
+
+
+def _read_table(name: str, table: dict[str, Any], where: _Where) -> _Table:
+    kind = table.get("kind")
+    if kind is None:
+        raise where.error(name, None, "missing key 'kind' (the stage kind, a module in pipeline/stages/)")
+    if not isinstance(kind, str) or not KIND_NAME.match(kind):
+        raise where.error(name, "kind", f"expected a kind name, got {P.describe(kind)}")
+    try:
+        module = load_kind(kind)
+    except UserError as e:
+        raise where.error(name, "kind", str(e)) from None
+
+    inputs = table.get("inputs", [])
+    if not isinstance(inputs, list) or not all(isinstance(i, str) for i in inputs):
+        raise where.error(name, "inputs", f"expected an array of stage names, got {P.describe(inputs)}")
+    if len(set(inputs)) != len(inputs):
+        raise where.error(name, "inputs", "lists a stage twice")
+
+    fields = {f.name for f in dataclasses.fields(module.Params)}
+    matrix = table.get("matrix", {})
+    if not isinstance(matrix, dict):
+        raise where.error(name, "matrix", f"expected a table of arrays, got {P.describe(matrix)}")
+    for key, values in matrix.items():
+        if key not in fields:
+            raise where.error(name, f"matrix.{key}", f"not a parameter of kind {kind!r}" + P.did_you_mean(key, fields))
+        if key in table:
+            raise where.error(name, f"matrix.{key}", "is also set as a plain parameter; set it in one place")
+        if not isinstance(values, list) or not values:
+            raise where.error(name, f"matrix.{key}", f"expected a non-empty array, got {P.describe(values)}")
+        for v in values:
+            if not isinstance(v, (str, int, float, bool)):
+                raise where.error(name, f"matrix.{key}", f"values must be strings, numbers or booleans, got {P.describe(v)}")
+        if len({_label(v) for v in values}) != len(values):
+            raise where.error(name, f"matrix.{key}", "lists a value twice")
+
+    foreach = table.get("foreach")
+    if foreach is not None:
+        if not isinstance(foreach, str):
+            raise where.error(name, "foreach", f"expected a stage name, got {P.describe(foreach)}")
+        if foreach not in inputs:
+            raise where.error(name, "foreach", f"{foreach!r} must also be listed in inputs")
+        if "@" in foreach:
+            raise where.error(name, "foreach", "takes a stage's table name, without '@'")
+
+    params = {k: v for k, v in table.items() if k not in STAGE_KEYS}
+    return _Table(name, kind, module, inputs, matrix, foreach, params)
+
+
+def _dependency_order(specs: dict[str, _Table], where: _Where) -> list[str]:
+    deps: dict[str, list[str]] = {}
+    for name, spec in specs.items():
+        deps[name] = []
+        for ref in spec.inputs:
+            base = ref.partition("@")[0]
+            if base not in specs:
+                raise where.error(name, "inputs", f"unknown stage {ref!r}" + P.did_you_mean(base, specs))
+            if base == name:
+                raise where.error(name, "inputs", "a stage cannot take itself as input")
+            deps[name].append(base)
+
+    order: list[str] = []
+    state: dict[str, int] = {}  # 1 = on the current path, 2 = done
+
+    def visit(name: str, path: list[str]) -> None:
+        if state.get(name) == 2:
+            return
+        if state.get(name) == 1:
+            cycle = path[path.index(name):] + [name]
+            raise where.error(cycle[0], "inputs", "dependency cycle: " + " -> ".join(cycle))
+        state[name] = 1
+        for up in deps[name]:
+            visit(up, path + [name])
+        state[name] = 2
+        order.append(name)
+
+    for name in specs:
+        visit(name, [])
+    return order
+
+
+def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], root: Path, where: _Where):
+    upstream_choices: list[list[tuple[str | None, dict[str, Any]]]] = [[(None, {})]]
+    if spec.foreach:
+        upstream_choices = [[(n, done[n].labels) for n in bases[spec.foreach]]]
+    keys = list(spec.matrix)
+    combos = list(itertools.product(*(spec.matrix[k] for k in keys)))
+    for (fe_instance, fe_labels), combo in itertools.product(upstream_choices[0], combos):
+        own = dict(zip(keys, combo))
+        labels = {**fe_labels, **own}
+        name = spec.name + ("@" + ",".join(f"{k}={_label(v)}" for k, v in labels.items()) if labels else "")
+        try:
+            params = P.build(spec.module.Params, {**spec.params, **own}, root)
+        except P.ParamError as e:
+            key = e.key if e.key not in own else f"matrix.{e.key}"
+            raise where.error(spec.name, key, e.message + (f" (in instance {name})" if labels else "")) from None
+        for key, path in P.input_paths(params).items():
+            if not path.exists():
+                raise where.error(spec.name, key, f"no such file or folder: {path}")
+        slots = []
+        for ref in spec.inputs:
+            if ref == spec.foreach:
+                slots.append(InputSlot(ref, (fe_instance,)))
+                continue
+            base, _, selector = ref.partition("@")
+            instances = bases[base]
+            if selector:
+                wanted = _parse_selector(selector)
+                if wanted is None:
+                    raise where.error(spec.name, "inputs", f"{ref!r}: expected NAME@key=value[,key=value]")
+                instances = [n for n in instances if _matches(done[n].labels, wanted)]
+                if not instances:
+                    raise where.error(spec.name, "inputs", f"{ref!r} matches no instance of {base!r} "
+                                      f"(instances: {', '.join(bases[base])})")
+            slots.append(InputSlot(ref, tuple(instances)))
+        yield Stage(name=name, base=spec.name, kind=spec.kind, module=spec.module, params=params,
+                    params_json=P.to_json(params, root), inputs=slots, labels=labels)
+
+
+def _label(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
+
+
+def _parse_selector(selector: str) -> dict[str, str] | None:
+    wanted = {}
+    for part in selector.split(","):
+        key, eq, value = part.partition("=")
+        if not eq or not key:
+            return None
+        wanted[key.strip()] = value.strip()
+    return wanted
+
+
+def _matches(labels: dict[str, Any], wanted: dict[str, str]) -> bool:
+    for key, text in wanted.items():
+        if key not in labels:
+            return False
+        value = labels[key]
+        if _label(value) == text:
+            continue
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            try:
+                if float(text) == float(value):
+                    continue
+            except ValueError:
+                pass
+        return False
+    return True

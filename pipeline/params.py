@@ -1,0 +1,230 @@
+"""Stage parameters: each kind declares a dataclass `Params`; values from stages.toml are
+checked against its type hints here, with messages that name the offending key.
+
+Supported field types: bool, int, float, str, pathlib.Path, `InputPath` (a file or folder the
+stage reads, hashed into the cache key), Literal[...], list[T], tuple[T, ...], dict[str, T],
+T | None and nested dataclasses (TOML sub-tables).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import pathlib
+import textwrap
+import types
+import typing
+from typing import Annotated, Any, Literal, Union
+
+
+class _InputPathMarker:
+    """Marks a Path parameter as a dependency: its content is hashed into the stage's key."""
+
+    def __repr__(self) -> str:
+        return "InputPath"
+
+
+INPUT_PATH = _InputPathMarker()
+InputPath = Annotated[pathlib.Path, INPUT_PATH]
+"""A file or folder the stage reads. Relative paths are taken from the stages file's folder."""
+
+
+class ParamError(Exception):
+    """A parameter value does not fit its declared type. `key` is the dotted key path."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(message)
+        self.key = key
+        self.message = message
+
+
+def describe(value: Any) -> str:
+    kind = {bool: "boolean", int: "integer", float: "number", str: "string",
+            list: "array", dict: "table"}.get(type(value), type(value).__name__)
+    shown = repr(value)
+    if len(shown) > 40:
+        shown = shown[:37] + "..."
+    return f"{kind} {shown}"
+
+
+def type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is Annotated:
+        base, *extra = typing.get_args(tp)
+        return "path to an existing file or folder" if INPUT_PATH in extra else type_name(base)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin in (Union, types.UnionType):
+        return " or ".join(type_name(a) for a in typing.get_args(tp) if a is not type(None))
+    if origin in (list, tuple):
+        return "array"
+    if origin is dict or dataclasses.is_dataclass(tp):
+        return "table"
+    return {bool: "boolean", int: "integer", float: "number", str: "string",
+            pathlib.Path: "path"}.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+def coerce(value: Any, tp: Any, key: str, base_dir: pathlib.Path) -> Any:
+    """Check `value` (as parsed from TOML) against type `tp`; return the typed value."""
+
+    def fail() -> ParamError:
+        return ParamError(key, f"expected {type_name(tp)}, got {describe(value)}")
+
+    origin = typing.get_origin(tp)
+    if origin is Annotated:
+        base, *extra = typing.get_args(tp)
+        if INPUT_PATH in extra:
+            if not isinstance(value, str) or not value:
+                raise fail()
+            path = pathlib.Path(value).expanduser()
+            return path if path.is_absolute() else base_dir / path
+        return coerce(value, base, key, base_dir)
+    if origin is Literal:
+        if value in typing.get_args(tp) and type(value) in {type(a) for a in typing.get_args(tp)}:
+            return value
+        raise fail()
+    if origin in (Union, types.UnionType):
+        errors = []
+        for arm in typing.get_args(tp):
+            if arm is type(None):
+                continue
+            try:
+                return coerce(value, arm, key, base_dir)
+            except ParamError as e:
+                errors.append(e)
+        raise fail()
+    if origin is list:
+        (item,) = typing.get_args(tp) or (Any,)
+        if not isinstance(value, list):
+            raise fail()
+        return [coerce(v, item, f"{key}[{i}]", base_dir) for i, v in enumerate(value)]
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise fail()
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(coerce(v, args[0], f"{key}[{i}]", base_dir) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ParamError(key, f"expected an array of {len(args)} values, got {len(value)}")
+        return tuple(coerce(v, a, f"{key}[{i}]", base_dir) for i, (v, a) in enumerate(zip(value, args)))
+    if origin is dict:
+        _, item = typing.get_args(tp) or (str, Any)
+        if not isinstance(value, dict):
+            raise fail()
+        return {k: coerce(v, item, f"{key}.{k}", base_dir) for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise fail()
+        return build(tp, value, base_dir, prefix=f"{key}.")
+    if tp is Any:
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise fail()
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise fail()
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise fail()
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise fail()
+    if tp is pathlib.Path:
+        if isinstance(value, str) and value:
+            return pathlib.Path(value)
+        raise fail()
+    raise ParamError(key, f"parameter type {tp!r} is not supported by the engine")
+
+
+def hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=True)
+
+
+def build(cls: type, table: dict[str, Any], base_dir: pathlib.Path, prefix: str = "") -> Any:
+    """Make an instance of dataclass `cls` from a TOML table, checking every key."""
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    types_ = hints(cls)
+    for key in table:
+        if key not in known:
+            raise ParamError(prefix + key, "unknown parameter" + did_you_mean(key, known))
+    values = {}
+    for name, f in known.items():
+        if name in table:
+            values[name] = coerce(table[name], types_[name], prefix + name, base_dir)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ParamError(prefix + name, "required parameter is missing")
+    return cls(**values)
+
+
+def is_input_path(tp: Any) -> bool:
+    """True for `InputPath` and `InputPath | None`."""
+    if typing.get_origin(tp) in (Union, types.UnionType):
+        return any(is_input_path(a) for a in typing.get_args(tp))
+    return typing.get_origin(tp) is Annotated and INPUT_PATH in typing.get_args(tp)[1:]
+
+
+def input_paths(params: Any, prefix: str = "") -> dict[str, pathlib.Path]:
+    """The `InputPath` fields of a params instance (nested ones included), by dotted key."""
+    found: dict[str, pathlib.Path] = {}
+    types_ = hints(type(params))
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        tp = types_[f.name]
+        if is_input_path(tp):
+            if value is not None:
+                found[prefix + f.name] = pathlib.Path(value)
+        elif dataclasses.is_dataclass(value):
+            found.update(input_paths(value, prefix + f.name + "."))
+    return found
+
+
+def to_json(params: Any, base_dir: pathlib.Path | None = None) -> Any:
+    """Params as plain JSON values, for the cache key and for `status` diffs.
+
+    Paths under `base_dir` are written relative to it, so that moving the project folder does
+    not change any key.
+    """
+    if dataclasses.is_dataclass(params):
+        return {f.name: to_json(getattr(params, f.name), base_dir) for f in dataclasses.fields(params)}
+    if isinstance(params, (list, tuple)):
+        return [to_json(v, base_dir) for v in params]
+    if isinstance(params, dict):
+        return {str(k): to_json(v, base_dir) for k, v in params.items()}
+    if isinstance(params, pathlib.PurePath):
+        if base_dir is not None and params.is_absolute():
+            try:
+                return params.relative_to(base_dir).as_posix()
+            except ValueError:
+                pass
+        return params.as_posix()
+    return params
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of a dataclass (the nerfstudio convention)."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    body = ast.parse(source).body[0].body
+    docs = {}
+    for stmt, nxt in zip(body, body[1:] + [None]):
+        if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
+            if (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)):
+                docs[stmt.target.id] = inspect.cleandoc(nxt.value.value)
+    return docs
+
+
+def did_you_mean(word: str, choices) -> str:
+    """' (did you mean 'x'?)' for the closest of `choices`, or '' when none is close."""
+    import difflib
+
+    close = difflib.get_close_matches(word, list(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""

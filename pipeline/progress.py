@@ -1,0 +1,101 @@
+"""Progress for a run: which stage, how long, and a bar for a stage's inner loop.
+
+On a terminal this is a rich live display on stderr; elsewhere (CI, a pipe, a log file) it
+prints one plain line as each stage starts and ends, and inner loops stay quiet.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any, Iterable, Iterator, TypeVar
+
+T = TypeVar("T")
+
+
+class Task:
+    """A bar for a stage's inner loop (training iterations, views rendered)."""
+
+    def __init__(self, progress: Any, task_id: Any):
+        self._progress = progress
+        self._id = task_id
+
+    def advance(self, n: float = 1) -> None:
+        if self._progress is not None:
+            self._progress.advance(self._id, n)
+
+    def update(self, completed: float | None = None, description: str | None = None, **fields: Any) -> None:
+        if self._progress is not None:
+            kw = {k: v for k, v in (("completed", completed), ("description", description)) if v is not None}
+            self._progress.update(self._id, **kw, **fields)
+
+    def close(self) -> None:
+        if self._progress is not None:
+            self._progress.remove_task(self._id)
+            self._progress = None
+
+    def __enter__(self) -> "Task":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+class RunProgress:
+    def __init__(self, live: bool | None = None):
+        self.live = sys.stderr.isatty() if live is None else live
+        self._progress: Any = None
+        self._stage_task: Any = None
+        self._started = 0.0
+
+    def __enter__(self) -> "RunProgress":
+        if self.live:
+            from rich.console import Console
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn,
+                                       TextColumn, TimeElapsedColumn)
+
+            self._progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                                      MofNCompleteColumn(), TimeElapsedColumn(),
+                                      console=Console(stderr=True), transient=True)
+            self._progress.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+            self._progress = None
+
+    def say(self, message: str) -> None:
+        """A line that stays (above the live display on a terminal)."""
+        if self._progress is not None:
+            self._progress.console.print(message, markup=False, highlight=False)
+        else:
+            print(message, file=sys.stderr, flush=True)
+
+    def stage_started(self, name: str, index: int, total: int, why: str = "") -> None:
+        self._started = time.monotonic()
+        label = f"[{index}/{total}] {name}"
+        self.say(f"{label} ..." + (f" ({why})" if why else ""))
+        if self._progress is not None:
+            self._stage_task = self._progress.add_task(label, total=None)
+
+    def stage_finished(self, name: str, index: int, total: int, outcome: str) -> float:
+        seconds = time.monotonic() - self._started
+        if self._progress is not None and self._stage_task is not None:
+            self._progress.remove_task(self._stage_task)
+            self._stage_task = None
+        self.say(f"[{index}/{total}] {name} {outcome} in {seconds:.1f} s")
+        return seconds
+
+    def task(self, description: str, total: float | None = None) -> Task:
+        if self._progress is None:
+            return Task(None, None)
+        return Task(self._progress, self._progress.add_task("  " + description, total=total))
+
+    def track(self, items: Iterable[T], description: str, total: float | None = None) -> Iterator[T]:
+        if total is None and hasattr(items, "__len__"):
+            total = len(items)  # type: ignore[arg-type]
+        with self.task(description, total) as task:
+            for item in items:
+                yield item
+                task.advance()

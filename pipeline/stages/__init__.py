@@ -1,0 +1,1 @@
+"""Stage kinds: one module per kind, each with a `Params` dataclass and `run(ctx, p)`."""

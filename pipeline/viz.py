@@ -1,0 +1,160 @@
+"""The one place that knows Rerun: the run's recording, entity paths and archetypes.
+
+Each run opens one recording (lazily, when the first stage starts). Every stage logs under
+its own entity root, `/<stage name>/...`, through a `StageLog` it receives as `ctx.log`, and
+keeps its own timelines (a stage's `iteration` or `trial` starts fresh when the stage starts).
+rerun-sdk is imported only here and only when a recording is opened, so a machine without it
+runs stages with `--rerun off` (or with a warning under the default mode).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import UserError
+
+MODES = ("save", "spawn", "connect", "off")
+
+
+@dataclass(frozen=True)
+class RerunMode:
+    kind: str
+    """save | spawn | connect | off"""
+    arg: str | None = None
+    """The file for save, the URL for connect."""
+    explicit: bool = True
+
+    @staticmethod
+    def parse(text: str | None) -> "RerunMode":
+        if text is None:
+            return RerunMode("save", explicit=False)
+        kind, eq, arg = text.partition("=")
+        if kind not in MODES or (eq and kind not in ("save", "connect")) or (eq and not arg):
+            raise UserError(f"--rerun {text!r}: expected save, save=FILE.rrd, spawn, connect, connect=URL or off")
+        return RerunMode(kind, arg or None)
+
+
+class Recording:
+    """One Rerun recording for a whole `pipeline run`, opened on first use."""
+
+    def __init__(self, mode: RerunMode, application_id: str, default_file: Path,
+                 recording_id: str | None = None):
+        self.mode = mode
+        self.application_id = application_id
+        self.default_file = default_file
+        self.recording_id = recording_id or os.environ.get("PIPELINE_RERUN_RECORDING_ID") or uuid.uuid4().hex
+        self._stream: Any = None
+        self._opened = False
+        self.file: Path | None = None
+
+    def _open(self) -> Any:
+        if self._opened:
+            return self._stream
+        self._opened = True
+        if self.mode.kind == "off":
+            return None
+        try:
+            import rerun as rr
+        except ImportError:
+            if self.mode.explicit:
+                raise UserError("rerun-sdk is not installed; install it or pass --rerun off") from None
+            print("warning: rerun-sdk is not installed; running without a recording (--rerun off)",
+                  file=sys.stderr)
+            return None
+        stream = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        if self.mode.kind == "save":
+            self.file = Path(self.mode.arg) if self.mode.arg else self.default_file
+            self.file.parent.mkdir(parents=True, exist_ok=True)
+            stream.save(str(self.file))
+        elif self.mode.kind == "spawn":
+            stream.spawn()
+        else:
+            stream.connect_grpc(self.mode.arg) if self.mode.arg else stream.connect_grpc()
+        stream.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._stream = stream
+        return stream
+
+    def stage(self, name: str) -> "StageLog":
+        stream = self._open()
+        if stream is None:
+            return StageLog(None, name)
+        stream.reset_time()
+        return StageLog(stream, name)
+
+    def close(self) -> None:
+        if self._stream is not None:
+            try:
+                self._stream.flush(timeout_sec=30)
+            finally:
+                self._stream.disconnect()
+                self._stream = None
+
+
+class StageLog:
+    """What a stage logs to Rerun, under `/<stage>/`. Every method is a no-op when disabled."""
+
+    def __init__(self, stream: Any, stage: str):
+        self._stream = stream
+        self.stage = stage
+        if stream is not None:
+            import rerun as rr
+
+            self._rr = rr
+            self.root = "/" + rr.escape_entity_path_part(stage)
+
+    @property
+    def enabled(self) -> bool:
+        return self._stream is not None
+
+    def path(self, name: str) -> str:
+        return f"{self.root}/{name.strip('/')}" if name else self.root
+
+    def set_time(self, timeline: str, value: int | float) -> None:
+        """Set this stage's timeline: an int is a sequence (iteration, trial), a float is seconds."""
+        if self._stream is None:
+            return
+        if isinstance(value, (int, np.integer)):
+            self._stream.set_time(timeline, sequence=int(value))
+        else:
+            self._stream.set_time(timeline, duration=float(value))
+
+    def log(self, name: str, archetype: Any, static: bool = False) -> None:
+        """Log any Rerun archetype under this stage's root (the escape hatch)."""
+        if self._stream is not None:
+            self._stream.log(self.path(name), archetype, static=static)
+
+    def scalar(self, name: str, value: float) -> None:
+        if self._stream is not None:
+            self.log(name, self._rr.Scalars(float(value)))
+
+    def text(self, name: str, message: str, level: str = "INFO") -> None:
+        if self._stream is not None:
+            self.log(name, self._rr.TextLog(message, level=level))
+
+    def image(self, name: str, rgb: np.ndarray) -> None:
+        """(H, W, 3|4) uint8 or float image."""
+        if self._stream is not None:
+            self.log(name, self._rr.Image(rgb))
+
+    def depth(self, name: str, depth_m: np.ndarray, K: np.ndarray | None = None) -> None:
+        """(H, W) float depth in metres (NaN for holes); with intrinsics K, also a pinhole."""
+        if self._stream is None:
+            return
+        if K is not None:
+            h, w = depth_m.shape
+            self.log(name, self._rr.Pinhole(image_from_camera=np.asarray(K, dtype=np.float32),
+                                            resolution=[w, h]))
+            name = f"{name}/depth"
+        self.log(name, self._rr.DepthImage(np.nan_to_num(depth_m.astype(np.float32), nan=0.0), meter=1.0))
+
+    def points(self, name: str, positions: np.ndarray, colors: np.ndarray | None = None,
+               radii: float | np.ndarray | None = None) -> None:
+        if self._stream is not None:
+            self.log(name, self._rr.Points3D(positions, colors=colors, radii=radii))
