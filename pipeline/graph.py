@@ -198,8 +198,7 @@ class _Where:
     def error(self, stage: str | None, key: str | None, message: str, table: str | None = None) -> UserError:
         table = table or (f"stages.{stage}" if stage else None)
         line = self.line_of(table, key)
-        loc = f"{self.file}:{line}" if line else f"{self.file}"
-        parts = [loc]
+        parts = [f"{self.file}:{line}:" if line else f"{self.file}:"]
         if table:
             parts.append(f"[{table}]")
         if key:

@@ -1,0 +1,290 @@
+"""Selective reruns, code and parameter invalidation, early cutoff, selections and matrices,
+with test-only kinds that count their invocations."""
+
+import json
+import os
+
+CHAIN = """
+[pipeline]
+name = "t"
+
+[stages.a]
+kind = "kinds.counter"
+value = 1
+
+[stages.b]
+kind = "kinds.counter"
+inputs = ["a"]
+value = 10
+
+[stages.c]
+kind = "kinds.counter"
+inputs = ["b"]
+value = 100
+
+[stages.side]
+kind = "kinds.counter"
+value = 5
+"""
+
+
+def test_first_run_runs_everything_in_order_and_second_run_nothing(project):
+    project.stages(CHAIN)
+    assert project.run() == ["a", "b", "c", "side"]
+    assert project.value("c") == 2 * 100 + 2 * 10 + 2 * 1
+    assert project.run() == []
+
+
+def test_parameter_edit_reruns_only_that_stage_and_what_follows(project):
+    project.stages(CHAIN)
+    project.run()
+    project.edit("stages.toml", "value = 10", "value = 20")
+    code, out, _ = project.cli("status")
+    assert "parameter value: 10 -> 20" in out
+    assert project.run() == ["b", "c"]
+    assert project.value("c") == 200 + 40 + 2
+
+
+def test_code_edit_in_kind_reruns_and_comment_or_docstring_edit_does_not(project):
+    project.stages(CHAIN)
+    project.run()
+    project.edit("kinds/counter.py", "def run(ctx, p):", "def run(ctx, p):\n    # a new comment")
+    project.edit("kinds/counter.py", '"""A number."""', '"""A number, reworded."""')
+    project.edit("kinds/counter.py", "total = scale(p.value)", "total  =  scale( p.value )")
+    assert project.run() == []
+    project.edit("kinds/counter.py", "total  =  scale( p.value )", "total = scale(p.value) + 1")
+    code, out, _ = project.cli("status")
+    assert "code changed: kinds/counter.py" in out
+    assert project.run() == ["a", "b", "c", "side"]
+
+
+def test_code_edit_in_imported_helper_reruns(project):
+    project.stages(CHAIN)
+    project.run()
+    project.edit("kinds/helper.py", "return x * 2", "# a comment\n    return x * 2")
+    assert project.run() == []
+    project.edit("kinds/helper.py", "return x * 2", "return x * 3")
+    code, out, _ = project.cli("status")
+    assert "code changed: kinds/helper.py" in out
+    assert project.run() == ["a", "b", "c", "side"]
+    assert project.value("side") == 15
+
+
+def test_early_cutoff_keeps_downstream_fresh_when_output_bytes_are_unchanged(project):
+    project.stages(CHAIN)
+    project.run()
+    project.edit("stages.toml", "value = 1\n", "value = 1\nsalt = 7\n")  # a's key changes, not its output
+    assert project.run() == ["a"]
+    code, out, _ = project.cli("status")
+    assert out.count("fresh") >= 4
+
+
+def test_upstream_change_is_named_in_status(project):
+    project.stages(CHAIN)
+    project.run()
+    project.edit("stages.toml", "value = 1\n", "value = 2\n")
+    project.run("--only", "a")
+    code, out, _ = project.cli("status")
+    line = next(l for l in out.splitlines() if " b " in l)
+    assert "stale" in line and "upstream a produced new output" in line
+
+
+def test_only_from_until_force_select_exactly(project):
+    project.stages(CHAIN)
+    project.run()
+    assert project.run("--force", "b") == ["b", "c"]
+    assert project.run("--force", "a", "--only", "a") == ["a"]
+    assert project.run("--force", "a", "--from", "b") == ["b", "c"]
+    assert project.run("--force", "a", "--until", "b") == ["a", "b"]
+    assert project.run("--force", "a", "--from", "b", "--until", "b") == ["b"]
+    project.edit("stages.toml", "value = 1\n", "value = 3\n")
+    assert project.run("--until", "a") == ["a"]
+    assert project.run("--only", "c") == []  # c's input b is stale but not selected: c is judged on b's artifact
+    assert project.run() == ["b", "c"]
+
+
+def test_only_with_never_built_input_is_skipped_with_reason(project):
+    project.stages(CHAIN)
+    project.log.write_text("")
+    code, out, err = project.cli("run", "--rerun", "off", "--only", "b")
+    assert code == 0 and "skip b" in err and "never been built" in err
+    assert project.log.read_text() == ""
+
+
+def test_dry_run_runs_nothing_and_gives_reasons(project):
+    project.stages(CHAIN)
+    project.log.write_text("")
+    code, out, _ = project.cli("run", "--dry-run")
+    assert code == 0 and project.log.read_text() == ""
+    assert "4 of 4 stage(s) would run" in out and "never run" in out
+
+
+MATRIX = """
+[pipeline]
+name = "t"
+
+[stages.a]
+kind = "kinds.counter"
+
+[stages.sweep]
+kind = "kinds.counter"
+inputs = ["a"]
+matrix = { value = [1, 5, 15] }
+
+[stages.per]
+kind = "kinds.counter"
+inputs = ["sweep"]
+foreach = "sweep"
+value = 0
+
+[stages.grid]
+kind = "kinds.counter"
+matrix = { value = [2, 3], salt = [0, 1] }
+
+[stages.all]
+kind = "kinds.counter"
+inputs = ["sweep", "grid@salt=1"]
+value = 0
+"""
+
+
+def test_matrix_expands_and_each_instance_is_cached_on_its_own(project):
+    project.stages(MATRIX)
+    ran = project.run()
+    assert ran == ["a", "sweep@value=1", "sweep@value=5", "sweep@value=15",
+                   "per@value=1", "per@value=5", "per@value=15",
+                   "grid@value=2,salt=0", "grid@value=2,salt=1", "grid@value=3,salt=0", "grid@value=3,salt=1",
+                   "all"]
+    assert project.value("per@value=5") == 10 + 2
+    assert project.value("all") == (2 + 2) + (10 + 2) + (30 + 2) + 4 + 6
+    project.edit("stages.toml", "[1, 5, 15]", "[1, 5, 150]")
+    assert project.run() == ["sweep@value=150", "per@value=150", "all"]
+    project.edit("stages.toml", "[1, 5, 150]", "[1, 5, 15]")
+    assert project.run() == []  # restored from the cache, nothing recomputed
+    assert project.run("--force", "sweep@value=5") == ["sweep@value=5", "per@value=5", "all"]
+    assert project.run("--force", "grid@value=3") == ["grid@value=3,salt=0", "grid@value=3,salt=1", "all"]
+    assert project.run("--force", "sweep", "--only", "sweep") == ["sweep@value=1", "sweep@value=5", "sweep@value=15"]
+
+
+def test_matrix_in_dag_and_show(project):
+    project.stages(MATRIX)
+    project.run()
+    code, out, _ = project.cli("dag")
+    assert code == 0 and "per@value=15" in out and "<- sweep@value=1, sweep@value=5, sweep@value=15, grid@value=2,salt=1" in out
+    code, out, _ = project.cli("dag", "--mermaid")
+    assert out.startswith("flowchart TD") and "sweep_value_5 --> per_value_5" in out
+    code, out, _ = project.cli("show", "sweep")
+    assert code == 0 and out.count("artifact:") == 3 and '"total": 12' in out
+
+
+def test_failed_stage_is_marked_and_other_branches_stay_cached(project):
+    project.stages(CHAIN + """
+[stages.bad]
+kind = "kinds.broken"
+inputs = ["a"]
+
+[stages.after_bad]
+kind = "kinds.counter"
+inputs = ["bad"]
+""")
+    project.write("kinds/broken.py", '''
+        from dataclasses import dataclass
+
+        @dataclass
+        class Params:
+            pass
+
+        def run(ctx, p):
+            (ctx.out / "partial.txt").write_text("half")
+            raise ValueError("the glass is too clear")
+    ''')
+    project.log.write_text("")
+    code, out, err = project.cli("run", "--rerun", "off")
+    assert code == 1
+    assert "ValueError: the glass is too clear" in err
+    assert project.log.read_text().split() == ["a", "b", "c", "side"]
+    code, out, _ = project.cli("status")
+    bad = next(l for l in out.splitlines() if " bad " in l)
+    assert "FAILED" in bad and "the glass is too clear" in bad
+    assert "after_bad" in out
+    assert not (project.root / "outputs" / "t" / "bad").exists()
+    assert not any((project.root / "outputs" / "tmp").iterdir())
+    project.write("kinds/broken.py", '''
+        from dataclasses import dataclass
+
+        @dataclass
+        class Params:
+            pass
+
+        def run(ctx, p):
+            (ctx.out / "value.txt").write_text("0")
+    ''')
+    assert project.run() == ["after_bad"]
+    assert project.value("bad") == 0
+
+
+def test_modified_artifact_makes_stage_stale(project):
+    project.stages(CHAIN)
+    project.run()
+    target = project.root / "outputs" / "t" / "a" / "value.txt"
+    target.write_text("999")
+    code, out, _ = project.cli("status")
+    assert "artifact file value.txt was modified" in out
+    assert project.run() == ["a"]
+    assert project.value("a") == 2
+
+
+def test_clean_drops_unreferenced_entries_only(project):
+    project.stages(CHAIN)
+    project.run()
+    project.edit("stages.toml", "value = 5", "value = 6")
+    project.run()
+    objects = project.root / "outputs" / "objects"
+    assert len(list(objects.iterdir())) == 5
+    code, out, _ = project.cli("clean", "--dry-run")
+    assert "would remove 1 cache entry" in out and len(list(objects.iterdir())) == 5
+    code, out, _ = project.cli("clean")
+    assert code == 0 and "removed 1 cache entry" in out
+    assert len(list(objects.iterdir())) == 4
+    assert project.run() == []
+    project.edit("stages.toml", "value = 6", "value = 5")
+    assert project.run() == ["side"]  # its old entry was cleaned
+
+
+def test_input_file_dependency_is_hashed(project):
+    project.write("kinds/reader.py", '''
+        import os
+        from dataclasses import dataclass
+        from pipeline.params import InputPath
+
+        @dataclass
+        class Params:
+            data: InputPath
+            """A file to read."""
+
+        def run(ctx, p):
+            with open(os.environ["COUNT_LOG"], "a") as f:
+                f.write(ctx.name + "\\n")
+            (ctx.out / "value.txt").write_text(p.data.read_text())
+    ''')
+    project.write("data/n.txt", "41")
+    project.stages('[pipeline]\nname = "t"\n[stages.r]\nkind = "kinds.reader"\ndata = "data/n.txt"\n')
+    assert project.run() == ["r"] and project.value("r") == 41
+    assert project.run() == []
+    os.utime(project.root / "data" / "n.txt")  # touched, same bytes: rehashed, same digest
+    assert project.run() == []
+    (project.root / "data" / "n.txt").write_text("42")
+    code, out, _ = project.cli("status")
+    assert "input file of parameter data changed" in out
+    assert project.run() == ["r"] and project.value("r") == 42
+
+
+def test_manifest_records_the_key_components(project):
+    project.stages(CHAIN)
+    project.run()
+    man = json.loads((project.root / "outputs" / "t" / "b" / ".pipeline.json").read_text())
+    comps = man["components"]
+    assert comps["params"] == {"value": 10, "salt": 0}
+    assert set(comps["code"]) == {"kinds/counter.py", "kinds/helper.py", "kinds/__init__.py"}
+    assert set(comps["versions"]) == {"numpy", "taichi", "warp-lang", "pybullet", "rerun-sdk"}
+    assert list(comps["inputs"]) == ["a"] and man["files"]["value.txt"][0] == 2
