@@ -1,6 +1,6 @@
 """Cache keys and freshness: which stages must run, and why.
 
-A stage's key hashes its kind's code (normalized, with its first-party imports), its
+A stage's key hashes its name, its kind's code (normalized, with its first-party imports), its
 parameters, the pipeline seed, the content digest of each input stage's *output* (so a rerun
 that reproduces the same bytes leaves what follows fresh: early cutoff), the digests of the
 files it reads, the versions of the numeric and robotics libraries, and the cache schema.
@@ -62,6 +62,7 @@ class Planner:
     def components(self, stage: Stage, outputs: dict[str, str]) -> dict[str, Any]:
         return {
             "schema": SCHEMA_VERSION,
+            "stage": stage.name,  # ctx.name and ctx.rng() depend on it
             "kind": stage.kind,
             "code": self.code(stage),
             "params": stage.params_json,
