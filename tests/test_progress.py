@@ -1,0 +1,26 @@
+"""The live progress display and the inner-loop API stages use."""
+
+import io
+
+from pipeline.progress import RunProgress
+
+
+def test_live_display_tracks_stages_and_inner_loops():
+    with RunProgress(live=True) as progress:
+        progress._progress.console.file = io.StringIO()
+        progress.stage_started("train", 1, 2, "never run")
+        assert [x for x in progress.track(range(5), "iterations")] == [0, 1, 2, 3, 4]
+        with progress.task("views", total=3) as bar:
+            bar.advance(3)
+            assert progress._progress.tasks[-1].completed == 3
+        seconds = progress.stage_finished("train", 1, 2, "done")
+        assert seconds >= 0 and len(progress._progress.tasks) == 0
+
+
+def test_plain_mode_prints_one_line_per_stage_event(capsys):
+    with RunProgress(live=False) as progress:
+        progress.stage_started("depth@threshold=15", 3, 7)
+        assert list(progress.track([1, 2], "rendering")) == [1, 2]
+        progress.stage_finished("depth@threshold=15", 3, 7, "done")
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "[3/7] depth@threshold=15 ..." and err[1].startswith("[3/7] depth@threshold=15 done in")
