@@ -112,8 +112,6 @@ class Store:
 
     def promote(self, folder: Path, key: str, manifest: dict[str, Any]) -> tuple[Path, dict[str, Any]]:
         """Hash a finished tmp folder, write its manifest, and make it the entry for `key`."""
-        if (folder / MANIFEST).exists():
-            raise RuntimeError(f"a stage may not write {MANIFEST}; the engine owns that name")
         files = {}
         for rel, p in walk_files(folder):
             digest = file_digest(p)

@@ -113,12 +113,12 @@ def cmd_run(args) -> int:
         _print_plan(graph, survey, selected)
         digests.close()
         return 0
+    recording = Recording(mode, graph.name, graph.outputs / f"{graph.name}.rrd")
     graph.outputs.mkdir(parents=True, exist_ok=True)
     lock = OutputsLock(graph.outputs)
     lock.acquire(args.lock_timeout)
     try:
         store.clear_tmp()
-        recording = Recording(mode, graph.name, graph.outputs / f"{graph.name}.rrd")
         started = time.monotonic()
         with RunProgress() as progress:
             runner = Runner(graph, store, planner, progress, recording)

@@ -14,14 +14,20 @@ import sqlite3
 from pathlib import Path
 from typing import Any, Callable
 
-import xxhash
+try:
+    import xxhash
+
+    _fast_hash = xxhash.xxh3_128
+except ImportError:  # a bare GPU machine may lack xxhash; blake2b is slower but always there
+    def _fast_hash():
+        return hashlib.blake2b(digest_size=16)
 
 CHUNK = 8 << 20
 
 
 def file_digest(path: Path) -> str:
-    """xxh3-128 of a file's bytes, streamed."""
-    h = xxhash.xxh3_128()
+    """xxh3-128 (blake2b-128 without xxhash) of a file's bytes, streamed."""
+    h = _fast_hash()
     with open(path, "rb") as f:
         while chunk := f.read(CHUNK):
             h.update(chunk)
@@ -30,7 +36,7 @@ def file_digest(path: Path) -> str:
 
 def combine(entries: dict[str, str]) -> str:
     """One digest for a set of (relative path -> digest) entries, independent of their order."""
-    h = xxhash.xxh3_128()
+    h = _fast_hash()
     for rel in sorted(entries):
         h.update(rel.encode() + b"\0" + entries[rel].encode() + b"\n")
     return h.hexdigest()

@@ -54,8 +54,12 @@ class RunProgress:
             from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn,
                                        TextColumn, TimeElapsedColumn)
 
+            class Counts(MofNCompleteColumn):  # "3/20" for loops of known length, nothing for stages
+                def render(self, task):
+                    return super().render(task) if task.total is not None else TextColumn("").render(task)
+
             self._progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
-                                      MofNCompleteColumn(), TimeElapsedColumn(),
+                                      Counts(), TimeElapsedColumn(),
                                       console=Console(stderr=True), transient=True)
             self._progress.start()
         return self

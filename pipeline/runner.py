@@ -12,7 +12,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 
-from pipeline.cache import Store
+from pipeline.cache import MANIFEST, Store
 from pipeline.errors import UserError
 from pipeline.graph import Graph
 from pipeline.plan import Assessment, Planner
@@ -116,15 +116,17 @@ class Runner:
         for slot in stage.inputs:
             inputs[slot.ref] = [InputArtifact(n, self.store.entry(self.store.pointer(self.graph.name, n)),
                                               self.graph.stages[n].labels) for n in slot.instances]
+        log = self.recording.stage(stage.name)
         tmp = self.store.new_tmp(stage.name)
         self.progress.stage_started(stage.name, index, total, "; ".join(a.reasons))
         ctx = StageContext(name=stage.name, kind=stage.kind, out=tmp, root=self.graph.root,
-                           seed=self.graph.seed, device=self.graph.device,
-                           log=self.recording.stage(stage.name), labels=stage.labels,
+                           seed=self.graph.seed, device=self.graph.device, log=log, labels=stage.labels,
                            _inputs=inputs, _progress=self.progress)
         started = time.time()
         try:
             stage.module.run(ctx, stage.params)
+            if (tmp / MANIFEST).exists():
+                raise UserError(f"a stage may not write {MANIFEST} into its artifact folder; the engine owns that name")
         except KeyboardInterrupt:
             self.store.discard(tmp)
             raise
@@ -146,7 +148,7 @@ class Runner:
                     "seconds": seconds, "host": socket.gethostname()}
         try:
             _, manifest = self.store.promote(tmp, key, manifest)
-        except BaseException:
+        except BaseException:  # e.g. Ctrl-C while hashing: nothing was promoted
             self.store.discard(tmp)
             raise
         self.store.set_pointer(self.graph.name, stage.name, key)

@@ -53,6 +53,11 @@ class Recording:
         self._stream: Any = None
         self._opened = False
         self.file: Path | None = None
+        if mode.kind != "off" and mode.explicit:
+            import importlib.util
+
+            if importlib.util.find_spec("rerun") is None:
+                raise UserError(f"--rerun {mode.kind}: rerun-sdk is not installed; install it or pass --rerun off")
 
     def _open(self) -> Any:
         if self._opened:
@@ -63,8 +68,6 @@ class Recording:
         try:
             import rerun as rr
         except ImportError:
-            if self.mode.explicit:
-                raise UserError("rerun-sdk is not installed; install it or pass --rerun off") from None
             print("warning: rerun-sdk is not installed; running without a recording (--rerun off)",
                   file=sys.stderr)
             return None

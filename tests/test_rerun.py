@@ -87,3 +87,19 @@ def test_rerun_off_and_save_to_a_chosen_file(project):
     assert code == 0
     chunks = _chunks(project.root / "mine.rrd")
     assert "/train/loss" in chunks and "/execute/loss" in chunks and r"/sweep\@steps\=1/loss" not in chunks
+
+
+def test_runs_without_rerun_sdk(project, monkeypatch):
+    import sys
+
+    project.write("kinds/logger.py", LOGGER)
+    project.stages(STAGES)
+    monkeypatch.setitem(sys.modules, "rerun", None)  # `import rerun` now raises ImportError
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    code, _, err = project.cli("run", "--force", "train")
+    assert code == 0 and "rerun-sdk is not installed; running without a recording" in err
+    monkeypatch.setattr("importlib.util.find_spec", lambda name, *a: None)
+    code, _, err = project.cli("run", "--force", "train", "--rerun", "spawn")
+    assert code == 2 and "rerun-sdk is not installed" in err
+    assert not any((project.root / "outputs" / "tmp").iterdir())
