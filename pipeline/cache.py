@@ -22,7 +22,7 @@ import shutil
 import time
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from pipeline.hashing import combine, file_digest, walk_files
 
@@ -84,8 +84,12 @@ class Store:
         except (OSError, json.JSONDecodeError):
             return None
 
-    def problems(self, key: str) -> list[str]:
-        """Why an entry can no longer be trusted: files deleted or changed since promotion."""
+    def problems(self, key: str, digest_of: Callable[[Path], str] = file_digest) -> list[str]:
+        """Why an entry can no longer be trusted: files deleted or changed since promotion.
+
+        A file whose size is unchanged but whose mtime moved (a copy without -p, a touch) is
+        re-hashed, through `digest_of`, rather than condemned.
+        """
         folder = self.entry(key)
         man = self.manifest(key)
         if folder is None or man is None:
@@ -97,7 +101,7 @@ class Store:
             except FileNotFoundError:
                 out.append(f"artifact file {rel} was deleted")
                 continue
-            if st.st_size != size or st.st_mtime_ns != mtime_ns:
+            if st.st_size != size or (st.st_mtime_ns != mtime_ns and digest_of(folder / rel) != _digest):
                 out.append(f"artifact file {rel} was modified")
         return out
 

@@ -143,8 +143,7 @@ def cmd_run(args) -> int:
         print(f"rerun recording: {_rel(recording.file)}  (open with: rerun {_rel(recording.file)})", file=sys.stderr)
     if report.failed:
         print("failed: " + ", ".join(report.failed) + "  (see `pipeline status`)", file=sys.stderr)
-        return 1
-    return 0
+    return 1 if report.failed or report.skipped else 0
 
 
 STATE_LABEL = {"fresh": "fresh", "stale": "stale", "pending": "waiting", "blocked": "blocked"}

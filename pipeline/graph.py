@@ -140,7 +140,8 @@ def load(path: str | Path) -> Graph:
         if not isinstance(table, dict):
             raise where.error(name, None, f"expected a table, got {P.describe(table)}")
 
-    specs = {name: _read_table(name, table, where) for name, table in tables.items()}
+    matrix_keys = {n: set(t["matrix"]) if isinstance(t.get("matrix"), dict) else set() for n, t in tables.items()}
+    specs = {name: _read_table(name, table, where, matrix_keys) for name, table in tables.items()}
     order = _dependency_order(specs, where)
     stages: dict[str, Stage] = {}
     bases: dict[str, list[str]] = {}
@@ -255,7 +256,8 @@ def load_kind(kind: str) -> types.ModuleType:
     return module
 
 
-def _read_table(name: str, table: dict[str, Any], where: _Where) -> _Table:
+def _read_table(name: str, table: dict[str, Any], where: _Where,
+                tables_matrix_keys: dict[str, set[str]]) -> _Table:
     kind = table.get("kind")
     if kind is None:
         raise where.error(name, None, "missing key 'kind' (the stage kind, a module in pipeline/stages/)")
@@ -297,6 +299,10 @@ def _read_table(name: str, table: dict[str, Any], where: _Where) -> _Table:
             raise where.error(name, "foreach", f"{foreach!r} must also be listed in inputs")
         if "@" in foreach:
             raise where.error(name, "foreach", "takes a stage's table name, without '@'")
+        if foreach in tables_matrix_keys and set(matrix) & tables_matrix_keys[foreach]:
+            clash = sorted(set(matrix) & tables_matrix_keys[foreach])[0]
+            raise where.error(name, f"matrix.{clash}", f"is also a matrix key of {foreach!r}, "
+                              f"whose instances this stage runs once each; rename one")
 
     params = {k: v for k, v in table.items() if k not in STAGE_KEYS}
     return _Table(name, kind, module, inputs, matrix, foreach, params)

@@ -88,7 +88,7 @@ class Planner:
         if forced:
             return Assessment(stage, "stale", key, comps, ["forced"])
         if self.store.entry(key) is not None:
-            problems = self.store.problems(key)
+            problems = self.store.problems(key, self.digests.file)
             if not problems:
                 return Assessment(stage, "fresh", key, comps, restored=pointer != key)
             return Assessment(stage, "stale", key, comps, problems)

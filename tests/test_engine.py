@@ -107,7 +107,7 @@ def test_only_with_never_built_input_is_skipped_with_reason(project):
     project.stages(CHAIN)
     project.log.write_text("")
     code, out, err = project.cli("run", "--rerun", "off", "--only", "b")
-    assert code == 0 and "skip b" in err and "never been built" in err
+    assert code == 1 and "skip b" in err and "never been built" in err
     assert project.log.read_text() == ""
 
 
@@ -227,6 +227,8 @@ def test_modified_artifact_makes_stage_stale(project):
     project.stages(CHAIN)
     project.run()
     target = project.root / "outputs" / "t" / "a" / "value.txt"
+    os.utime(target, ns=(1, 1))  # touched (e.g. copied without -p): same bytes, still fresh
+    assert project.run() == []
     target.write_text("999")
     code, out, _ = project.cli("status")
     assert "artifact file value.txt was modified" in out

@@ -59,6 +59,8 @@ CASES = [
     (OK_A + 'matrix = { value = [1] }\n[stages.b]\nkind = "kinds.counter"\ninputs = ["a@value=9"]\n',
      ["[stages.b] inputs:", "matches no instance of 'a'", "a@value=1"]),
     (OK_A + '[stages.b]\nkind = "kinds.counter"\ninputs = ["a@value"]\n', ["[stages.b] inputs:", "expected NAME@key=value"]),
+    (OK_A + 'matrix = { value = [1] }\n[stages.b]\nkind = "kinds.counter"\ninputs = ["a"]\nforeach = "a"\n'
+     'matrix = { value = [2] }\n', ["[stages.b] matrix.value:", "also a matrix key of 'a'"]),
     ('[stages.r]\nkind = "kinds.needs"\ndata = "missing.txt"\n', ["stages.toml:3: [stages.r] data:", "no such file or folder"]),
     ('[stages.r]\nkind = "kinds.needs"\n', ["[stages.r] data:", "required parameter is missing"]),
     ('[stages.r]\nkind = "kinds.needs"\ndata = 3\n', ["[stages.r] data:", "expected path to an existing file or folder"]),
