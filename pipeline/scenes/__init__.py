@@ -1,0 +1,1 @@
+"""Synthetic scenes: the object library, placement, lights, camera rigs and the printed board."""

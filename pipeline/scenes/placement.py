@@ -1,0 +1,139 @@
+"""Objects dropped onto the table in pybullet, to stable resting poses.
+
+A body resting on a plane touches it only on its convex hull, so each object collides as its
+convex hull here (the execute stage uses a convex decomposition for grasping). Singulated
+objects fall apart from each other; a clutter falls together into a small area. Everything is
+seeded, and pybullet in DIRECT mode is deterministic, so the same seed gives the same poses.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import trimesh
+
+TIME_STEP = 1.0 / 240.0
+
+
+def _quat_to_matrix(q) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _random_quat(rng: np.random.Generator) -> np.ndarray:
+    u1, u2, u3 = rng.random(3)
+    return np.array([math.sqrt(1 - u1) * math.sin(2 * math.pi * u2), math.sqrt(1 - u1) * math.cos(2 * math.pi * u2),
+                     math.sqrt(u1) * math.sin(2 * math.pi * u3), math.sqrt(u1) * math.cos(2 * math.pi * u3)])
+
+
+def drop(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Generator, layout: str = "singulated",
+         upright: list[bool] | None = None, spacing: float = 0.14, clutter_radius: float = 0.08,
+         keep_within: float = 0.2, attempts: int = 10, **kw) -> list[np.ndarray]:
+    """Poses of the objects at rest; a clutter is dropped again (up to `attempts` times) until
+    every object stays within `keep_within` of the centre (the board's work area), else the
+    tightest attempt is kept."""
+    best: list[np.ndarray] = []
+    best_reach = math.inf
+    for _ in range(attempts if layout == "clutter" else 1):
+        poses = _drop_once(meshes, masses, rng, layout, upright, spacing, clutter_radius, **kw)
+        reach = max(_reach(m, p) for m, p in zip(meshes, poses))
+        if reach < best_reach:
+            best, best_reach = poses, reach
+        if reach <= keep_within:
+            break
+    return best
+
+
+def _reach(mesh: trimesh.Trimesh, pose: np.ndarray) -> float:
+    """How far from the z axis the posed object reaches."""
+    v = mesh.vertices @ pose[:3, :3].T + pose[:3, 3]
+    return float(np.max(np.linalg.norm(v[:, :2], axis=1)))
+
+
+def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Generator, layout: str,
+               upright: list[bool] | None, spacing: float, clutter_radius: float,
+               friction: float = 0.6, settle_seconds: float = 4.0) -> list[np.ndarray]:
+    """Object-to-world poses (4x4) where the objects come to rest on the table z = 0.
+
+    layout 'singulated': objects on a ring `spacing` apart (one object: at the centre), each
+    dropped from just above the table with a random yaw, upright or in a random orientation.
+    layout 'clutter': all dropped from staggered heights, random orientations, within
+    `clutter_radius` of the centre.
+    """
+    import pybullet as pb
+
+    upright = upright or [True] * len(meshes)
+    cid = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=cid)
+        pb.setTimeStep(TIME_STEP, physicsClientId=cid)
+        pb.setPhysicsEngineParameter(numSolverIterations=100, deterministicOverlappingPairs=1, physicsClientId=cid)
+        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
+        table = pb.createMultiBody(0, plane, physicsClientId=cid)
+        pb.changeDynamics(table, -1, lateralFriction=friction, physicsClientId=cid)
+        n = len(meshes)
+        bodies, coms = [], []
+        for k, (mesh, mass) in enumerate(zip(meshes, masses)):
+            hull = mesh.convex_hull
+            com = np.asarray(mesh.center_mass if mesh.is_volume else hull.centroid)
+            shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=(hull.vertices - com).tolist(),
+                                            physicsClientId=cid)
+            if layout == "clutter":
+                r = clutter_radius * math.sqrt(rng.random())
+                a = 2 * math.pi * rng.random()
+                xy = np.array([r * math.cos(a), r * math.sin(a)])
+                height = 0.005 + 0.03 * k
+                if upright[k] and rng.random() < 0.6:  # a clutter mixes standing and toppled objects
+                    yaw = 2 * math.pi * rng.random()
+                    quat = np.array([0, 0, math.sin(yaw / 2), math.cos(yaw / 2)])
+                else:
+                    quat = _random_quat(rng)
+            else:
+                if n == 1:
+                    xy = np.zeros(2)
+                else:
+                    a = 2 * math.pi * k / n
+                    ring = spacing / (2 * math.sin(math.pi / n)) if n > 1 else 0.0
+                    xy = ring * np.array([math.cos(a), math.sin(a)])
+                yaw = 2 * math.pi * rng.random()
+                if upright[k]:
+                    quat = np.array([0, 0, math.sin(yaw / 2), math.cos(yaw / 2)])
+                    height = 0.002
+                else:
+                    quat = _random_quat(rng)
+                    height = 0.01 + float(np.max(hull.extents))
+            rot = _quat_to_matrix(quat)
+            # Place the body frame so the object's lowest point starts `height` above the table.
+            low = float(np.min(((hull.vertices - com) @ rot.T)[:, 2]))
+            pos = np.array([xy[0], xy[1], height - low])
+            body = pb.createMultiBody(mass, shape, basePosition=pos.tolist(), baseOrientation=quat.tolist(),
+                                      physicsClientId=cid)
+            # Rolling friction stops bottles on their side from rolling off the board.
+            pb.changeDynamics(body, -1, lateralFriction=friction, rollingFriction=0.003, spinningFriction=0.003,
+                              linearDamping=0.1, angularDamping=0.1, physicsClientId=cid)
+            bodies.append(body)
+            coms.append(com)
+        steps = int(settle_seconds / TIME_STEP)
+        for step in range(steps):
+            pb.stepSimulation(physicsClientId=cid)
+            if step > 120 and step % 60 == 0:
+                speeds = [np.linalg.norm(pb.getBaseVelocity(b, physicsClientId=cid)[0]) for b in bodies]
+                if max(speeds) < 1e-3:
+                    break
+        poses = []
+        for body, com in zip(bodies, coms):
+            pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=cid)
+            pose = np.eye(4)
+            pose[:3, :3] = _quat_to_matrix(quat)
+            pose[:3, 3] = np.asarray(pos) - pose[:3, :3] @ com  # body frame sits at the COM
+            # Close pybullet's collision margin (about 1 mm) so the object touches the table.
+            lowest = float(np.min(meshes[len(poses)].vertices @ pose[:3, :3].T[:, 2] + pose[2, 3]))
+            if 0.0 < lowest < 0.005:
+                pose[2, 3] -= lowest
+            poses.append(pose)
+        return poses
+    finally:
+        pb.disconnect(physicsClientId=cid)
