@@ -78,13 +78,14 @@ def _module_file(name: str) -> Path | None:
     return Path(spec.origin).resolve()
 
 
-def _imports(tree: ast.AST, modname: str, is_package: bool) -> list[str]:
-    """Module names a module's code imports (at top level or inside functions)."""
+def _imports(tree: ast.AST, modname: str, is_package: bool) -> list[tuple[str, list[str]]]:
+    """(module, names taken from it) for each import in a module's code, at top level or
+    inside functions; `import a.b` gives ('a.b', [])."""
     package = modname if is_package else modname.rpartition(".")[0]
-    names: list[str] = []
+    found: list[tuple[str, list[str]]] = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names.extend(a.name for a in node.names)
+            found.extend((a.name, []) for a in node.names)
         elif isinstance(node, ast.ImportFrom):
             try:
                 base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) \
@@ -92,9 +93,8 @@ def _imports(tree: ast.AST, modname: str, is_package: bool) -> list[str]:
             except ImportError:
                 continue
             if base:
-                names.append(base)
-                names.extend(f"{base}.{a.name}" for a in node.names if a.name != "*")
-    return names
+                found.append((base, [a.name for a in node.names if a.name != "*"]))
+    return found
 
 
 def code_digests(modname: str, cache: DigestCache) -> dict[str, str]:
@@ -130,5 +130,12 @@ def code_digests(modname: str, cache: DigestCache) -> dict[str, str]:
         if parent:
             queue.append(parent)
         tree = ast.parse(path.read_bytes())
-        queue.extend(_imports(tree, name, path.name == "__init__.py"))
+        for base, names in _imports(tree, name, path.name == "__init__.py"):
+            queue.append(base)
+            # `from pkg import x` may name a submodule; `from module import x` names an
+            # attribute, and looking it up as a submodule would import (run) the module.
+            if names and first_party(base):
+                base_file = _module_file(base)
+                if base_file is not None and base_file.name == "__init__.py":
+                    queue.extend(f"{base}.{n}" for n in names)
     return dict(sorted(out.items()))

@@ -181,6 +181,10 @@ def input_paths(params: Any, prefix: str = "") -> dict[str, pathlib.Path]:
                 found[prefix + f.name] = pathlib.Path(value)
         elif dataclasses.is_dataclass(value):
             found.update(input_paths(value, prefix + f.name + "."))
+        elif isinstance(value, (list, tuple)):
+            for i, item in enumerate(value):
+                if dataclasses.is_dataclass(item):
+                    found.update(input_paths(item, f"{prefix}{f.name}[{i}]."))
     return found
 
 

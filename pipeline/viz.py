@@ -147,7 +147,8 @@ class StageLog:
             self.log(name, self._rr.Image(rgb))
 
     def depth(self, name: str, depth_m: np.ndarray, K: np.ndarray | None = None) -> None:
-        """(H, W) float depth in metres (NaN for holes); with intrinsics K, also a pinhole."""
+        """(H, W) float depth in metres (NaN for holes, shown as empty); with intrinsics K, also
+        a pinhole so the viewer can back-project it."""
         if self._stream is None:
             return
         if K is not None:
@@ -156,6 +157,32 @@ class StageLog:
                                             resolution=[w, h]))
             name = f"{name}/depth"
         self.log(name, self._rr.DepthImage(np.nan_to_num(depth_m.astype(np.float32), nan=0.0), meter=1.0))
+
+    def camera(self, name: str, camera: Any, image: np.ndarray | None = None, depth: np.ndarray | None = None,
+               static: bool = False) -> None:
+        """A posed pinhole camera (a pipeline.cameras.Camera, OpenGL axes) drawn as a frustum,
+        with its image and depth under it."""
+        if self._stream is None:
+            return
+        rr = self._rr
+        c2w = np.asarray(camera.c2w, dtype=np.float32)
+        self.log(name, rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]), static=static)
+        self.log(name, rr.Pinhole(image_from_camera=np.asarray(camera.K, dtype=np.float32),
+                                  resolution=[camera.width, camera.height], camera_xyz=rr.ViewCoordinates.RUB,
+                                  image_plane_distance=0.05), static=static)
+        if image is not None:
+            self.log(f"{name}/image", rr.Image(image), static=static)
+        if depth is not None:
+            self.log(f"{name}/depth", rr.DepthImage(np.nan_to_num(depth.astype(np.float32), nan=0.0), meter=1.0),
+                     static=static)
+
+    def mesh(self, name: str, vertices: np.ndarray, faces: np.ndarray, color=(200, 200, 200, 255),
+             static: bool = True) -> None:
+        """A triangle mesh in world coordinates; `color` is RGBA 0-255 (alpha < 255 for glass)."""
+        if self._stream is not None:
+            self.log(name, self._rr.Mesh3D(vertex_positions=np.asarray(vertices, np.float32),
+                                           triangle_indices=np.asarray(faces, np.uint32),
+                                           albedo_factor=list(color)), static=static)
 
     def points(self, name: str, positions: np.ndarray, colors: np.ndarray | None = None,
                radii: float | np.ndarray | None = None) -> None:

@@ -6,6 +6,8 @@ comes from (dot(d, n) < 0), `eta` = n_incident / n_transmitted.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward only: halves compile time
+
 
 @wp.func
 def reflect(d: wp.vec3, n: wp.vec3) -> wp.vec3:

@@ -11,6 +11,8 @@ are therefore seen directly and in reflections on glass.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward only: halves compile time
+
 from kernels.render.optics import fresnel_dielectric, reflect, refract
 from kernels.render.scene import (KIND_LIGHT, KIND_MESH, KIND_NONE, KIND_TABLE, MAT_DIELECTRIC, PI,
                                   Scene, environment, intersect, light_normal, object_albedo,
@@ -66,12 +68,11 @@ def transmittance(s: Scene, o: wp.vec3, d: wp.vec3, dist: float) -> float:
         obj = s.face_object[q.face]
         if s.obj_material[obj] != MAT_DIELECTRIC:
             return 0.0
-        n = q.normal
-        cos_i = wp.abs(wp.dot(d, n))
-        eta = 1.0 / s.obj_ior[obj]
-        if wp.dot(d, n) > 0.0:
-            eta = s.obj_ior[obj]
-        tr = tr * (1.0 - fresnel_dielectric(cos_i, eta))
+        # The shadow ray goes straight on, so at an exit its angle is not the refracted one and
+        # could fall past the critical angle; take each interface's transmittance as if entering
+        # (Fresnel is reciprocal, so that is exact for the real refracted pair).
+        cos_i = wp.abs(wp.dot(d, q.normal))
+        tr = tr * (1.0 - fresnel_dielectric(cos_i, 1.0 / s.obj_ior[obj]))
         start = start + (q.t + EPS) * d
         remaining = remaining - q.t - EPS
         if remaining <= 0.0:
@@ -80,26 +81,22 @@ def transmittance(s: Scene, o: wp.vec3, d: wp.vec3, dist: float) -> float:
 
 
 @wp.func
-def direct_light(s: Scene, p: wp.vec3, n: wp.vec3, albedo: wp.vec3, x: float, ra: float, rb: float) -> wp.vec3:
-    """One light sample (x picks the light, ra and rb the point on it): the radiance a diffuse
-    point p reflects towards any viewer. (Warp passes scalars by value, so random numbers are
-    drawn by the caller.)"""
-    if s.n_lights == 0:
-        return wp.vec3(0.0)
+def light_sample(s: Scene, p: wp.vec3, n: wp.vec3, x: float, ra: float, rb: float) -> wp.vec3:
+    """One light sample (x picks the light by power, ra and rb the point on it): the light a
+    diffuse point p with normal n receives, already divided by pi (so times albedo it is the
+    reflected radiance)."""
     i = int(0)
-    prev = float(0.0)
     for k in range(s.n_lights):
         if x >= s.light_cdf[k]:
             i = k + 1
     i = wp.min(i, s.n_lights - 1)
+    prev = float(0.0)
     if i > 0:
         prev = s.light_cdf[i - 1]
     p_pick = s.light_cdf[i] - prev
-    a = 2.0 * ra - 1.0
-    b = 2.0 * rb - 1.0
     u = s.light_u[i]
     v = s.light_v[i]
-    q = s.light_center[i] + a * u + b * v
+    q = s.light_center[i] + (2.0 * ra - 1.0) * u + (2.0 * rb - 1.0) * v
     area = 4.0 * wp.length(wp.cross(u, v))
     to = q - p
     dist2 = wp.dot(to, to)
@@ -112,12 +109,26 @@ def direct_light(s: Scene, p: wp.vec3, n: wp.vec3, albedo: wp.vec3, x: float, ra
     tr = transmittance(s, p + EPS * n, wi, dist - 2.0 * EPS)
     if tr <= 0.0:
         return wp.vec3(0.0)
-    g = tr * cos_s * cos_l * area / (dist2 * p_pick * PI)
-    return wp.cw_mul(albedo, s.light_radiance[i]) * g
+    return s.light_radiance[i] * (tr * cos_s * cos_l * area / (dist2 * p_pick * PI))
 
 
 @wp.func
-def trace(s: Scene, o: wp.vec3, d: wp.vec3, max_bounces: int, max_diffuse: int, seed: int, path: int) -> wp.vec3:
+def direct_light(s: Scene, p: wp.vec3, n: wp.vec3, albedo: wp.vec3, count: int, rng_seed: int) -> wp.vec3:
+    """Direct light reflected by a diffuse point, from `count` light samples stratified over the
+    lights' power. (Warp passes scalars by value, so the samples draw from their own generator.)"""
+    if s.n_lights == 0 or count < 1:
+        return wp.vec3(0.0)
+    state = wp.rand_init(rng_seed)
+    acc = wp.vec3(0.0)
+    for j in range(count):
+        x = (float(j) + wp.randf(state)) / float(count)
+        acc = acc + light_sample(s, p, n, x, wp.randf(state), wp.randf(state))
+    return wp.cw_mul(albedo, acc) / float(count)
+
+
+@wp.func
+def trace(s: Scene, o: wp.vec3, d: wp.vec3, max_bounces: int, max_diffuse: int, light_samples: int,
+          seed: int, path: int) -> wp.vec3:
     """Radiance arriving at o from direction -d along one random path (numbered `path`)."""
     state = wp.rand_init(seed, path)
     radiance = wp.vec3(0.0)
@@ -161,7 +172,10 @@ def trace(s: Scene, o: wp.vec3, d: wp.vec3, max_bounces: int, max_diffuse: int, 
             albedo = table_albedo(s, h.p)
         else:
             albedo = object_albedo(s, h.obj, h.p)
-        radiance = radiance + wp.cw_mul(throughput, direct_light(s, h.p, n, albedo, wp.randf(state), wp.randf(state), wp.randf(state)))
+        count = 1
+        if diffuse_vertices == 0:
+            count = light_samples  # the vertex the camera sees gets several light samples
+        radiance = radiance + wp.cw_mul(throughput, direct_light(s, h.p, n, albedo, count, wp.randi(state)))
         diffuse_vertices += 1
         if diffuse_vertices > max_diffuse:
             break
@@ -174,7 +188,7 @@ def trace(s: Scene, o: wp.vec3, d: wp.vec3, max_bounces: int, max_diffuse: int, 
 
 @wp.kernel
 def render_view(s: Scene, c2w: wp.mat44, fx: float, fy: float, cx: float, cy: float,
-                width: int, spp: int, max_bounces: int, max_diffuse: int, seed: int,
+                width: int, spp: int, max_bounces: int, max_diffuse: int, light_samples: int, seed: int,
                 out: wp.array(dtype=wp.vec3)):
     """out[(row, col) flattened] = mean linear radiance over spp stratified samples."""
     tid = wp.tid()
@@ -188,5 +202,5 @@ def render_view(s: Scene, c2w: wp.mat44, fx: float, fy: float, cx: float, cy: fl
         jx = (float(k % strata) + wp.randf(state)) / float(strata)
         jy = (float((k / strata) % strata) + wp.randf(state)) / float(strata)
         d = camera_dir(c2w, fx, fy, cx, cy, float(col) + jx, float(row) + jy)
-        acc = acc + trace(s, o, d, max_bounces, max_diffuse, seed + 1, tid * spp + k)
+        acc = acc + trace(s, o, d, max_bounces, max_diffuse, light_samples, seed + 1, tid * spp + k)
     out[tid] = acc / float(spp)

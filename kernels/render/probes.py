@@ -7,6 +7,8 @@ Object ids: 0 for the table and background, i + 1 for object i.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward only: halves compile time
+
 from kernels.render.optics import fresnel_dielectric, reflect
 from kernels.render.pathtrace import EPS, camera_dir, camera_origin
 from kernels.render.scene import KIND_LIGHT, KIND_MESH, KIND_NONE, MAT_DIELECTRIC, Scene, intersect

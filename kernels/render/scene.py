@@ -8,6 +8,8 @@ procedural environment seen by rays that leave the scene.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # forward only: halves compile time
+
 KIND_NONE = wp.constant(0)
 KIND_MESH = wp.constant(1)
 KIND_TABLE = wp.constant(2)
@@ -126,8 +128,8 @@ def intersect(s: Scene, o: wp.vec3, d: wp.vec3, with_lights: int) -> Hit:
 @wp.func
 def wood(x: float, y: float) -> wp.vec3:
     """A procedural wood-grain albedo."""
-    warp_ = 0.015 * wp.sin(23.0 * y + 3.0 * wp.sin(7.0 * x)) + 0.004 * wp.sin(131.0 * y)
-    ring = 0.5 + 0.5 * wp.sin(2.0 * PI * (x + warp_) / 0.021)
+    warp_ = 0.03 * wp.sin(5.0 * y + 2.0 * wp.sin(3.0 * x)) + 0.006 * wp.sin(29.0 * y)
+    ring = 0.5 + 0.5 * wp.sin(2.0 * PI * (x + warp_) / 0.05)
     ring = ring * ring
     light = wp.vec3(0.55, 0.36, 0.20)
     dark = wp.vec3(0.33, 0.19, 0.09)

@@ -59,7 +59,7 @@ def resolve_device(device: str) -> str:
 def init_warp() -> None:
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
 
 
@@ -128,7 +128,8 @@ class SceneRenderer:
         return [wp.mat44(*np.asarray(cam.c2w, np.float32).ravel()), float(cam.fx), float(cam.fy),
                 float(cam.cx), float(cam.cy), int(cam.width)]
 
-    def render(self, cam: Camera, spp: int = 4, max_bounces: int = 8, max_diffuse: int = 1, seed: int = 0) -> np.ndarray:
+    def render(self, cam: Camera, spp: int = 4, max_bounces: int = 8, max_diffuse: int = 1, light_samples: int = 4,
+               seed: int = 0) -> np.ndarray:
         """(H, W, 3) float32 linear radiance."""
         from kernels.render.pathtrace import render_view
 
@@ -137,7 +138,7 @@ class SceneRenderer:
         out = wp.zeros(n, dtype=wp.vec3, device=self.device)
         wp.launch(render_view, dim=n, device=self.device,
                   inputs=[self.scene, *self._camera_args(cam), int(spp), int(max_bounces), int(max_diffuse),
-                          int(seed), out])
+                          int(light_samples), int(seed), out])
         return out.numpy().reshape(cam.height, cam.width, 3)
 
     def ground_truth(self, cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

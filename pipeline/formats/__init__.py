@@ -1,0 +1,1 @@
+"""File formats shared between stages: transforms.json, depth maps, camera files."""

@@ -1,0 +1,316 @@
+"""Synthetic transparent-object scenes, ray traced in Warp, with ground truth and a depth-sensor baseline.
+
+Writes a NeRF dataset (images/NNNN.png, transforms.json = the train split, transforms_train.json,
+transforms_test.json), ground truth under gt/ (scene.json, meshes/, depth/, depth_opaque/,
+mask/, transforms.json with every view, board.json), the structured-light sensor's view under
+sensor/ (depth.npy, camera.json, image.png and its ground truth) and contact_sheet.png.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from pipeline.errors import UserError
+from pipeline.params import InputPath
+
+
+@dataclass
+class ObjectSpec:
+    shape: str = "wineglass"
+    """A library object (wineglass, tumbler, bottle, flask, beaker, pawn, pipe_connector,
+    turbine_housing, mount, tape_dispenser, safety_glasses, lion), or "file"."""
+    file: InputPath | None = None
+    """The mesh file (.obj, .stl, .ply, ...) when shape = "file"."""
+    scale: float = 1.0
+    """Scale that turns the mesh file's units into metres (0.001 for millimetres)."""
+    material: Literal["default", "glass", "plastic", "diffuse"] = "default"
+    """"default" is the library's choice: glass, or clear plastic for the tape dispenser and glasses;
+    a mesh file defaults to glass."""
+    color: list[float] = field(default_factory=lambda: [0.7, 0.2, 0.15])
+    """Linear RGB albedo of a diffuse object."""
+    checker: float = 0.0
+    """Checker texture size in metres on a diffuse object (0: plain colour)."""
+    upright: bool = True
+    """Start upright (with a random yaw); false drops it in a random orientation."""
+    mass: float = 0.0
+    """Mass in kg; 0 takes volume x the material's density."""
+
+
+@dataclass
+class CameraRig:
+    rig: Literal["hemisphere", "grid", "explicit"] = "hemisphere"
+    """hemisphere: rings aimed at `target`; grid: the paper's workcell, grid_n x grid_n cameras on a
+    grid_size square grid_height above the table; explicit: `poses`."""
+    radius: float = 0.55
+    """Hemisphere radius, metres."""
+    elevations: list[float] = field(default_factory=lambda: [20.0, 40.0, 60.0, 80.0])
+    """Hemisphere ring elevations, degrees above the table."""
+    per_ring: list[int] = field(default_factory=lambda: [16, 16, 12, 4])
+    """Cameras on each ring."""
+    target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.05])
+    """Where hemisphere cameras look."""
+    grid_n: int = 5
+    """Workcell grid: cameras per side (2 to 13)."""
+    grid_size: float = 2.0
+    grid_height: float = 1.0
+    poses: list[dict[str, list[float]]] = field(default_factory=list)
+    """Explicit poses: tables with `eye` and `target` (and optional `up`), or `matrix` (4x4 rows)."""
+    width: int = 200
+    height: int = 150
+    fov: float = 50.0
+    """Horizontal field of view in degrees (used when fx is 0)."""
+    fx: float = 0.0
+    fy: float = 0.0
+    """Focal lengths in pixels; 0 derives them from `fov` (fy = fx when only fx is set)."""
+    cx: float = 0.0
+    cy: float = 0.0
+    """Principal point (pixel centres at +0.5); 0 puts it at the image centre."""
+    test_every: int = 8
+    """Every n-th view goes to the test split (0: no test split)."""
+
+
+@dataclass
+class SensorParams:
+    enabled: bool = True
+    """Render the structured-light depth camera's view (the PhoXi baseline)."""
+    eye: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.7])
+    target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    projector_baseline: float = 0.1
+    """Projector offset along the camera's x axis, metres."""
+    grazing_deg: float = 75.0
+    """No depth where the ray meets glass more obliquely than this, degrees from the normal."""
+    highlight_radiance: float = 2.0
+    """No depth where the Fresnel-weighted radiance of a light seen in glass exceeds this."""
+    noise_sigma: float = 0.0003
+    """Depth noise, metres."""
+
+
+@dataclass
+class Params:
+    objects: list[ObjectSpec] = field(default_factory=lambda: [
+        ObjectSpec("wineglass"), ObjectSpec("bottle"), ObjectSpec("flask"), ObjectSpec("tumbler")])
+    """The objects on the table."""
+    layout: Literal["singulated", "clutter"] = "clutter"
+    """singulated: apart from each other (one object: at the centre); clutter: dropped together."""
+    lights: Literal["single", "array"] = "array"
+    """One overhead panel, or light_grid x light_grid panels with the same total power."""
+    light_grid: int = 5
+    light_height: float = 1.2
+    light_radiance: float = 30.0
+    """Radiance of the single panel; the array's panels share its power."""
+    environment: float = 0.25
+    """Brightness of the surrounding room seen in reflections."""
+    cameras: CameraRig = field(default_factory=CameraRig)
+    spp: int = 4
+    """Samples per pixel (stratified)."""
+    max_bounces: int = 8
+    light_samples: int = 4
+    """Light samples at each surface the camera sees directly."""
+    exposure: float = 1.0
+    sensor: SensorParams = field(default_factory=SensorParams)
+    board_half: float = 0.3
+    """Half the side of the printed ArUco board, metres."""
+
+
+def run(ctx, p: Params) -> None:
+    import cv2
+
+    from pipeline.cameras import Camera, intrinsics_from_fov, look_at, phoxi_s
+    from pipeline.formats.transforms import write_transforms
+    from pipeline.scenes import board as B, lights as L, placement, rigs
+    from pipeline.scenes.contact_sheet import colorize_depth, contact_sheet
+    from pipeline.scenes.renderer import SceneRenderer, SensorModel, srgb8
+
+    _check(p)
+    rng = ctx.rng()
+    objects = _build_objects(p, rng)
+    board = B.make_board(half=p.board_half)
+    panels = (L.single(p.light_height, radiance=p.light_radiance) if p.lights == "single"
+              else L.array(p.light_grid, p.light_height, radiance=p.light_radiance))
+    renderer = SceneRenderer(objects, board, panels, env_scale=p.environment,
+                             device="cpu" if ctx.device == "cpu" else ctx.device)
+    cameras = _cameras(p.cameras, Camera, intrinsics_from_fov, rigs)
+    test = [i for i in range(len(cameras)) if p.cameras.test_every and i % p.cameras.test_every == 0]
+
+    out = ctx.out
+    for sub in ("images", "gt/depth", "gt/depth_opaque", "gt/mask", "gt/meshes", "sensor"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    _write_scene(ctx, objects, panels, board)
+
+    started = time.perf_counter()
+    thumbs = []
+
+    def render(i: int) -> np.ndarray:
+        return renderer.render(cameras[i], p.spp, p.max_bounces, light_samples=p.light_samples,
+                               seed=_view_seed(ctx.seed, i))
+
+    # Warp's CPU kernels run on one core and release the GIL: one thread per core renders
+    # views side by side (bit-identical to rendering them in turn).
+    workers = 1 if renderer.device != "cpu" else max(1, min(os.cpu_count() or 1, 8))
+    with ThreadPoolExecutor(workers) as pool:
+        for i, linear in ctx.track(zip(range(len(cameras)), pool.map(render, range(len(cameras)))),
+                                   "rendering views", total=len(cameras)):
+            _write_view(ctx, i, cameras[i], srgb8(linear, p.exposure), renderer, i in test, thumbs)
+    render_seconds = time.perf_counter() - started
+
+
+    train = [i for i in range(len(cameras)) if i not in test]
+    files = [f"images/{i:04d}.png" for i in range(len(cameras))]
+    aabb = _scene_aabb(objects)
+    extra = {"aabb": aabb, "world": "z up, metres, table top at z = 0", "aabb_scale": 1}
+    write_transforms(out / "transforms.json", [cameras[i] for i in train], [files[i] for i in train], extra)
+    write_transforms(out / "transforms_train.json", [cameras[i] for i in train], [files[i] for i in train], extra)
+    write_transforms(out / "transforms_test.json", [cameras[i] for i in test], [files[i] for i in test], extra)
+    write_transforms(out / "gt" / "transforms.json", cameras, [f"../{f}" for f in files], extra,
+                     [{"split": "test" if i in test else "train"} for i in range(len(cameras))])
+
+    sheet = list(thumbs)
+    if p.sensor.enabled:
+        s = p.sensor
+        cam = phoxi_s().with_pose(look_at(s.eye, s.target))
+        model = SensorModel(projector_baseline=s.projector_baseline, grazing_deg=s.grazing_deg,
+                            highlight_radiance=s.highlight_radiance, noise_sigma=s.noise_sigma)
+        depth = renderer.sensor(cam, model, seed=_view_seed(ctx.seed, 10**6))
+        first, opaque, ids = renderer.ground_truth(cam)
+        rgb = srgb8(renderer.render(cam, p.spp, p.max_bounces, light_samples=p.light_samples,
+                                    seed=_view_seed(ctx.seed, 10**6 + 1)), p.exposure)
+        np.save(out / "sensor" / "depth.npy", depth)
+        np.save(out / "sensor" / "gt_depth.npy", first)
+        np.save(out / "sensor" / "gt_depth_opaque.npy", opaque)
+        cv2.imwrite(str(out / "sensor" / "mask.png"), ids.astype(np.uint8))
+        cv2.imwrite(str(out / "sensor" / "image.png"), rgb[..., ::-1])
+        (out / "sensor" / "camera.json").write_text(json.dumps(cam.to_json(), indent=1))
+        ctx.log.camera("world/sensor", cam, image=rgb, depth=depth, static=True)
+        lo, hi = float(np.nanmin(first)), float(np.nanmax(first))
+        sheet += [(rgb, "sensor camera"), (colorize_depth(first, lo, hi), "true depth (first surface)"),
+                  (colorize_depth(depth, lo, hi), "structured-light depth (black: none)")]
+        sensor_holes = float(np.isnan(depth[ids > 0]).mean()) if (ids > 0).any() else 0.0
+    else:
+        sensor_holes = None
+    cv2.imwrite(str(out / "contact_sheet.png"), contact_sheet([a for a, _ in sheet], [b for _, b in sheet])[..., ::-1])
+    ctx.write_metrics({"views": len(cameras), "train_views": len(train), "test_views": len(test),
+                       "width": p.cameras.width, "height": p.cameras.height, "spp": p.spp,
+                       "render_seconds": render_seconds, "seconds_per_view": render_seconds / max(len(cameras), 1),
+                       "device": renderer.device, "objects": [o.name for o in objects],
+                       "sensor_hole_fraction_on_objects": sensor_holes})
+
+
+def _write_view(ctx, i: int, cam, rgb: np.ndarray, renderer, is_test: bool, thumbs: list) -> None:
+    import cv2
+
+    out = ctx.out
+    first, opaque, ids = renderer.ground_truth(cam)
+    cv2.imwrite(str(out / "images" / f"{i:04d}.png"), rgb[..., ::-1])
+    np.save(out / "gt" / "depth" / f"{i:04d}.npy", first)
+    np.save(out / "gt" / "depth_opaque" / f"{i:04d}.npy", opaque)
+    cv2.imwrite(str(out / "gt" / "mask" / f"{i:04d}.png"), ids.astype(np.uint8))
+    ctx.log.set_time("view", i)
+    ctx.log.camera(f"world/cameras/{i:04d}", cam, image=rgb, depth=first)
+    if len(thumbs) < 12:
+        thumbs.append((rgb, f"view {i}" + (" (test)" if is_test else "")))
+
+
+def _check(p: Params) -> None:
+    from pipeline.scenes.objects import LIBRARY
+
+    if not p.objects:
+        raise UserError("scene: objects is empty; list at least one object")
+    for i, o in enumerate(p.objects):
+        if o.shape == "file" and o.file is None:
+            raise UserError(f"scene: objects[{i}] has shape = \"file\" but no file")
+        if o.shape != "file" and o.shape not in LIBRARY:
+            raise UserError(f"scene: objects[{i}].shape {o.shape!r} is not in the library "
+                            f"({', '.join(sorted(LIBRARY))}) nor \"file\"")
+        if len(o.color) != 3:
+            raise UserError(f"scene: objects[{i}].color needs 3 values")
+    if p.spp < 1 or p.max_bounces < 1:
+        raise UserError("scene: spp and max_bounces must be at least 1")
+    c = p.cameras
+    if c.width < 8 or c.height < 8:
+        raise UserError("scene: cameras.width and cameras.height must be at least 8")
+
+
+def _build_objects(p: Params, rng):
+    from pipeline.scenes import objects as O, placement
+    from pipeline.scenes.renderer import PlacedObject
+
+    meshes, materials, names = [], [], []
+    for i, spec in enumerate(p.objects):
+        if spec.shape == "file":
+            try:
+                mesh = O.load_file(spec.file, spec.scale)
+            except Exception as e:  # trimesh raises many kinds
+                raise UserError(f"scene: objects[{i}].file {spec.file}: cannot load a mesh ({e})") from None
+            default = O.GLASS
+            name = spec.file.stem
+        else:
+            mesh = O.build(spec.shape)
+            default = O.LIBRARY[spec.shape][1]
+            name = spec.shape
+        material = {"default": default, "glass": O.GLASS, "plastic": O.PLASTIC}.get(spec.material) or \
+            O.diffuse(spec.color, spec.checker)
+        meshes.append(mesh)
+        materials.append(material)
+        names.append(f"{i:02d}_{name}")
+    masses = [spec.mass or float(abs(m.volume)) * mat.density for spec, m, mat in zip(p.objects, meshes, materials)]
+    poses = placement.drop(meshes, masses, rng, p.layout, [s.upright for s in p.objects])
+    return [PlacedObject(n, m, pose, mat, mass) for n, m, pose, mat, mass in zip(names, meshes, poses, materials, masses)]
+
+
+def _cameras(c: CameraRig, Camera, intrinsics_from_fov, rigs):
+    fx, fy, cx, cy = intrinsics_from_fov(c.width, c.height, c.fov)
+    if c.fx:
+        fx, fy = c.fx, (c.fy or c.fx)
+    cx, cy = (c.cx or cx), (c.cy or cy)
+    try:
+        if c.rig == "hemisphere":
+            poses = rigs.hemisphere(c.radius, c.elevations, c.per_ring, c.target)
+        elif c.rig == "grid":
+            poses = rigs.workcell_grid(c.grid_n, c.grid_size, c.grid_height)
+        else:
+            poses = rigs.explicit(c.poses)
+    except (ValueError, KeyError, TypeError) as e:
+        raise UserError(f"scene: cameras: {e}") from None
+    if not poses:
+        raise UserError("scene: the camera rig has no cameras")
+    return [Camera(c.width, c.height, fx, fy, cx, cy, pose) for pose in poses]
+
+
+def _view_seed(seed: int, view: int) -> int:
+    return (seed * 1_000_003 + view * 7919 + 17) % (2**31 - 1)
+
+
+def _scene_aabb(objects) -> list[list[float]]:
+    """A box around the objects, with a margin, for the NeRF to sample in (z from just below the table)."""
+    lo = np.min([o.world_mesh().bounds[0] for o in objects], axis=0)
+    hi = np.max([o.world_mesh().bounds[1] for o in objects], axis=0)
+    margin = 0.03
+    return [[float(lo[0] - margin), float(lo[1] - margin), -0.01], [float(hi[0] + margin), float(hi[1] + margin), float(hi[2] + margin)]]
+
+
+def _write_scene(ctx, objects, panels, board) -> None:
+    out = ctx.out / "gt"
+    records = []
+    for k, o in enumerate(objects):
+        mesh_file = f"meshes/{o.name}.obj"
+        o.mesh.export(out / mesh_file)
+        records.append({"id": k + 1, "name": o.name, "mesh": mesh_file, "pose": o.pose.tolist(), "mass": o.mass,
+                        "material": {"kind": o.material.kind, "ior": o.material.ior, "color": list(o.material.color),
+                                     "checker": o.material.checker}})
+        wm = o.world_mesh()
+        glass = o.material.kind == "dielectric"
+        color = (170, 210, 255, 90) if glass else tuple(int(255 * c) for c in o.material.color) + (255,)
+        ctx.log.mesh(f"world/objects/{o.name}", wm.vertices, wm.faces, color)
+    doc = {"objects": records, "mask_ids": "0 = table and background, id = objects[k].id",
+           "table": {"plane": "z = 0", "board": "board.json"},
+           "lights": [{"center": l.center.tolist(), "u": l.u.tolist(), "v": l.v.tolist(),
+                       "radiance": l.radiance.tolist()} for l in panels]}
+    (out / "scene.json").write_text(json.dumps(doc, indent=1))
+    (out / "board.json").write_text(json.dumps(board.to_json(), indent=1))
