@@ -215,11 +215,18 @@ def cmd_show(args) -> int:
         print(f"  key:      {key}")
         when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(man.get("started", 0)))
         print(f"  built:    {when} on {man.get('host', '?')} in {man.get('seconds', 0):.2f} s")
+        if man.get("timings"):
+            print("  timings:  " + ", ".join(f"{k} {v:.2f} s" for k, v in man["timings"].items()))
         files = man.get("files", {})
         total = sum(f[0] for f in files.values())
         print(f"  files:    {len(files)}, {_size(total)}")
+        groups: dict[str, list[int]] = {}
         for rel, (size, _m, _d) in sorted(files.items()):
-            print(f"    {rel:<40} {_size(size):>10}")
+            parent = rel.rpartition("/")[0]
+            groups.setdefault(parent if len(files) > 20 and parent else rel, []).append(size)
+        for name, sizes in groups.items():
+            label = name if len(sizes) == 1 and name in files else f"{name}/ ({len(sizes)} files)"
+            print(f"    {label:<40} {_size(sum(sizes)):>10}")
         for rel in sorted(files):
             if rel.endswith(".json") and Path(rel).name.startswith("metrics"):
                 try:

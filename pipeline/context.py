@@ -44,6 +44,10 @@ class StageContext:
     """Rerun logging for this stage, under /<stage name>/."""
     labels: dict[str, Any] = field(default_factory=dict)
     """This instance's matrix values."""
+    timings: dict[str, float] = field(default_factory=dict)
+    """Seconds spent on named parts of the work. Kept in the entry's manifest (shown by
+    `pipeline show`), not in the artifact, so that timing noise never changes the output
+    digest and early cutoff still works."""
     _inputs: dict[str, list[InputArtifact]] = field(default_factory=dict)
     _progress: RunProgress | None = None
 

@@ -145,7 +145,7 @@ class Runner:
         seconds = time.time() - started
         manifest = {"schema": a.components["schema"], "stage": stage.name, "kind": stage.kind,
                     "labels": stage.labels, "components": a.components, "started": started,
-                    "seconds": seconds, "host": socket.gethostname()}
+                    "seconds": seconds, "timings": ctx.timings, "host": socket.gethostname()}
         try:
             _, manifest = self.store.promote(tmp, key, manifest)
         except BaseException:  # e.g. Ctrl-C while hashing: nothing was promoted

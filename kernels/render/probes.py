@@ -9,7 +9,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})  # forward only: halves compile time
 
-from kernels.render.optics import fresnel_dielectric, reflect
+from kernels.render.optics import fresnel_dielectric, reflect, refract
 from kernels.render.pathtrace import EPS, camera_dir, camera_origin
 from kernels.render.scene import KIND_LIGHT, KIND_MESH, KIND_NONE, MAT_DIELECTRIC, Scene, intersect
 
@@ -135,3 +135,37 @@ def structured_light(s: Scene, c2w: wp.mat44, fx: float, fy: float, cx: float, c
                     return
         o = h.p + EPS * d
         travelled = travelled + EPS
+
+
+@wp.kernel
+def refraction_path(s: Scene, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_interfaces: int,
+                    out_origin: wp.array(dtype=wp.vec3), out_dir: wp.array(dtype=wp.vec3),
+                    out_count: wp.array(dtype=wp.int32)):
+    """Follow each ray through the objects' interfaces on the refracted branch (reflecting only
+    under total internal reflection) until it leaves them all: its last point and direction,
+    and how many interfaces it met. A check of the optics on known shapes."""
+    tid = wp.tid()
+    o = origins[tid]
+    d = wp.normalize(dirs[tid])
+    count = int(0)
+    for _k in range(max_interfaces):
+        q = wp.mesh_query_ray(s.mesh, o, d, 1.0e6)
+        if not q.result:
+            break
+        count += 1
+        obj = s.face_object[q.face]
+        p = o + q.t * d
+        n = q.normal
+        eta = 1.0 / s.obj_ior[obj]
+        if wp.dot(d, n) > 0.0:
+            n = -n
+            eta = s.obj_ior[obj]
+        if fresnel_dielectric(-wp.dot(d, n), eta) >= 1.0:
+            d = reflect(d, n)
+            o = p + EPS * n
+        else:
+            d = refract(d, n, eta)
+            o = p - EPS * n
+    out_origin[tid] = o
+    out_dir[tid] = d
+    out_count[tid] = count

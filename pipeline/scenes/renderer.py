@@ -167,3 +167,19 @@ class SceneRenderer:
                           float(np.cos(np.radians(model.grazing_deg))), float(model.highlight_radiance),
                           float(model.min_range), float(model.max_range), float(model.noise_sigma), int(seed), depth])
         return depth.numpy().reshape(cam.height, cam.width)
+
+    def refraction_path(self, origins: np.ndarray, dirs: np.ndarray, max_interfaces: int = 16):
+        """(last points, directions, interface counts) of rays followed on the refracted branch
+        through the objects (see kernels/render/probes.py)."""
+        from kernels.render.probes import refraction_path
+
+        wp = self.wp
+        n = len(origins)
+        o = wp.array(np.asarray(origins, np.float32), dtype=wp.vec3, device=self.device)
+        d = wp.array(np.asarray(dirs, np.float32), dtype=wp.vec3, device=self.device)
+        out_o = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        out_d = wp.zeros(n, dtype=wp.vec3, device=self.device)
+        count = wp.zeros(n, dtype=wp.int32, device=self.device)
+        wp.launch(refraction_path, dim=n, device=self.device,
+                  inputs=[self.scene, o, d, int(max_interfaces), out_o, out_d, count])
+        return out_o.numpy(), out_d.numpy(), count.numpy()

@@ -195,9 +195,10 @@ def run(ctx, p: Params) -> None:
     else:
         sensor_holes = None
     cv2.imwrite(str(out / "contact_sheet.png"), contact_sheet([a for a, _ in sheet], [b for _, b in sheet])[..., ::-1])
+    ctx.timings["render views"] = render_seconds
+    ctx.timings["per view"] = render_seconds / max(len(cameras), 1)
     ctx.write_metrics({"views": len(cameras), "train_views": len(train), "test_views": len(test),
                        "width": p.cameras.width, "height": p.cameras.height, "spp": p.spp,
-                       "render_seconds": render_seconds, "seconds_per_view": render_seconds / max(len(cameras), 1),
                        "device": renderer.device, "objects": [o.name for o in objects],
                        "sensor_hole_fraction_on_objects": sensor_holes})
 
