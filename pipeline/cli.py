@@ -279,12 +279,33 @@ def cmd_kinds(args) -> int:
         module = G.load_kind(kind)
         doc = (module.__doc__ or "").strip().splitlines()
         print(f"{kind}: {doc[0] if doc else ''}")
-        docs = P.field_docs(module.Params)
-        hints = P.hints(module.Params)
-        for f in dataclasses.fields(module.Params):
-            default = f.default if f.default is not dataclasses.MISSING else (
-                f.default_factory() if f.default_factory is not dataclasses.MISSING else "(required)")
-            print(f"  {f.name} = {default!r}  [{P.type_name(hints[f.name])}]")
-            if f.name in docs:
-                print(f"      {docs[f.name]}")
+        _print_params(module.Params, "  ")
     return 0
+
+
+def _print_params(cls, indent: str, prefix: str = "") -> None:
+    """Each field as `key = default  [type]` with its docstring; sub-tables field by field."""
+    import dataclasses
+
+    from pipeline import params as P
+
+    docs = P.field_docs(cls)
+    hints = P.hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = dataclasses.MISSING
+        if dataclasses.is_dataclass(default):
+            print(f"{indent}[{prefix}{f.name}]" + (f"  {docs[f.name]}" if f.name in docs else ""))
+            _print_params(type(default), indent + "  ", f"{prefix}{f.name}.")
+            continue
+        shown = "(required)" if default is dataclasses.MISSING else json.dumps(P.to_json(default))
+        if len(shown) > 100:
+            shown = shown[:97] + "..."
+        print(f"{indent}{f.name} = {shown}  [{P.type_name(hints[f.name])}]")
+        if f.name in docs:
+            for line in docs[f.name].splitlines():
+                print(f"{indent}    {line}")

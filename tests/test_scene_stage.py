@@ -40,8 +40,13 @@ def _project(project, seed=0):
 
 def test_scene_writes_a_nerf_dataset_with_ground_truth(project):
     out = _project(project)
-    code, _, err = project.cli("run", "--rerun", "off")
+    code, _, err = project.cli("run")
     assert code == 0, err
+    from rerun.chunk import RrdReader
+
+    entities = {line.split()[0] for line in RrdReader(project.root / "outputs" / "t.rrd").stream().collect().summary().splitlines()}
+    assert {"/scene/world/objects/00_tumbler", "/scene/world/cameras/0003/image", "/scene/world/cameras/0003/depth",
+            "/scene/world/sensor/depth"} <= entities
 
     cams, files, doc = read_transforms(out / "transforms.json")
     assert len(cams) == 3 and doc["w"] == 64 and doc["h"] == 48 and "aabb" in doc

@@ -59,19 +59,25 @@ class CameraRig:
     grid_n: int = 5
     """Workcell grid: cameras per side (2 to 13)."""
     grid_size: float = 2.0
+    """Workcell grid side, metres."""
     grid_height: float = 1.0
+    """Workcell grid height above the table, metres."""
     poses: list[dict[str, list[float]]] = field(default_factory=list)
     """Explicit poses: tables with `eye` and `target` (and optional `up`), or `matrix` (4x4 rows)."""
     width: int = 200
+    """Image width, pixels."""
     height: int = 150
+    """Image height, pixels."""
     fov: float = 50.0
     """Horizontal field of view in degrees (used when fx is 0)."""
     fx: float = 0.0
+    """Focal length in pixels; 0 derives it from `fov`."""
     fy: float = 0.0
-    """Focal lengths in pixels; 0 derives them from `fov` (fy = fx when only fx is set)."""
+    """Vertical focal length in pixels; 0 takes fx."""
     cx: float = 0.0
+    """Principal point x (pixel centres at +0.5); 0 puts it at the image centre."""
     cy: float = 0.0
-    """Principal point (pixel centres at +0.5); 0 puts it at the image centre."""
+    """Principal point y; 0 puts it at the image centre."""
     test_every: int = 8
     """Every n-th view goes to the test split (0: no test split)."""
 
@@ -81,7 +87,9 @@ class SensorParams:
     enabled: bool = True
     """Render the structured-light depth camera's view (the PhoXi baseline)."""
     eye: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.7])
+    """Sensor position, metres (Dex-Net's PhoXi S looks down from about 0.7 m)."""
     target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """Where the sensor looks."""
     projector_baseline: float = 0.1
     """Projector offset along the camera's x axis, metres."""
     grazing_deg: float = 75.0
@@ -102,19 +110,25 @@ class Params:
     lights: Literal["single", "array"] = "array"
     """One overhead panel, or light_grid x light_grid panels with the same total power."""
     light_grid: int = 5
+    """Panels per side of the array (the paper uses 5)."""
     light_height: float = 1.2
+    """Height of the lights above the table, metres."""
     light_radiance: float = 30.0
     """Radiance of the single panel; the array's panels share its power."""
     environment: float = 0.25
     """Brightness of the surrounding room seen in reflections."""
     cameras: CameraRig = field(default_factory=CameraRig)
+    """The training and test cameras."""
     spp: int = 4
     """Samples per pixel (stratified)."""
     max_bounces: int = 8
+    """Interfaces and bounces a path may take (glass needs at least 4 to be seen through)."""
     light_samples: int = 4
     """Light samples at each surface the camera sees directly."""
     exposure: float = 1.0
+    """Scale from radiance to image brightness before the sRGB curve."""
     sensor: SensorParams = field(default_factory=SensorParams)
+    """The structured-light depth camera (the PhoXi baseline)."""
     board_half: float = 0.3
     """Half the side of the printed ArUco board, metres."""
 
