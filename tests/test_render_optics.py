@@ -123,3 +123,15 @@ def test_ground_truth_depth_of_the_table_plane_is_exact(tilt_deg):
     np.testing.assert_allclose(first, expected, atol=1e-5)
     np.testing.assert_array_equal(first, opaque)
     assert (ids == 0).all()
+
+
+def test_the_same_kernels_compile_for_cuda(wp, tmp_path):
+    """No GPU here, but Warp's NVRTC builds the very kernels the CPU runs for an H100 (sm_90)."""
+    import kernels.render.pathtrace
+    import kernels.render.probes
+
+    for module in (kernels.render.pathtrace, kernels.render.probes):
+        files = wp.compile_aot_module(module, arch=90, module_dir=tmp_path, use_ptx=True)
+        assert len(files) == 1 and files[0].suffix == ".ptx"
+        text = files[0].read_text()
+        assert ".entry" in text and ".target sm_90" in text
