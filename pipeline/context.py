@@ -51,6 +51,11 @@ class StageContext:
     _inputs: dict[str, list[InputArtifact]] = field(default_factory=dict)
     _progress: RunProgress | None = None
 
+    @property
+    def input_names(self) -> list[str]:
+        """The entries of this stage's `inputs`, in order."""
+        return list(self._inputs)
+
     def inputs(self, ref: str) -> list[InputArtifact]:
         """All instances behind one entry of `inputs` (a matrix stage gives several)."""
         if ref not in self._inputs:

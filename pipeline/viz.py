@@ -184,6 +184,11 @@ class StageLog:
                                            triangle_indices=np.asarray(faces, np.uint32),
                                            albedo_factor=list(color)), static=static)
 
+    def points2d(self, name: str, positions: np.ndarray, colors=None, radii: float | None = None) -> None:
+        """(n, 2) pixel positions over the image logged at `name`'s parent (our pixel convention)."""
+        if self._stream is not None:
+            self.log(name, self._rr.Points2D(np.asarray(positions, np.float32), colors=colors, radii=radii))
+
     def points(self, name: str, positions: np.ndarray, colors: np.ndarray | None = None,
                radii: float | np.ndarray | None = None) -> None:
         if self._stream is not None:

@@ -1,0 +1,1 @@
+"""Camera calibration: marker detection, bundle adjustment, rigid and similarity transforms."""

@@ -1,0 +1,237 @@
+"""The calibrate stage's three ways to poses: markers + bundle adjustment, validated given
+poses, and a COLMAP model aligned to the board."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.calibration.bundle import Intrinsics, adjust, initial_pose
+from pipeline.calibration.markers import BoardSpec, Detection, detect, make_detector
+from pipeline.calibration.rigid import rigid_problem, similarity
+from pipeline.calibration.views import View, resolve_image
+from pipeline.cameras import OPENGL_TO_OPENCV, Camera
+from pipeline.errors import UserError
+
+
+@dataclass
+class Result:
+    method: str
+    views: list[View]
+    """Every view; `camera` is None for those rejected (the report says why)."""
+    report: dict
+    metrics: dict = field(default_factory=dict)
+    undistorted: dict[int, np.ndarray] | None = None
+    """Index among the usable views -> undistorted BGR image, when distortion was removed."""
+
+
+def _read(path: Path) -> tuple[np.ndarray | None, str | None]:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        return None, "unreadable image" if path.exists() else "image file missing"
+    return img, None
+
+
+def _expected_size(views: list[View], images: list[np.ndarray | None]) -> tuple[int, int] | None:
+    nominal = [(v.camera.width, v.camera.height) for v in views if v.camera is not None]
+    sizes = nominal or [(im.shape[1], im.shape[0]) for im in images if im is not None]
+    return Counter(sizes).most_common(1)[0][0] if sizes else None
+
+
+def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Result:
+    try:
+        board = BoardSpec.load(board_file)
+    except (OSError, ValueError, KeyError) as e:
+        raise UserError(f"calibrate: board {board_file}: {e}") from None
+    detector = make_detector(board.dictionary)
+    images = [_read(v.path)[0] for v in views]
+    size = _expected_size(views, images)
+    records = [{"file": str(v.path), "split": v.split} for v in views]
+    detections: dict[int, Detection] = {}
+    for i, (v, img) in enumerate(zip(views, images)):
+        if img is None:
+            records[i]["reason"] = _read(v.path)[1]
+        elif (img.shape[1], img.shape[0]) != size:
+            records[i]["reason"] = f"image is {img.shape[1]}x{img.shape[0]}, the others {size[0]}x{size[1]}"
+        else:
+            det = detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), board, detector)
+            records[i].update(markers=det.n_markers, corners=len(det.image_points))
+            if det.n_markers < p.min_markers:
+                records[i]["reason"] = f"{det.n_markers} board marker(s) found, min_markers = {p.min_markers}"
+            else:
+                detections[i] = det
+    if size is None:
+        raise UserError("calibrate: none of the images could be read")
+    intr0 = _initial_intrinsics(views, size, p)
+    poses0 = {}
+    for i, det in detections.items():
+        pose = initial_pose(det, intr0)
+        if pose is None:
+            records[i]["reason"] = "PnP found no pose"
+        else:
+            poses0[i] = pose
+    if len(poses0) < max(p.min_views, 1):
+        raise UserError(f"calibrate: {len(poses0)} view(s) with enough markers, fewer than min_views = {p.min_views} "
+                        f"({'; '.join(sorted({r['reason'] for r in records if r.get('reason')}))})")
+    refine = (("fx", "fy", "cx", "cy") if p.refine_intrinsics else ()) + (("k1", "k2") if p.distortion else ())
+    used = sorted(poses0)
+    while True:
+        ba = adjust([detections[i] for i in used], [poses0[i] for i in used], intr0, refine,
+                    outlier_px=p.outlier_px)
+        bad = [i for k, i in enumerate(used) if ba.rms(k) > p.max_view_rms]
+        if not bad or len(used) - len(bad) < p.min_views:
+            break
+        for i in bad:
+            records[i]["reason"] = f"reprojection RMS {ba.rms(used.index(i)):.2f} px > max_view_rms = {p.max_view_rms}"
+        used = [i for i in used if i not in bad]
+
+    w, h = size
+    k_cv = ba.intrinsics.K
+    out_views = [View(v.path, v.split, None) for v in views]
+    for k, i in enumerate(used):
+        cam = Camera.from_opencv(w, h, k_cv, ba.poses[k])
+        out_views[i].camera = cam
+        records[i].update(status="used", rms_px=ba.rms(k), inliers=int(ba.inliers[k].sum()))
+        init = Camera.from_opencv(w, h, intr0.K, poses0[i])
+        ctx.log.camera(f"world/initial/{i:04d}", init, static=True)
+        ctx.log.camera(f"world/refined/{i:04d}", cam, image=images[i][..., ::-1], static=True)
+        det = detections[i]
+        # Rerun draws pixel centres at +0.5, like our convention; OpenCV's are at integers.
+        ctx.log.points2d(f"world/refined/{i:04d}/image/detected", det.image_points + 0.5, colors=[0, 220, 0], radii=1.5)
+        ctx.log.points2d(f"world/refined/{i:04d}/image/reprojected", det.image_points + ba.residuals[k] + 0.5,
+                         colors=[230, 30, 30], radii=1.0)
+        ctx.log.set_time("view", i)
+        ctx.log.scalar("reprojection_rms_px", ba.rms(k))
+    for r in records:
+        if "status" not in r:
+            r["status"] = "rejected"
+    undistorted = None
+    if p.distortion:
+        undistorted = {}
+        usable = [i for i, v in enumerate(out_views) if v.camera is not None]
+        for k, i in enumerate(usable):
+            undistorted[k] = cv2.undistort(images[i], k_cv, ba.intrinsics.dist)
+    report = {"method": "aruco", "board": str(board_file), "intrinsics_initial_opencv": intr0.as_dict(),
+              "intrinsics_refined_opencv": ba.intrinsics.as_dict(), "refined": list(refine),
+              "overall_rms_px": ba.overall_rms(), "views": records}
+    metrics = {"overall_rms_px": ba.overall_rms(), "fx": ba.intrinsics.fx, "fy": ba.intrinsics.fy,
+               "cx": ba.intrinsics.cx + 0.5, "cy": ba.intrinsics.cy + 0.5,
+               "k1": ba.intrinsics.k1, "k2": ba.intrinsics.k2}
+    return Result("aruco", out_views, report, metrics, undistorted)
+
+
+def _initial_intrinsics(views: list[View], size: tuple[int, int], p) -> Intrinsics:
+    """Initial intrinsics in OpenCV's convention (principal point 0.5 px less than ours)."""
+    w, h = size
+    nominal = next((v.camera for v in views if v.camera is not None), None)
+    if p.fx:
+        fx, fy = p.fx, p.fy or p.fx
+    elif nominal is not None:
+        fx, fy = nominal.fx, nominal.fy
+    else:
+        fx = fy = w / (2 * math.tan(math.radians(p.fov) / 2))
+    cx = p.cx or (nominal.cx if nominal is not None else w / 2)
+    cy = p.cy or (nominal.cy if nominal is not None else h / 2)
+    return Intrinsics(fx * p.focal_scale, fy * p.focal_scale, cx - 0.5, cy - 0.5)
+
+
+def validated(views: list[View], scale: float = 1.0) -> Result:
+    """Given poses, checked: each a rigid transform, each image readable and of its camera's size."""
+    records = []
+    out = []
+    for i, v in enumerate(views):
+        rec = {"file": str(v.path), "split": v.split}
+        if v.camera is None:
+            raise UserError(f"calibrate: {v.path}: no pose given for this image")
+        problem = rigid_problem(v.camera.c2w)
+        if problem:
+            raise UserError(f"calibrate: frame {i} ({v.path.name}): transform_matrix {problem}")
+        img, reason = _read(v.path)
+        if img is not None and (img.shape[1], img.shape[0]) != (v.camera.width, v.camera.height):
+            reason = f"image is {img.shape[1]}x{img.shape[0]}, its camera {v.camera.width}x{v.camera.height}"
+        cam = None
+        if reason is None:
+            c2w = v.camera.c2w.copy()
+            c2w[:3, 3] *= scale
+            cam = v.camera.with_pose(c2w)
+            rec["status"] = "used"
+        else:
+            rec.update(status="rejected", reason=reason)
+        records.append(rec)
+        out.append(View(v.path, v.split, cam))
+    return Result("known", out, {"method": "known", "scale": scale, "views": records})
+
+
+def import_colmap(ctx, folder: Path, board_file: Path | None, p) -> Result:
+    """Poses from a COLMAP text model, scaled and placed in the board's frame by the markers."""
+    from pipeline.formats.colmap import read_model
+
+    try:
+        cameras, images, _points = read_model(folder)
+    except (OSError, ValueError, IndexError) as e:
+        raise UserError(f"calibrate (colmap): {e}") from None
+    image_dir = Path(p.images) if p.images else next(
+        (d for d in (folder / "images", folder.parent / "images", folder.parent.parent / "images") if d.is_dir()), folder)
+    views, records = [], []
+    for im in images:
+        c = cameras.get(im.camera_id)
+        if c is None:
+            raise UserError(f"calibrate (colmap): image {im.name} uses camera {im.camera_id}, not in cameras.txt")
+        k = c.intrinsics()
+        w2c = im.world_to_camera()
+        c2w = np.linalg.inv(w2c) @ OPENGL_TO_OPENCV
+        # COLMAP measures pixels from the image corner, as we do: no half-pixel shift.
+        views.append(View(resolve_image(image_dir / im.name), "train", Camera(c.width, c.height, k["fx"], k["fy"],
+                                                                               k["cx"], k["cy"], c2w)))
+        records.append({"file": im.name, "status": "used"})
+    align = {"scale": p.scale, "aligned_to_board": False}
+    if board_file is not None:
+        align = _align_to_board(views, board_file, p)
+    else:
+        for v in views:
+            c2w = v.camera.c2w.copy()
+            c2w[:3, 3] *= p.scale
+            v.camera = v.camera.with_pose(c2w)
+    for v, r in zip(views, records):
+        img, reason = _read(v.path)
+        if reason:
+            v.camera = None
+            r.update(status="rejected", reason=reason)
+    return Result("colmap", views, {"method": "colmap", "model": str(folder), **align, "views": records},
+                  {k: v for k, v in align.items() if isinstance(v, (int, float))})
+
+
+def _align_to_board(views: list[View], board_file: Path, p) -> dict:
+    """Similarity that takes COLMAP's camera centres onto the board-frame centres PnP finds."""
+    board = BoardSpec.load(board_file)
+    detector = make_detector(board.dictionary)
+    src, dst = [], []
+    for v in views:
+        img, _ = _read(v.path)
+        if img is None:
+            continue
+        det = detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), board, detector)
+        if det.n_markers < p.min_markers:
+            continue
+        cam = v.camera
+        pose = initial_pose(det, Intrinsics(cam.fx, cam.fy, cam.cx - 0.5, cam.cy - 0.5))
+        if pose is not None:
+            src.append(cam.position)
+            dst.append(-pose[:3, :3].T @ pose[:3, 3])
+    if len(src) < 3:
+        raise UserError(f"calibrate (colmap): markers seen in {len(src)} image(s); 3 are needed to put the model "
+                        "in the board's frame (or leave `board` unset and give `scale`)")
+    s, rot, t = similarity(np.array(src), np.array(dst))
+    for v in views:
+        c2w = v.camera.c2w.copy()
+        c2w[:3, :3] = rot @ c2w[:3, :3]
+        c2w[:3, 3] = s * rot @ c2w[:3, 3] + t
+        v.camera = v.camera.with_pose(c2w)
+    fit = np.linalg.norm(s * np.array(src) @ rot.T + t - np.array(dst), axis=1)
+    return {"scale": float(s), "aligned_to_board": True, "views_with_markers": len(src),
+            "alignment_rms_mm": float(1000 * np.sqrt((fit ** 2).mean()))}

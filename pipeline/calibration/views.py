@@ -1,0 +1,78 @@
+"""The views a calibration starts from: image files, their split, and nominal cameras.
+
+Sources: an upstream stage's dataset (transforms_train.json and transforms_test.json, as the
+scene stage writes), a NeRF-format dataset (a transforms.json file, or a folder with
+transforms_{train,test,val}.json as in the Blender and Dex-NeRF datasets; `file_path` with or
+without an extension), or a plain folder of photos.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.cameras import Camera
+from pipeline.errors import UserError
+from pipeline.formats.transforms import read_transforms
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
+
+
+@dataclass
+class View:
+    path: Path
+    split: str
+    """'train' or 'test'."""
+    camera: Camera | None = None
+    """The pose and intrinsics the source gives (None for bare photos)."""
+
+
+def resolve_image(path: Path) -> Path:
+    """`path`, or `path` with an image extension added (Blender datasets omit it)."""
+    if path.is_file():
+        return path
+    for suffix in IMAGE_SUFFIXES:
+        candidate = path.with_name(path.name + suffix)
+        if candidate.is_file():
+            return candidate
+    return path
+
+
+def from_transforms(source: Path) -> list[View]:
+    """Views of a NeRF-format dataset: a transforms file, or a folder holding split files."""
+    source = Path(source)
+    if source.is_dir():
+        files = [(source / f"transforms_{s}.json", s) for s in ("train", "test")]
+        files = [(f, s) for f, s in files if f.is_file()]
+        if not files and (source / "transforms.json").is_file():
+            files = [(source / "transforms.json", "train")]
+        if not files:
+            raise UserError(f"{source}: no transforms.json or transforms_train.json in this folder")
+    else:
+        files = [(source, "train")]
+    views = []
+    for file, split in files:
+        try:
+            cams, paths, _ = read_transforms(file)
+        except (OSError, ValueError, KeyError) as e:
+            raise UserError(f"{file}: not a readable transforms file ({type(e).__name__}: {e})") from None
+        views += [View(resolve_image(p), split, c) for p, c in zip(paths, cams)]
+    return views
+
+
+def from_folder(folder: Path, test_every: int = 0) -> list[View]:
+    files = sorted(p for p in Path(folder).iterdir() if p.suffix in IMAGE_SUFFIXES)
+    if not files:
+        raise UserError(f"{folder}: no .png or .jpg images")
+    return [View(p, "test" if test_every and i % test_every == 0 else "train") for i, p in enumerate(files)]
+
+
+def link_or_copy(src: Path, dst: Path) -> None:
+    """Hard-link an image into the artifact (no copy on one filesystem), else copy it."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)

@@ -1,0 +1,167 @@
+"""Camera poses for the NeRF: from ArUco markers with bundle adjustment, or imported.
+
+method "aruco": detect the board's markers in every image, initialise each camera by PnP,
+then refine all poses (and, if asked, shared intrinsics) by robust bundle adjustment.
+"known": poses given (robot kinematics, a fixed workcell, synthetic truth), validated.
+"colmap": a COLMAP text model, put in metric scale and the board's frame when markers show.
+"transforms": a NeRF-format dataset (instant-ngp, nerfstudio, Blender, Dex-NeRF).
+
+Writes images/ (hard links, or undistorted copies), transforms.json (the train split),
+transforms_train.json, transforms_test.json, report.json and metrics.json.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.errors import UserError
+from pipeline.params import InputPath
+
+
+@dataclass
+class Params:
+    method: Literal["aruco", "known", "colmap", "transforms"] = "aruco"
+    """How poses are found: from markers, given, or imported (see the module docstring)."""
+    images: InputPath | None = None
+    """A folder of photos, when they do not come from an input stage (aruco, colmap)."""
+    dataset: InputPath | None = None
+    """transforms / known: a transforms.json or a folder of transforms_{train,test}.json;
+    colmap: the folder holding cameras.txt, images.txt and points3D.txt."""
+    board: InputPath | None = None
+    """The board description (marker ids and world corners); default: the input's gt/board.json."""
+    fx: float = 0.0
+    """Initial focal length in pixels; 0 takes the input dataset's, else `fov`."""
+    fy: float = 0.0
+    """Initial vertical focal length; 0 takes fx."""
+    cx: float = 0.0
+    """Initial principal point x (pixel centres at +0.5); 0 takes the dataset's or the centre."""
+    cy: float = 0.0
+    """Initial principal point y."""
+    fov: float = 60.0
+    """Horizontal field of view, degrees, when nothing else gives the focal length."""
+    focal_scale: float = 1.0
+    """Multiplies the initial focal lengths (1.03: start 3 % off, to exercise self-calibration)."""
+    refine_intrinsics: bool = True
+    """aruco: refine the shared fx, fy, cx, cy together with the poses."""
+    distortion: bool = False
+    """aruco: also estimate radial distortion k1, k2, and write undistorted images."""
+    min_markers: int = 2
+    """A view needs at least this many board markers to be used."""
+    min_views: int = 3
+    """Fail when fewer usable views than this remain."""
+    max_view_rms: float = 2.0
+    """Reject a view whose reprojection RMS after adjustment exceeds this, pixels."""
+    outlier_px: float = 3.0
+    """Drop single corners that reproject further off than this (markers seen through glass)."""
+    scale: float = 1.0
+    """transforms / colmap without markers: metres per unit of the dataset."""
+    test_every: int = 0
+    """For a folder of photos: every n-th goes to the test split (0: none)."""
+
+
+def run(ctx, p: Params) -> None:
+    from pipeline.calibration import views as V
+
+    upstream = ctx.input(ctx.input_names[0]) if ctx.input_names else None
+    board_file = p.board or (upstream / "gt" / "board.json" if upstream and (upstream / "gt" / "board.json").exists() else None)
+    if p.method != "colmap":
+        if p.method in ("transforms", "known") and p.dataset is not None:
+            views = V.from_transforms(p.dataset)
+        elif p.images is not None:
+            views = V.from_folder(p.images, p.test_every)
+        elif upstream is not None:
+            views = V.from_transforms(upstream)
+        else:
+            raise UserError(f"calibrate ({p.method}): no images; give an input stage, `images` or `dataset`")
+
+    if p.method == "aruco":
+        from pipeline.calibration.solve import calibrate_with_markers
+
+        if board_file is None:
+            raise UserError("calibrate (aruco): no board description; set `board` or use an input with gt/board.json")
+        result = calibrate_with_markers(ctx, views, board_file, p)
+    elif p.method in ("known", "transforms"):
+        from pipeline.calibration.solve import validated
+
+        result = validated(views, p.scale if p.method == "transforms" else 1.0)
+    else:
+        from pipeline.calibration.solve import import_colmap
+
+        if p.dataset is None:
+            raise UserError("calibrate (colmap): set `dataset` to the folder with cameras.txt and images.txt")
+        result = import_colmap(ctx, p.dataset, board_file, p)
+
+    usable = [v for v in result.views if v.camera is not None]
+    if len(usable) < p.min_views:
+        reasons = "; ".join(f"{r['file']}: {r['reason']}" for r in result.report["views"] if r.get("reason"))
+        raise UserError(f"calibrate: {len(usable)} usable view(s), fewer than min_views = {p.min_views}"
+                        + (f" ({reasons})" if reasons else ""))
+    _write_dataset(ctx, usable, result, upstream)
+
+
+def _write_dataset(ctx, usable, result, upstream) -> None:
+    from pipeline.calibration.views import link_or_copy
+    from pipeline.formats.transforms import write_transforms
+
+    out = ctx.out
+    names, cams, splits = [], [], []
+    for i, v in enumerate(usable):
+        name = f"images/{i:04d}{v.path.suffix.lower()}"
+        if result.undistorted is not None and i in result.undistorted:
+            import cv2
+
+            cv2.imwrite(str(out / name), result.undistorted[i])
+        else:
+            link_or_copy(v.path, out / name)
+        names.append(name)
+        cams.append(v.camera)
+        splits.append(v.split)
+    extra = {"calibration": result.method}
+    aabb = _upstream_aabb(upstream)
+    if aabb is not None:
+        extra["aabb"] = aabb
+    train = [k for k, s in enumerate(splits) if s == "train"]
+    test = [k for k, s in enumerate(splits) if s == "test"]
+    for file, idx in (("transforms.json", train), ("transforms_train.json", train), ("transforms_test.json", test)):
+        write_transforms(out / file, [cams[k] for k in idx], [names[k] for k in idx], extra)
+    report = dict(result.report, written=[{"image": n, "source": str(v.path)} for n, v in zip(names, usable)])
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    metrics = {"method": result.method, "views": len(usable), "rejected": len(result.views) - len(usable),
+               **result.metrics}
+    metrics.update(_errors_against_truth(usable, upstream))
+    ctx.write_metrics(metrics)
+
+
+def _upstream_aabb(upstream: Path | None):
+    if upstream is None or not (upstream / "transforms.json").is_file():
+        return None
+    return json.loads((upstream / "transforms.json").read_text()).get("aabb")
+
+
+def _errors_against_truth(usable, upstream: Path | None) -> dict:
+    """Pose errors against the scene's ground truth (gt/transforms.json), when there is one."""
+    from pipeline.calibration.rigid import rotation_error_deg
+    from pipeline.formats.transforms import read_transforms
+
+    if upstream is None or not (upstream / "gt" / "transforms.json").is_file():
+        return {}
+    cams, paths, _ = read_transforms(upstream / "gt" / "transforms.json")
+    truth = {p.resolve(): c for p, c in zip(paths, cams)}
+    rot, trans, focal = [], [], []
+    for v in usable:
+        gt = truth.get(v.path.resolve())
+        if gt is None:
+            continue
+        rot.append(rotation_error_deg(v.camera.c2w[:3, :3], gt.c2w[:3, :3]))
+        trans.append(1000 * float(np.linalg.norm(v.camera.position - gt.position)))
+        focal.append(100 * abs(v.camera.fx / gt.fx - 1))
+    if not rot:
+        return {}
+    return {"rotation_error_deg_median": float(np.median(rot)), "rotation_error_deg_max": float(np.max(rot)),
+            "translation_error_mm_median": float(np.median(trans)), "translation_error_mm_max": float(np.max(trans)),
+            "focal_error_percent": float(np.median(focal))}
