@@ -49,14 +49,34 @@ def project(world: np.ndarray, rotation: np.ndarray, translation: np.ndarray, in
     return np.stack([intr[0] * x[:, 0] + intr[2], intr[1] * x[:, 1] + intr[3]], 1)
 
 
-def initial_pose(det: Detection, intr: Intrinsics) -> np.ndarray | None:
-    """World-to-camera pose by PnP on the board's (planar) corners, or None if it fails."""
-    ok, rvec, tvec = cv2.solvePnP(det.world_points, det.image_points, intr.K, intr.dist, flags=cv2.SOLVEPNP_IPPE)
-    if not ok:
+def initial_pose(det: Detection, intr: Intrinsics, inlier_px: float = 4.0) -> np.ndarray | None:
+    """World-to-camera pose from the board's corners, robust to markers seen through glass.
+
+    Each marker alone gives a pose hypothesis (PnP on its 4 corners, both IPPE solutions); the
+    one that the most markers agree with (all 4 corners within `inlier_px`) wins and is refined
+    on those markers. None if no hypothesis has a positive depth and two agreeing markers
+    (or the only one there is).
+    """
+    n_markers = len(det.image_points) // 4
+    best, best_inliers = None, None
+    for m in range(n_markers):
+        sl = slice(4 * m, 4 * m + 4)
+        n_sol, rvecs, tvecs, _ = cv2.solvePnPGeneric(det.world_points[sl], det.image_points[sl], intr.K, intr.dist,
+                                                      flags=cv2.SOLVEPNP_IPPE)
+        for rvec, tvec in zip(rvecs[:n_sol], tvecs[:n_sol]):
+            if tvec[2, 0] <= 0:
+                continue
+            proj, _ = cv2.projectPoints(det.world_points, rvec, tvec, intr.K, intr.dist)
+            err = np.linalg.norm(proj.reshape(-1, 2) - det.image_points, axis=1).reshape(-1, 4).max(1)
+            inliers = err < inlier_px
+            if best_inliers is None or inliers.sum() > best_inliers.sum():
+                best, best_inliers = (rvec, tvec), inliers
+    if best is None or best_inliers.sum() < min(2, n_markers):
         return None
-    ok, rvec, tvec = cv2.solvePnP(det.world_points, det.image_points, intr.K, intr.dist, rvec, tvec,
-                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok or tvec[2, 0] <= 0:
+    idx = np.repeat(best_inliers, 4)
+    ok, rvec, tvec = cv2.solvePnP(det.world_points[idx], det.image_points[idx], intr.K, intr.dist, best[0].copy(),
+                                  best[1].copy(), useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or tvec[2, 0] <= 0 or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
         return None
     m = np.eye(4)
     m[:3, :3] = cv2.Rodrigues(rvec)[0]
@@ -161,24 +181,27 @@ class BundleProblem:
 
 
 def adjust(views: list[Detection], poses: list[np.ndarray], intr: Intrinsics, refine: tuple[str, ...] = (),
-           loss: str = "huber", f_scale: float = 1.0, outlier_px: float = 3.0) -> BundleResult:
+           loss: str = "huber", f_scale: float = 0.5, outlier_px: float = 1.0) -> BundleResult:
     """Jointly refine every view's pose and the intrinsics named in `refine`.
 
-    Corners reprojecting more than `outlier_px` off after a robust solve (a marker seen through
-    glass, a bad detection) are dropped and the problem is solved again.
+    After each robust solve, a marker any of whose corners reprojects more than `outlier_px`
+    off (a marker seen through glass is displaced as a whole; so is a misdetection) is dropped,
+    and the problem is solved again.
     """
     prob = BundleProblem(views, poses, intr, refine)
     everything = np.ones(len(prob.world), bool)
     inliers = everything.copy()
     history = []
     x = prob.x0()
-    for _round in range(3):
+    for _round in range(4):
         sol = least_squares(prob.residuals, x, jac=prob.jacobian, loss=loss, f_scale=f_scale, x_scale="jac",
                             method="trf", tr_solver="exact", args=(inliers,), max_nfev=500,
                             ftol=1e-12, xtol=1e-12, gtol=1e-10)
         x = sol.x
         history.append(float(sol.cost))
-        keep = np.linalg.norm(prob.residuals(x, everything).reshape(-1, 2), axis=1) < outlier_px
+        bad_corner = np.linalg.norm(prob.residuals(x, everything).reshape(-1, 2), axis=1) >= outlier_px
+        # Corners come in fours, one marker each: drop whole markers.
+        keep = ~np.repeat(bad_corner.reshape(-1, 4).any(1), 4)
         if np.array_equal(keep, inliers):
             break
         inliers = keep

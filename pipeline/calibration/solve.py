@@ -78,16 +78,24 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
     if len(poses0) < max(p.min_views, 1):
         raise UserError(f"calibrate: {len(poses0)} view(s) with enough markers, fewer than min_views = {p.min_views} "
                         f"({'; '.join(sorted({r['reason'] for r in records if r.get('reason')}))})")
-    refine = (("fx", "fy", "cx", "cy") if p.refine_intrinsics else ()) + (("k1", "k2") if p.distortion else ())
+    refine = ((("fx", "fy") if p.refine_focal else ()) + (("cx", "cy") if p.refine_principal_point else ())
+              + (("k1", "k2") if p.distortion else ()))
     used = sorted(poses0)
     while True:
         ba = adjust([detections[i] for i in used], [poses0[i] for i in used], intr0, refine,
                     outlier_px=p.outlier_px)
-        bad = [i for k, i in enumerate(used) if ba.rms(k) > p.max_view_rms]
+        bad = {}
+        for k, i in enumerate(used):
+            kept = int(ba.inliers[k].sum()) // 4
+            if kept < p.min_markers:
+                bad[i] = (f"{kept} of {detections[i].n_markers} markers agree with the others' solution, "
+                          f"min_markers = {p.min_markers}")
+            elif not ba.rms(k) <= p.max_view_rms:
+                bad[i] = f"reprojection RMS {ba.rms(k):.2f} px > max_view_rms = {p.max_view_rms}"
         if not bad or len(used) - len(bad) < p.min_views:
             break
-        for i in bad:
-            records[i]["reason"] = f"reprojection RMS {ba.rms(used.index(i)):.2f} px > max_view_rms = {p.max_view_rms}"
+        for i, reason in bad.items():
+            records[i]["reason"] = reason
         used = [i for i in used if i not in bad]
 
     w, h = size

@@ -46,8 +46,11 @@ class Params:
     """Horizontal field of view, degrees, when nothing else gives the focal length."""
     focal_scale: float = 1.0
     """Multiplies the initial focal lengths (1.03: start 3 % off, to exercise self-calibration)."""
-    refine_intrinsics: bool = True
-    """aruco: refine the shared fx, fy, cx, cy together with the poses."""
+    refine_focal: bool = True
+    """aruco: refine the shared focal lengths fx, fy together with the poses."""
+    refine_principal_point: bool = False
+    """aruco: refine cx, cy too. Off by default: with a planar board the principal point trades
+    off against the camera rotations, and freeing it cost pose accuracy in our tests."""
     distortion: bool = False
     """aruco: also estimate radial distortion k1, k2, and write undistorted images."""
     min_markers: int = 2
@@ -56,8 +59,9 @@ class Params:
     """Fail when fewer usable views than this remain."""
     max_view_rms: float = 2.0
     """Reject a view whose reprojection RMS after adjustment exceeds this, pixels."""
-    outlier_px: float = 3.0
-    """Drop single corners that reproject further off than this (markers seen through glass)."""
+    outlier_px: float = 1.0
+    """Drop markers with a corner that reprojects further off than this, pixels (markers seen
+    through glass are displaced as a whole)."""
     scale: float = 1.0
     """transforms / colmap without markers: metres per unit of the dataset."""
     test_every: int = 0
