@@ -30,7 +30,7 @@ class Board:
                 "markers": [{"id": m["id"], "corners": m["corners"]} for m in self.markers]}
 
 
-def make_board(half: float = 0.3, marker: float = 0.06, slots: int = 5, px_per_m: float = 1600.0,
+def make_board(half: float = 0.3, marker: float = 0.09, slots: int = 5, px_per_m: float = 1600.0,
                checker: float = 0.01) -> Board:
     """A square board of side 2*half: markers in the outer ring of a slots x slots grid,
     a light checker of `checker` metres inside (so refraction through glass shows)."""

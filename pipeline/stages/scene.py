@@ -131,6 +131,8 @@ class Params:
     """The structured-light depth camera (the PhoXi baseline)."""
     board_half: float = 0.3
     """Half the side of the printed ArUco board, metres."""
+    board_marker: float = 0.09
+    """Side of each ArUco marker, metres (16 markers ring the board's 36 cm work area)."""
 
 
 def run(ctx, p: Params) -> None:
@@ -145,7 +147,7 @@ def run(ctx, p: Params) -> None:
     _check(p)
     rng = ctx.rng()
     objects = _build_objects(p, rng)
-    board = B.make_board(half=p.board_half)
+    board = B.make_board(half=p.board_half, marker=p.board_marker)
     panels = (L.single(p.light_height, radiance=p.light_radiance) if p.lights == "single"
               else L.array(p.light_grid, p.light_height, radiance=p.light_radiance))
     renderer = SceneRenderer(objects, board, panels, env_scale=p.environment,
