@@ -1,0 +1,65 @@
+"""Multiresolution hash encoding (Instant-NGP): forward gather and backward scatter.
+
+Shapes: points (n, 3) in [0, 1]^3 (the scene box, normalised); table (L, T, F); resolution (L,)
+int32, the number of cells per side at each level; features (n, L * F), level-major.
+A level whose (res + 1)^3 vertices fit in T is indexed densely, others through the spatial hash
+with the paper's primes (1, 2654435761, 805459861). The 8 cell corners are unrolled; the levels
+and features are runtime loops (unrolling them multiplies compile time for no gain).
+"""
+
+import taichi as ti
+
+
+@ti.func
+def vertex_index(c: ti.math.ivec3, res: ti.i32, size: ti.i32) -> ti.i32:
+    side = res + 1
+    idx = 0
+    if side * side * side <= size:
+        idx = c[0] + side * (c[1] + side * c[2])
+    else:
+        h = ti.u32(c[0]) ^ (ti.u32(c[1]) * ti.u32(2654435761)) ^ (ti.u32(c[2]) * ti.u32(805459861))
+        idx = ti.i32(h % ti.u32(size))
+    return idx
+
+
+@ti.kernel
+def encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolution: ti.types.ndarray(),
+                   features: ti.types.ndarray(), n: ti.i32):
+    levels, size, width = table.shape[0], table.shape[1], table.shape[2]
+    for i, l in ti.ndrange(n, levels):
+        res = resolution[l]
+        p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
+        base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
+        frac = p - base
+        for f in range(width):
+            features[i, l * width + f] = 0.0
+        for corner in ti.static(range(8)):
+            off = ti.math.ivec3(corner & 1, (corner >> 1) & 1, (corner >> 2) & 1)
+            w = 1.0
+            for d in ti.static(range(3)):
+                w *= frac[d] if off[d] == 1 else 1.0 - frac[d]
+            idx = vertex_index(base + off, res, size)
+            for f in range(width):
+                features[i, l * width + f] += w * table[l, idx, f]
+
+
+@ti.kernel
+def encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray(), resolution: ti.types.ndarray(),
+                    grad_table: ti.types.ndarray(), n: ti.i32):
+    """grad_table += d loss / d table (atomic scatter of the 8 corner weights)."""
+    levels, size, width = grad_table.shape[0], grad_table.shape[1], grad_table.shape[2]
+    for i, l in ti.ndrange(n, levels):
+        res = resolution[l]
+        p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
+        base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
+        frac = p - base
+        for corner in ti.static(range(8)):
+            off = ti.math.ivec3(corner & 1, (corner >> 1) & 1, (corner >> 2) & 1)
+            w = 1.0
+            for d in ti.static(range(3)):
+                w *= frac[d] if off[d] == 1 else 1.0 - frac[d]
+            idx = vertex_index(base + off, res, size)
+            for f in range(width):
+                g = grad_features[i, l * width + f]
+                if g != 0.0:
+                    grad_table[l, idx, f] += w * g

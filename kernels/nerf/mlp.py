@@ -1,0 +1,59 @@
+"""Fully connected layers without bias: forward, input gradient and weight gradient.
+
+Shapes: x (n, k), w (j, k), y (n, j). The weight gradient sums over samples in `chunks` slices
+in parallel and adds each slice's partial sum once (one atomic per weight per slice, not per
+sample: per-sample atomics on every weight are the classic trap of handwritten MLP backward).
+"""
+
+import taichi as ti
+
+
+@ti.kernel
+def linear_forward(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32):
+    outs, ins = w.shape[0], w.shape[1]
+    for i, j in ti.ndrange(n, outs):
+        s = 0.0
+        for k in range(ins):
+            s += w[j, k] * x[i, k]
+        if relu != 0 and s < 0.0:
+            s = 0.0
+        y[i, j] = s
+
+
+@ti.kernel
+def relu_backward(y: ti.types.ndarray(), grad_y: ti.types.ndarray(), n: ti.i32):
+    """Zero the gradient where the ReLU output was clamped (in place)."""
+    for i, j in ti.ndrange(n, y.shape[1]):
+        if y[i, j] <= 0.0:
+            grad_y[i, j] = 0.0
+
+
+@ti.kernel
+def linear_backward_input(grad_y: ti.types.ndarray(), w: ti.types.ndarray(), grad_x: ti.types.ndarray(), n: ti.i32):
+    outs, ins = w.shape[0], w.shape[1]
+    for i, k in ti.ndrange(n, ins):
+        s = 0.0
+        for j in range(outs):
+            s += w[j, k] * grad_y[i, j]
+        grad_x[i, k] = s
+
+
+@ti.kernel
+def linear_backward_weight(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
+                           n: ti.i32, chunks: ti.i32):
+    """grad_w += sum_i grad_y[i]^T x[i]."""
+    outs, ins = grad_w.shape[0], grad_w.shape[1]
+    per = (n + chunks - 1) // chunks
+    for j, k, c in ti.ndrange(outs, ins, chunks):
+        s = 0.0
+        for i in range(c * per, ti.min((c + 1) * per, n)):
+            s += grad_y[i, j] * x[i, k]
+        grad_w[j, k] += s
+
+
+@ti.kernel
+def copy_columns(src: ti.types.ndarray(), dst: ti.types.ndarray(), src_col: ti.i32, dst_col: ti.i32,
+                 width: ti.i32, n: ti.i32):
+    """dst[:, dst_col:dst_col + width] = src[:, src_col:src_col + width] (concatenating layer inputs)."""
+    for i, k in ti.ndrange(n, width):
+        dst[i, dst_col + k] = src[i, src_col + k]

@@ -1,0 +1,1 @@
+"""Host side of the NeRF: the field's parameters and passes, training, rendering."""

@@ -1,0 +1,165 @@
+"""The radiance field on the host: parameters, activation buffers and the forward and backward
+passes, chaining the kernels in kernels/nerf/.
+
+    points (n, 3) in [0,1]^3 -> hash encoding (n, L*F) -> density MLP -> h (n, 16)
+        sigma = exp(h[:, 0])                                  (raw density, 1/length)
+    [h, SH(dirs) (n, 16)] (n, 32) -> colour MLP -> sigmoid -> rgb (n, 3)
+
+The colour network sees the density network's outputs and the view direction, so view-
+dependent effects (highlights on glass) go into colour while density marks the surface.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from kernels.nerf import activations as act
+from kernels.nerf import hashgrid, mlp, sh
+
+GEO_FEATURES = 16
+"""Outputs of the density network: the raw density and 15 features for the colour network."""
+SH_COEFFS = 16
+
+
+@dataclass
+class FieldConfig:
+    levels: int = 8
+    """Hash-grid levels."""
+    features: int = 2
+    """Features per level."""
+    log2_table: int = 15
+    """log2 of the entries per level."""
+    base_resolution: int = 16
+    """Cells per side at the coarsest level."""
+    max_resolution: int = 512
+    """Cells per side at the finest level."""
+    hidden: int = 32
+    """Width of the hidden layers."""
+
+    def resolutions(self) -> np.ndarray:
+        if self.levels == 1:
+            return np.array([self.base_resolution], np.int32)
+        growth = math.exp((math.log(self.max_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
+        return np.array([int(math.floor(self.base_resolution * growth ** l)) for l in range(self.levels)], np.int32)
+
+
+PARAM_NAMES = ("table", "density_w1", "density_w2", "color_w1", "color_w2", "color_w3")
+
+
+class NerfField:
+    def __init__(self, cfg: FieldConfig, max_samples: int, dtype=ti.f32, seed: int = 0):
+        self.cfg = cfg
+        self.dtype = dtype
+        self.max_samples = max_samples
+        rng = np.random.default_rng(seed)
+        enc = cfg.levels * cfg.features
+        h = cfg.hidden
+        shapes = {"table": (cfg.levels, 2 ** cfg.log2_table, cfg.features), "density_w1": (h, enc),
+                  "density_w2": (GEO_FEATURES, h), "color_w1": (h, GEO_FEATURES + SH_COEFFS), "color_w2": (h, h),
+                  "color_w3": (3, h)}
+        self.params: dict[str, ti.Ndarray] = {}
+        self.grads: dict[str, ti.Ndarray] = {}
+        for name, shape in shapes.items():
+            if name == "table":
+                init = rng.uniform(-1e-4, 1e-4, shape)
+            else:
+                bound = math.sqrt(6.0 / (shape[0] + shape[1]))  # Xavier uniform
+                init = rng.uniform(-bound, bound, shape)
+            self.params[name] = self._array(shape, init)
+            self.grads[name] = self._array(shape)
+        self.resolution = ti.ndarray(ti.i32, shape=(cfg.levels,))
+        self.resolution.from_numpy(cfg.resolutions())
+        n = max_samples
+        self.enc = self._array((n, enc))
+        self.d_hidden = self._array((n, h))
+        self.geo = self._array((n, GEO_FEATURES))
+        self.color_in = self._array((n, GEO_FEATURES + SH_COEFFS))
+        self.c_hidden1 = self._array((n, h))
+        self.c_hidden2 = self._array((n, h))
+        self.c_raw = self._array((n, 3))
+        self.sigma = self._array((n,))
+        self.rgb = self._array((n, 3))
+        # gradient buffers
+        self.g_raw3 = self._array((n, 3))
+        self.g_h2 = self._array((n, h))
+        self.g_h1 = self._array((n, h))
+        self.g_color_in = self._array((n, GEO_FEATURES + SH_COEFFS))
+        self.g_geo = self._array((n, GEO_FEATURES))
+        self.g_dh = self._array((n, h))
+        self.g_enc = self._array((n, enc))
+
+    def _array(self, shape, values: np.ndarray | None = None) -> ti.Ndarray:
+        a = ti.ndarray(self.dtype, shape=shape)
+        if values is not None:
+            a.from_numpy(np.asarray(values, dtype=np.float64 if self.dtype == ti.f64 else np.float32))
+        else:
+            a.fill(0)
+        return a
+
+    @property
+    def n_params(self) -> int:
+        return sum(int(np.prod(p.shape)) for p in self.params.values())
+
+    def zero_grad(self) -> None:
+        for g in self.grads.values():
+            g.fill(0)
+
+    def forward(self, points: ti.Ndarray, dirs: ti.Ndarray, n: int) -> tuple[ti.Ndarray, ti.Ndarray]:
+        """sigma (n,) and rgb (n, 3) of n samples; keeps what the backward needs."""
+        p = self.params
+        hashgrid.encode_forward(points, p["table"], self.resolution, self.enc, n)
+        mlp.linear_forward(self.enc, p["density_w1"], self.d_hidden, n, 1)
+        mlp.linear_forward(self.d_hidden, p["density_w2"], self.geo, n, 0)
+        act.density_forward(self.geo, self.sigma, n)
+        mlp.copy_columns(self.geo, self.color_in, 0, 0, GEO_FEATURES, n)
+        sh.sh_encode(dirs, self.color_in, GEO_FEATURES, n)
+        mlp.linear_forward(self.color_in, p["color_w1"], self.c_hidden1, n, 1)
+        mlp.linear_forward(self.c_hidden1, p["color_w2"], self.c_hidden2, n, 1)
+        mlp.linear_forward(self.c_hidden2, p["color_w3"], self.c_raw, n, 0)
+        act.color_forward(self.c_raw, self.rgb, n)
+        return self.sigma, self.rgb
+
+    def sigma_only(self, points: ti.Ndarray, n: int) -> ti.Ndarray:
+        """sigma (n,) without the colour network (occupancy updates, depth rendering)."""
+        p = self.params
+        hashgrid.encode_forward(points, p["table"], self.resolution, self.enc, n)
+        mlp.linear_forward(self.enc, p["density_w1"], self.d_hidden, n, 1)
+        mlp.linear_forward(self.d_hidden, p["density_w2"], self.geo, n, 0)
+        act.density_forward(self.geo, self.sigma, n)
+        return self.sigma
+
+    def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
+                 density_clamp: float = 15.0, chunks: int = 64) -> None:
+        """Accumulate d loss / d params into self.grads, after forward() on the same samples."""
+        p, g = self.params, self.grads
+        chunks = max(1, min(chunks, n))
+        act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)
+        mlp.linear_backward_weight(self.g_raw3, self.c_hidden2, g["color_w3"], n, chunks)
+        mlp.linear_backward_input(self.g_raw3, p["color_w3"], self.g_h2, n)
+        mlp.relu_backward(self.c_hidden2, self.g_h2, n)
+        mlp.linear_backward_weight(self.g_h2, self.c_hidden1, g["color_w2"], n, chunks)
+        mlp.linear_backward_input(self.g_h2, p["color_w2"], self.g_h1, n)
+        mlp.relu_backward(self.c_hidden1, self.g_h1, n)
+        mlp.linear_backward_weight(self.g_h1, self.color_in, g["color_w1"], n, chunks)
+        mlp.linear_backward_input(self.g_h1, p["color_w1"], self.g_color_in, n)
+        # The colour network's input starts with the density network's 16 outputs.
+        mlp.copy_columns(self.g_color_in, self.g_geo, 0, 0, GEO_FEATURES, n)
+        act.density_backward(self.geo, grad_sigma, self.g_geo, n, density_clamp)
+        mlp.linear_backward_weight(self.g_geo, self.d_hidden, g["density_w2"], n, chunks)
+        mlp.linear_backward_input(self.g_geo, p["density_w2"], self.g_dh, n)
+        mlp.relu_backward(self.d_hidden, self.g_dh, n)
+        mlp.linear_backward_weight(self.g_dh, self.enc, g["density_w1"], n, chunks)
+        mlp.linear_backward_input(self.g_dh, p["density_w1"], self.g_enc, n)
+        hashgrid.encode_backward(points, self.g_enc, self.resolution, g["table"], n)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {name: a.to_numpy() for name, a in self.params.items()}
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        for name, a in self.params.items():
+            a.from_numpy(np.asarray(state[name], dtype=a.to_numpy().dtype))
+

@@ -1,0 +1,221 @@
+"""Every handwritten NeRF backward against central finite differences, in float64 on small
+random inputs: relative error under 1e-4."""
+
+import numpy as np
+import pytest
+
+ti = pytest.importorskip("taichi")
+
+TOL = 1e-4
+H = 1e-6
+
+
+@pytest.fixture(scope="module", autouse=True)
+def taichi_f64():
+    ti.init(arch=ti.cpu, default_fp=ti.f64, default_ip=ti.i32, offline_cache=True, log_level=ti.WARN)
+    yield
+
+
+def nd(values):
+    values = np.asarray(values)
+    a = ti.ndarray(ti.f64 if values.dtype.kind == "f" else ti.i32, shape=values.shape)
+    a.from_numpy(values)
+    return a
+
+
+def zeros(shape):
+    a = ti.ndarray(ti.f64, shape=shape)
+    a.fill(0)
+    return a
+
+
+def finite_difference(loss, x: np.ndarray) -> np.ndarray:
+    """d loss / d x by central differences; `loss` takes the array and returns a float."""
+    g = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        old = x[idx]
+        x[idx] = old + H
+        up = loss(x)
+        x[idx] = old - H
+        down = loss(x)
+        x[idx] = old
+        g[idx] = (up - down) / (2 * H)
+    return g
+
+
+def rel_error(a, b) -> float:
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def test_hash_encoding_backward():
+    from kernels.nerf import hashgrid
+
+    rng = np.random.default_rng(0)
+    levels, size, feats, n = 3, 64, 2, 6
+    res = np.array([2, 4, 7], np.int32)  # (2+1)^3 = 27 <= 64: dense; 125 and 512 > 64: hashed
+    table = rng.normal(size=(levels, size, feats))
+    points = rng.uniform(0.01, 0.99, size=(n, 3))
+    weights = rng.normal(size=(n, levels * feats))
+    pts, res_nd, out = nd(points), nd(res), zeros((n, levels * feats))
+
+    def loss(t):
+        hashgrid.encode_forward(pts, nd(t), res_nd, out, n)
+        return float((out.to_numpy() * weights).sum())
+
+    grad = zeros(table.shape)
+    hashgrid.encode_backward(pts, nd(weights), res_nd, grad, n)
+    analytic = grad.to_numpy()
+    assert rel_error(analytic, finite_difference(loss, table.copy())) < TOL
+    assert np.count_nonzero(analytic[1]) > 0 and np.count_nonzero(analytic[2]) > 0
+
+
+def test_hash_encoding_interpolates_the_table():
+    from kernels.nerf import hashgrid
+
+    table = np.zeros((1, 27, 1))
+    for z in range(3):
+        for y in range(3):
+            for x in range(3):
+                table[0, x + 3 * (y + 3 * z), 0] = 1.0 * x + 10.0 * y + 100.0 * z  # a linear function
+    points = np.array([[0.25, 0.5, 0.75], [0.1, 0.9, 0.3]])
+    out = zeros((2, 1))
+    hashgrid.encode_forward(nd(points), nd(table), nd(np.array([2], np.int32)), out, 2)
+    expected = 2 * points @ np.array([1.0, 10.0, 100.0])
+    np.testing.assert_allclose(out.to_numpy()[:, 0], expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize("relu", [0, 1])
+def test_linear_layer_backward(relu):
+    from kernels.nerf import mlp
+
+    rng = np.random.default_rng(1)
+    n, k, j = 7, 5, 4
+    x, w, weights = rng.normal(size=(n, k)), rng.normal(size=(j, k)), rng.normal(size=(n, j))
+    y = zeros((n, j))
+
+    def loss_x(xv):
+        mlp.linear_forward(nd(xv), nd(w), y, n, relu)
+        return float((y.to_numpy() * weights).sum())
+
+    def loss_w(wv):
+        mlp.linear_forward(nd(x), nd(wv), y, n, relu)
+        return float((y.to_numpy() * weights).sum())
+
+    mlp.linear_forward(nd(x), nd(w), y, n, relu)
+    gy = nd(weights.copy())
+    if relu:
+        mlp.relu_backward(y, gy, n)
+    gx, gw = zeros((n, k)), zeros((j, k))
+    mlp.linear_backward_input(gy, nd(w), gx, n)
+    mlp.linear_backward_weight(gy, nd(x), gw, n, 3)
+    assert rel_error(gx.to_numpy(), finite_difference(loss_x, x.copy())) < TOL
+    assert rel_error(gw.to_numpy(), finite_difference(loss_w, w.copy())) < TOL
+
+
+def test_activations_backward():
+    from kernels.nerf import activations as act
+
+    rng = np.random.default_rng(2)
+    n = 6
+    raw = rng.normal(size=(n, 3))
+    gs, gc = rng.normal(size=n), rng.normal(size=(n, 3))
+    sigma, rgb = zeros((n,)), zeros((n, 3))
+
+    def loss_sigma(r):
+        act.density_forward(nd(r), sigma, n)
+        return float((sigma.to_numpy() * gs).sum())
+
+    def loss_color(r):
+        act.color_forward(nd(r), rgb, n)
+        return float((rgb.to_numpy() * gc).sum())
+
+    g = zeros((n, 3))
+    act.density_backward(nd(raw), nd(gs), g, n, 1e30)
+    fd = finite_difference(loss_sigma, raw.copy())
+    assert rel_error(g.to_numpy()[:, 0], fd[:, 0]) < TOL
+    act.color_forward(nd(raw), rgb, n)
+    act.color_backward(rgb, nd(gc), g, n)
+    assert rel_error(g.to_numpy(), finite_difference(loss_color, raw.copy())) < TOL
+
+
+@pytest.mark.parametrize("t_stop", [0.0, 1e-3])
+def test_volume_rendering_backward(t_stop):
+    from kernels.nerf import render
+
+    rng = np.random.default_rng(3)
+    counts = np.array([5, 0, 7, 3], np.int32)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    s, r = int(counts.sum()), len(counts)
+    sigma = rng.uniform(0.5, 40.0, s) * (4.0 if t_stop else 1.0)  # dense enough to stop some rays early
+    rgb = rng.uniform(0.1, 0.9, (s, 3))
+    delta = rng.uniform(0.01, 0.1, s)
+    t = np.cumsum(delta)
+    bg = rng.uniform(size=(r, 3))
+    weights = rng.normal(size=(r, 3))
+    out_rgb, out_d, out_a = zeros((r, 3)), zeros((r,)), zeros((r,))
+    fixed = dict(delta=nd(delta), t=nd(t), starts=nd(starts), counts=nd(counts))
+
+    def run(sig, col, b):
+        render.composite_forward(nd(sig), nd(col), fixed["delta"], fixed["t"], fixed["starts"], fixed["counts"],
+                                 nd(b), out_rgb, out_d, out_a, r, t_stop)
+        return float((out_rgb.to_numpy() * weights).sum())
+
+    run(sigma, rgb, bg)
+    g_sigma, g_rgb, g_bg = zeros((s,)), zeros((s, 3)), zeros((r, 3))
+    render.composite_backward(nd(sigma), nd(rgb), fixed["delta"], fixed["starts"], fixed["counts"], nd(bg),
+                              out_rgb, nd(weights), g_sigma, g_rgb, g_bg, r, t_stop)
+    assert rel_error(g_sigma.to_numpy(), finite_difference(lambda v: run(v, rgb, bg), sigma.copy())) < TOL
+    assert rel_error(g_rgb.to_numpy(), finite_difference(lambda v: run(sigma, v, bg), rgb.copy())) < TOL
+    assert rel_error(g_bg.to_numpy(), finite_difference(lambda v: run(sigma, rgb, v), bg.copy())) < TOL
+    if t_stop:
+        assert (g_sigma.to_numpy() == 0).any()  # some samples lie past the stopping point
+
+
+def test_full_loss_backward_through_field_and_renderer():
+    """Pixels from a whole field (hash grid, both MLPs, activations) through volume rendering
+    and the MSE loss, differentiated with respect to every parameter."""
+    from kernels.nerf import render
+    from pipeline.nerf.field import PARAM_NAMES, FieldConfig, NerfField
+
+    rng = np.random.default_rng(4)
+    cfg = FieldConfig(levels=2, features=2, log2_table=5, base_resolution=2, max_resolution=5, hidden=4)
+    counts = np.array([4, 3], np.int32)
+    starts = np.array([0, 4], np.int32)
+    s, r = 7, 2
+    field = NerfField(cfg, max_samples=s, dtype=ti.f64, seed=5)
+    # Bigger parameters than the initial ones, so every path carries gradient.
+    for name in PARAM_NAMES:
+        shape = field.params[name].shape
+        field.params[name].from_numpy(rng.normal(scale=0.6, size=shape))
+    points = nd(rng.uniform(0.05, 0.95, (s, 3)))
+    d = rng.normal(size=(s, 3))
+    dirs = nd(d / np.linalg.norm(d, axis=1, keepdims=True))
+    delta = nd(rng.uniform(0.05, 0.2, s))
+    t = nd(np.cumsum(rng.uniform(0.05, 0.2, s)))
+    bg = nd(rng.uniform(size=(r, 3)))
+    target = nd(rng.uniform(size=(r, 3)))
+    out_rgb, out_d, out_a, g_out = zeros((r, 3)), zeros((r,)), zeros((r,)), zeros((r, 3))
+    st, ct = nd(starts), nd(counts)
+
+    def loss_value():
+        sigma, rgb = field.forward(points, dirs, s)
+        render.composite_forward(sigma, rgb, delta, t, st, ct, bg, out_rgb, out_d, out_a, r, 0.0)
+        return render.mse_loss(out_rgb, target, g_out, r)
+
+    loss_value()
+    g_sigma, g_rgb, g_bg = zeros((s,)), zeros((s, 3)), zeros((r, 3))
+    render.composite_backward(field.sigma, field.rgb, delta, st, ct, bg, out_rgb, g_out, g_sigma, g_rgb, g_bg, r, 0.0)
+    field.zero_grad()
+    field.backward(points, g_sigma, g_rgb, s, density_clamp=1e30, chunks=2)
+    for name in PARAM_NAMES:
+        values = field.params[name].to_numpy()
+
+        def loss(v, name=name):
+            field.params[name].from_numpy(v)
+            return loss_value()
+
+        fd = finite_difference(loss, values.copy())
+        field.params[name].from_numpy(values)
+        analytic = field.grads[name].to_numpy()
+        assert np.linalg.norm(fd) > 0, name
+        assert rel_error(analytic, fd) < TOL, name
