@@ -107,7 +107,7 @@ def test_linear_layer_backward(relu):
         mlp.relu_backward(y, gy, n)
     gx, gw = zeros((n, k)), zeros((j, k))
     mlp.linear_backward_input(gy, nd(w), gx, n)
-    mlp.linear_backward_weight(gy, nd(x), gw, n, 3)
+    mlp.linear_backward_weight(gy, nd(x), gw, zeros((j * 3 * k,)), n, 3)
     assert rel_error(gx.to_numpy(), finite_difference(loss_x, x.copy())) < TOL
     assert rel_error(gw.to_numpy(), finite_difference(loss_w, w.copy())) < TOL
 
@@ -206,7 +206,8 @@ def test_full_loss_backward_through_field_and_renderer():
     g_sigma, g_rgb, g_bg = zeros((s,)), zeros((s, 3)), zeros((r, 3))
     render.composite_backward(field.sigma, field.rgb, delta, st, ct, bg, out_rgb, g_out, g_sigma, g_rgb, g_bg, r, 0.0)
     field.zero_grad()
-    field.backward(points, g_sigma, g_rgb, s, density_clamp=1e30, chunks=2)
+    field.chunks = 2
+    field.backward(points, g_sigma, g_rgb, s, density_clamp=1e30)
     for name in PARAM_NAMES:
         values = field.params[name].to_numpy()
 
@@ -219,3 +220,24 @@ def test_full_loss_backward_through_field_and_renderer():
         analytic = field.grads[name].to_numpy()
         assert np.linalg.norm(fd) > 0, name
         assert rel_error(analytic, fd) < TOL, name
+
+
+def test_environment_map_backward():
+    from kernels.nerf import envmap
+
+    rng = np.random.default_rng(6)
+    n, h, w = 9, 4, 8
+    d = rng.normal(size=(n, 3))
+    d[0] = [-1.0, 1e-9, 0.1]  # across the u seam
+    dirs = nd(d / np.linalg.norm(d, axis=1, keepdims=True))
+    tex = rng.normal(size=(h, w, 3))
+    weights = rng.normal(size=(n, 3))
+    out = zeros((n, 3))
+
+    def loss(t):
+        envmap.env_forward(dirs, nd(t), out, n)
+        return float((out.to_numpy() * weights).sum())
+
+    grad = zeros((h, w, 3))
+    envmap.env_backward(dirs, nd(weights), grad, n)
+    assert rel_error(grad.to_numpy(), finite_difference(loss, tex.copy())) < TOL

@@ -31,6 +31,7 @@ def encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolu
         p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
         base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
         frac = p - base
+        # This task owns these outputs: plain `a = a + b` (an array's `+=` would be atomic).
         for f in range(width):
             features[i, l * width + f] = 0.0
         for corner in ti.static(range(8)):
@@ -40,7 +41,7 @@ def encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolu
                 w *= frac[d] if off[d] == 1 else 1.0 - frac[d]
             idx = vertex_index(base + off, res, size)
             for f in range(width):
-                features[i, l * width + f] += w * table[l, idx, f]
+                features[i, l * width + f] = features[i, l * width + f] + w * table[l, idx, f]
 
 
 @ti.kernel

@@ -1,8 +1,8 @@
 """Fully connected layers without bias: forward, input gradient and weight gradient.
 
 Shapes: x (n, k), w (j, k), y (n, j). The weight gradient sums over samples in `chunks` slices
-in parallel and adds each slice's partial sum once (one atomic per weight per slice, not per
-sample: per-sample atomics on every weight are the classic trap of handwritten MLP backward).
+in parallel and adds each slice's partial sum once (per-sample atomics on every weight are the
+classic trap of a handwritten MLP backward).
 """
 
 import taichi as ti
@@ -40,15 +40,30 @@ def linear_backward_input(grad_y: ti.types.ndarray(), w: ti.types.ndarray(), gra
 
 @ti.kernel
 def linear_backward_weight(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
-                           n: ti.i32, chunks: ti.i32):
-    """grad_w += sum_i grad_y[i]^T x[i]."""
+                           scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32):
+    """grad_w += sum_i grad_y[i]^T x[i].
+
+    First each (output, chunk) task sums its slice of samples into its own row of `scratch`
+    (rows of x read contiguously, no atomics); then, after that loop has finished (Taichi runs a
+    kernel's top-level loops one after the other), each weight adds up its `chunks` partials.
+    scratch holds at least outs * chunks * ins values.
+    """
     outs, ins = grad_w.shape[0], grad_w.shape[1]
     per = (n + chunks - 1) // chunks
-    for j, k, c in ti.ndrange(outs, ins, chunks):
-        s = 0.0
+    for j, c in ti.ndrange(outs, chunks):
+        row = (j * chunks + c) * ins
+        for k in range(ins):
+            scratch[row + k] = 0.0
         for i in range(c * per, ti.min((c + 1) * per, n)):
-            s += grad_y[i, j] * x[i, k]
-        grad_w[j, k] += s
+            g = grad_y[i, j]
+            if g != 0.0:
+                for k in range(ins):
+                    scratch[row + k] = scratch[row + k] + g * x[i, k]
+    for j, k in ti.ndrange(outs, ins):
+        s = 0.0
+        for c in range(chunks):
+            s += scratch[(j * chunks + c) * ins + k]
+        grad_w[j, k] = grad_w[j, k] + s
 
 
 @ti.kernel

@@ -91,6 +91,9 @@ class NerfField:
         self.g_geo = self._array((n, GEO_FEATURES))
         self.g_dh = self._array((n, h))
         self.g_enc = self._array((n, enc))
+        self.chunks = 64
+        widest = max(enc, GEO_FEATURES + SH_COEFFS, h)
+        self.scratch = self._array((max(h, GEO_FEATURES) * self.chunks * widest,))
 
     def _array(self, shape, values: np.ndarray | None = None) -> ti.Ndarray:
         a = ti.ndarray(self.dtype, shape=shape)
@@ -133,26 +136,27 @@ class NerfField:
         return self.sigma
 
     def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
-                 density_clamp: float = 15.0, chunks: int = 64) -> None:
+                 density_clamp: float = 15.0) -> None:
         """Accumulate d loss / d params into self.grads, after forward() on the same samples."""
         p, g = self.params, self.grads
-        chunks = max(1, min(chunks, n))
+        chunks = max(1, min(self.chunks, n))
+        sc = self.scratch
         act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)
-        mlp.linear_backward_weight(self.g_raw3, self.c_hidden2, g["color_w3"], n, chunks)
+        mlp.linear_backward_weight(self.g_raw3, self.c_hidden2, g["color_w3"], sc, n, chunks)
         mlp.linear_backward_input(self.g_raw3, p["color_w3"], self.g_h2, n)
         mlp.relu_backward(self.c_hidden2, self.g_h2, n)
-        mlp.linear_backward_weight(self.g_h2, self.c_hidden1, g["color_w2"], n, chunks)
+        mlp.linear_backward_weight(self.g_h2, self.c_hidden1, g["color_w2"], sc, n, chunks)
         mlp.linear_backward_input(self.g_h2, p["color_w2"], self.g_h1, n)
         mlp.relu_backward(self.c_hidden1, self.g_h1, n)
-        mlp.linear_backward_weight(self.g_h1, self.color_in, g["color_w1"], n, chunks)
+        mlp.linear_backward_weight(self.g_h1, self.color_in, g["color_w1"], sc, n, chunks)
         mlp.linear_backward_input(self.g_h1, p["color_w1"], self.g_color_in, n)
         # The colour network's input starts with the density network's 16 outputs.
         mlp.copy_columns(self.g_color_in, self.g_geo, 0, 0, GEO_FEATURES, n)
         act.density_backward(self.geo, grad_sigma, self.g_geo, n, density_clamp)
-        mlp.linear_backward_weight(self.g_geo, self.d_hidden, g["density_w2"], n, chunks)
+        mlp.linear_backward_weight(self.g_geo, self.d_hidden, g["density_w2"], sc, n, chunks)
         mlp.linear_backward_input(self.g_geo, p["density_w2"], self.g_dh, n)
         mlp.relu_backward(self.d_hidden, self.g_dh, n)
-        mlp.linear_backward_weight(self.g_dh, self.enc, g["density_w1"], n, chunks)
+        mlp.linear_backward_weight(self.g_dh, self.enc, g["density_w1"], sc, n, chunks)
         mlp.linear_backward_input(self.g_dh, p["density_w1"], self.g_enc, n)
         hashgrid.encode_backward(points, self.g_enc, self.resolution, g["table"], n)
 

@@ -131,6 +131,9 @@ class Params:
     """The structured-light depth camera (the PhoXi baseline)."""
     board_half: float = 0.3
     """Half the side of the printed ArUco board, metres."""
+    table_half: float = 0.4
+    """Half the side of the square table top, metres. Beyond it lies the room, seen only far
+    away, so a NeRF's box can hold the whole table and treat the rest as an environment."""
     board_marker: float = 0.09
     """Side of each ArUco marker, metres (16 markers ring the board's 36 cm work area)."""
 
@@ -150,7 +153,7 @@ def run(ctx, p: Params) -> None:
     board = B.make_board(half=p.board_half, marker=p.board_marker)
     panels = (L.single(p.light_height, radiance=p.light_radiance) if p.lights == "single"
               else L.array(p.light_grid, p.light_height, radiance=p.light_radiance))
-    renderer = SceneRenderer(objects, board, panels, env_scale=p.environment,
+    renderer = SceneRenderer(objects, board, panels, table_half=p.table_half, env_scale=p.environment,
                              device="cpu" if ctx.device == "cpu" else ctx.device)
     cameras = _cameras(p.cameras, Camera, intrinsics_from_fov, rigs)
     test = [i for i in range(len(cameras)) if p.cameras.test_every and i % p.cameras.test_every == 0]
@@ -179,7 +182,7 @@ def run(ctx, p: Params) -> None:
 
     train = [i for i in range(len(cameras)) if i not in test]
     files = [f"images/{i:04d}.png" for i in range(len(cameras))]
-    aabb = _scene_aabb(objects)
+    aabb = _scene_aabb(objects, p.table_half)
     extra = {"aabb": aabb, "world": "z up, metres, table top at z = 0", "aabb_scale": 1}
     write_transforms(out / "transforms.json", [cameras[i] for i in train], [files[i] for i in train], extra)
     write_transforms(out / "transforms_train.json", [cameras[i] for i in train], [files[i] for i in train], extra)
@@ -304,12 +307,10 @@ def _view_seed(seed: int, view: int) -> int:
     return (seed * 1_000_003 + view * 7919 + 17) % (2**31 - 1)
 
 
-def _scene_aabb(objects) -> list[list[float]]:
-    """A box around the objects, with a margin, for the NeRF to sample in (z from just below the table)."""
-    lo = np.min([o.world_mesh().bounds[0] for o in objects], axis=0)
-    hi = np.max([o.world_mesh().bounds[1] for o in objects], axis=0)
-    margin = 0.03
-    return [[float(lo[0] - margin), float(lo[1] - margin), -0.01], [float(hi[0] + margin), float(hi[1] + margin), float(hi[2] + margin)]]
+def _scene_aabb(objects, table_half: float) -> list[list[float]]:
+    """The box a NeRF samples in: the whole table top, from just below it to above the objects."""
+    top = max(float(o.world_mesh().bounds[1][2]) for o in objects) + 0.03
+    return [[-table_half, -table_half, -0.01], [table_half, table_half, top]]
 
 
 def _write_scene(ctx, objects, panels, board) -> None:

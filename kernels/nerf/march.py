@@ -1,0 +1,87 @@
+"""Ray marching through the scene box with an occupancy grid: fixed steps (jittered per ray),
+samples only where the grid is occupied. Two passes keep the packing deterministic: count the
+samples of each ray, scan the counts into offsets, then write the samples.
+
+Box: [box_min, box_max] in world units; samples carry box-normalised positions in [0, 1]^3 (the
+field's input), the world-space step `delta` and distance `t`. occupancy (g, g, g) uint8 over
+the box. A ray gets at most `max_per_ray` samples; the packed arrays hold `capacity`.
+"""
+
+import taichi as ti
+
+
+@ti.func
+def box_span(o: ti.math.vec3, d: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec3) -> ti.math.vec2:
+    t0, t1 = 0.0, 1e10
+    for k in ti.static(range(3)):
+        inv = 1.0 / d[k] if ti.abs(d[k]) > 1e-12 else 1e12
+        a = (lo[k] - o[k]) * inv
+        b = (hi[k] - o[k]) * inv
+        t0 = ti.max(t0, ti.min(a, b))
+        t1 = ti.min(t1, ti.max(a, b))
+    return ti.math.vec2(t0, t1)
+
+
+@ti.func
+def occupied(occ: ti.template(), p: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec3) -> ti.i32:
+    g = occ.shape[0]
+    u = (p - lo) / (hi - lo)
+    c = ti.math.clamp(ti.floor(u * g, ti.i32), 0, g - 1)
+    return ti.i32(occ[c[0], c[1], c[2]])
+
+
+@ti.kernel
+def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
+                box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
+                counts: ti.types.ndarray(), n_rays: ti.i32, max_per_ray: ti.i32):
+    for r in range(n_rays):
+        o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
+        d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
+        span = box_span(o, d, box_min, box_max)
+        n = 0
+        t = span[0] + jitter[r] * step
+        while t < span[1] and n < max_per_ray:
+            if occupied(occupancy, o + t * d, box_min, box_max) != 0:
+                n += 1
+            t += step
+        counts[r] = n
+
+
+@ti.kernel
+def exclusive_scan(counts: ti.types.ndarray(), starts: ti.types.ndarray(), n_rays: ti.i32, capacity: ti.i32) -> ti.i32:
+    """starts = exclusive prefix sum of counts (serial: n_rays is a few thousand); rays that do
+    not fit in `capacity` are cut short. Returns the number of samples."""
+    total = 0
+    ti.loop_config(serialize=True)
+    for r in range(n_rays):
+        starts[r] = total
+        c = ti.min(counts[r], capacity - total)
+        counts[r] = c
+        total += c
+    return total
+
+
+@ti.kernel
+def march_write(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
+                box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
+                starts: ti.types.ndarray(), counts: ti.types.ndarray(), points: ti.types.ndarray(),
+                sample_dirs: ti.types.ndarray(), delta: ti.types.ndarray(), ts: ti.types.ndarray(), n_rays: ti.i32):
+    for r in range(n_rays):
+        o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
+        d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
+        span = box_span(o, d, box_min, box_max)
+        s = starts[r]
+        end = s + counts[r]
+        t = span[0] + jitter[r] * step
+        extent = box_max - box_min
+        while t < span[1] and s < end:
+            p = o + t * d
+            if occupied(occupancy, p, box_min, box_max) != 0:
+                u = (p - box_min) / extent
+                for k in ti.static(range(3)):
+                    points[s, k] = ti.math.clamp(u[k], 0.0, 1.0)
+                    sample_dirs[s, k] = d[k]
+                delta[s] = step
+                ts[s] = t
+                s += 1
+            t += step

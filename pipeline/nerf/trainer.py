@@ -1,0 +1,236 @@
+"""NeRF training on the host: data on the device, one training step, occupancy updates and
+rendering of whole views, all through the kernels in kernels/nerf/.
+
+World units are the dataset's (metres for our scenes): sigma is per metre and the occupancy
+threshold is stated per metre too, below the depth stage's m so glass is never culled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from kernels.nerf import adam, envmap, march, occupancy, rays, render
+from pipeline.nerf.field import FieldConfig, NerfField
+
+
+@dataclass
+class TrainConfig:
+    iterations: int = 1000
+    target_samples: int = 1 << 16
+    """Samples per step; the number of rays adapts to keep it."""
+    max_rays: int = 8192
+    lr: float = 1e-2
+    step_size: float = 0.0015
+    """Marching step, world units (1.5 mm)."""
+    occupancy_resolution: int = 64
+    occupancy_every: int = 16
+    occupancy_warmup: int = 256
+    occupancy_decay: float = 0.95
+    occupancy_threshold: float = 5.0
+    """A cell is occupied when its density exceeds this (per world unit); keep it below m."""
+    env_height: int = 16
+    env_width: int = 32
+    t_stop: float = 1e-4
+    density_clamp: float = 15.0
+    l2: float = 1e-6
+    seed: int = 0
+
+
+@dataclass
+class Views:
+    """Images (n, h, w, 3) float32 in [0, 1], camera-to-world (n, 4, 4), intrinsics (n, 4)."""
+
+    images: np.ndarray
+    c2w: np.ndarray
+    intrinsics: np.ndarray
+
+
+def _nd(values: np.ndarray, dtype=ti.f32) -> ti.Ndarray:
+    a = ti.ndarray(dtype, shape=values.shape)
+    a.from_numpy(values.astype(np.float32 if dtype == ti.f32 else (np.int32 if dtype == ti.i32 else np.uint8)))
+    return a
+
+
+class Trainer:
+    def __init__(self, field_cfg: FieldConfig, cfg: TrainConfig, train: Views, box: np.ndarray):
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        self.box = np.asarray(box, np.float64)
+        self.box_min = ti.math.vec3(*self.box[0])
+        self.box_max = ti.math.vec3(*self.box[1])
+        self.capacity = cfg.target_samples * 2
+        self.field = NerfField(field_cfg, self.capacity, ti.f32, cfg.seed)
+        self.env = _nd(np.full((cfg.env_height, cfg.env_width, 3), 0.5, np.float32))
+        self.env_grad = _nd(np.zeros((cfg.env_height, cfg.env_width, 3), np.float32))
+        self.params = dict(self.field.params, env=self.env)
+        self.grads = dict(self.field.grads, env=self.env_grad)
+        self.moments = {k: (_nd(np.zeros(p.shape, np.float32)), _nd(np.zeros(p.shape, np.float32)))
+                        for k, p in self.params.items()}
+        self.train = train
+        self.images = _nd(train.images)
+        self.c2w = _nd(train.c2w)
+        self.intrinsics = _nd(train.intrinsics)
+        self.n_pixels = train.images.shape[1] * train.images.shape[2]
+        g = cfg.occupancy_resolution
+        self.density_grid = _nd(np.zeros((g, g, g), np.float32))
+        self.occupancy = ti.ndarray(ti.u8, shape=(g, g, g))
+        self.occupancy.fill(1)
+        self.occupied_fraction = 1.0
+        self.max_per_ray = int(math.ceil(np.linalg.norm(self.box[1] - self.box[0]) / cfg.step_size)) + 1
+        self.n_rays = min(cfg.max_rays, 1024)
+        r = cfg.max_rays
+        self._ray_buffers(r)
+        s = self.capacity
+        self.points = _nd(np.zeros((s, 3), np.float32))
+        self.sdirs = _nd(np.zeros((s, 3), np.float32))
+        self.delta = _nd(np.zeros(s, np.float32))
+        self.ts = _nd(np.zeros(s, np.float32))
+        self.g_sigma = _nd(np.zeros(s, np.float32))
+        self.g_rgb = _nd(np.zeros((s, 3), np.float32))
+        self.step_count = 0
+
+    def _ray_buffers(self, r: int) -> None:
+        self.pixels = ti.ndarray(ti.i32, shape=(r, 2))
+        self.origins = _nd(np.zeros((r, 3), np.float32))
+        self.dirs = _nd(np.zeros((r, 3), np.float32))
+        self.target = _nd(np.zeros((r, 3), np.float32))
+        self.jitter = _nd(np.zeros(r, np.float32))
+        self.counts = ti.ndarray(ti.i32, shape=(r,))
+        self.starts = ti.ndarray(ti.i32, shape=(r,))
+        self.bg = _nd(np.zeros((r, 3), np.float32))
+        self.out_rgb = _nd(np.zeros((r, 3), np.float32))
+        self.out_depth = _nd(np.zeros(r, np.float32))
+        self.out_opacity = _nd(np.zeros(r, np.float32))
+        self.g_out = _nd(np.zeros((r, 3), np.float32))
+        self.g_bg = _nd(np.zeros((r, 3), np.float32))
+
+    # -- training ---------------------------------------------------------------------------
+
+    def lr_at(self, it: int) -> float:
+        frac = it / max(self.cfg.iterations, 1)
+        return self.cfg.lr * (1.0 if frac < 0.6 else 0.33 if frac < 0.85 else 0.1)
+
+    def step(self) -> tuple[float, int]:
+        """One training step on random pixels of random training images; (loss, samples)."""
+        cfg = self.cfg
+        self.step_count += 1
+        it = self.step_count
+        n_rays = self.n_rays
+        n_img = self.train.images.shape[0]
+        pix = np.stack([self.rng.integers(0, n_img, n_rays), self.rng.integers(0, self.n_pixels, n_rays)], 1)
+        self.pixels.from_numpy(np.pad(pix, ((0, self.cfg.max_rays - n_rays), (0, 0))).astype(np.int32))
+        self.jitter.from_numpy(np.pad(self.rng.random(n_rays), (0, self.cfg.max_rays - n_rays)).astype(np.float32))
+        rays.pixel_rays(self.images, self.c2w, self.intrinsics, self.pixels, self.origins, self.dirs, self.target, n_rays)
+        n_samples = self._march(n_rays)
+        f = self.field
+        sigma, rgb = f.forward(self.points, self.sdirs, n_samples)
+        envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
+        render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg, self.out_rgb,
+                                 self.out_depth, self.out_opacity, n_rays, cfg.t_stop)
+        loss = render.mse_loss(self.out_rgb, self.target, self.g_out, n_rays)
+        if not math.isfinite(loss):
+            raise FloatingPointError(f"the loss is {loss} at step {it}")
+        render.composite_backward(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.out_rgb, self.g_out,
+                                  self.g_sigma, self.g_rgb, self.g_bg, n_rays, cfg.t_stop)
+        for g in self.grads.values():
+            g.fill(0)
+        f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp)
+        envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
+        lr = self.lr_at(it)
+        for name, p in self.params.items():
+            m, v = self.moments[name]
+            adam.adam_step(p, self.grads[name], m, v, lr, 0.9, 0.99, 1e-15, it,
+                           0.0 if name in ("table", "env") else cfg.l2, 1 if name == "table" else 0)
+        if it % cfg.occupancy_every == 0:
+            self.update_occupancy(warm=it < cfg.occupancy_warmup)
+        # Keep about target_samples samples per step.
+        if n_samples > 0:
+            scale = cfg.target_samples / n_samples
+            self.n_rays = int(np.clip(n_rays * min(max(scale, 0.5), 2.0), 256, cfg.max_rays))
+        return loss, n_samples
+
+    def _march(self, n_rays: int) -> int:
+        march.march_count(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy, self.cfg.step_size,
+                          self.jitter, self.counts, n_rays, self.max_per_ray)
+        n = march.exclusive_scan(self.counts, self.starts, n_rays, self.capacity)
+        march.march_write(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy, self.cfg.step_size,
+                          self.jitter, self.starts, self.counts, self.points, self.sdirs, self.delta, self.ts, n_rays)
+        return n
+
+    def update_occupancy(self, warm: bool = False) -> None:
+        """Refresh every cell's density from the field (at a random point in it) and the bitfield;
+        while `warm`, every cell stays occupied."""
+        cfg = self.cfg
+        g = cfg.occupancy_resolution
+        cells = g ** 3
+        chunk = self.capacity
+        for first in range(0, cells, chunk):
+            count = min(chunk, cells - first)
+            offsets = _nd(self.rng.random((count, 3)).astype(np.float32))
+            occupancy.cell_points(offsets, first, count, g, self.points)
+            sigma = self.field.sigma_only(self.points, count)
+            occupancy.update_density(self.density_grid, sigma, first, count, g, cfg.occupancy_decay)
+        if warm:
+            return
+        # As Instant-NGP: early on, when no density has grown yet, the mean keeps the grid from
+        # emptying; later the fixed threshold (below the depth threshold m) decides.
+        threshold = min(occupancy.grid_mean(self.density_grid), cfg.occupancy_threshold)
+        occupied = occupancy.binarize(self.density_grid, self.occupancy, threshold)
+        self.occupied_fraction = occupied / cells
+
+    # -- rendering ----------------------------------------------------------------------------
+
+    def render_view(self, c2w: np.ndarray, intr: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb (h, w, 3), expected distance along the ray (h, w), opacity (h, w)) of a camera."""
+        n = width * height
+        rows, cols = np.divmod(np.arange(n), width)
+        x = (cols + 0.5 - intr[2]) / intr[0]
+        y = -(rows + 0.5 - intr[3]) / intr[1]
+        d = np.stack([x, y, -np.ones_like(x)], 1) @ c2w[:3, :3].T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        o = np.broadcast_to(c2w[:3, 3], d.shape)
+        out = np.zeros((n, 5), np.float32)
+        r = self.cfg.max_rays
+        for first in range(0, n, r):
+            k = min(r, n - first)
+            self.origins.from_numpy(np.pad(o[first:first + k], ((0, r - k), (0, 0))).astype(np.float32))
+            self.dirs.from_numpy(np.pad(d[first:first + k], ((0, r - k), (0, 0))).astype(np.float32))
+            self.jitter.from_numpy(np.full(r, 0.5, np.float32))
+            march.march_count(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy, self.cfg.step_size,
+                              self.jitter, self.counts, k, self.max_per_ray)
+            counts = self.counts.to_numpy()[:k]
+            # Split into groups of rays whose samples fit the buffers.
+            edges = [0]
+            total = 0
+            for i, c in enumerate(counts):
+                if total + c > self.capacity:
+                    edges.append(i)
+                    total = 0
+                total += c
+            edges.append(k)
+            for a, b in zip(edges[:-1], edges[1:]):
+                m = b - a
+                self.origins.from_numpy(np.pad(o[first + a:first + b], ((0, r - m), (0, 0))).astype(np.float32))
+                self.dirs.from_numpy(np.pad(d[first + a:first + b], ((0, r - m), (0, 0))).astype(np.float32))
+                ns = self._march(m)
+                sigma, rgb = self.field.forward(self.points, self.sdirs, ns)
+                envmap.env_forward(self.dirs, self.env, self.bg, m)
+                render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg,
+                                         self.out_rgb, self.out_depth, self.out_opacity, m, self.cfg.t_stop)
+                out[first + a:first + b, :3] = self.out_rgb.to_numpy()[:m]
+                out[first + a:first + b, 3] = self.out_depth.to_numpy()[:m]
+                out[first + a:first + b, 4] = self.out_opacity.to_numpy()[:m]
+        out = out.reshape(height, width, 5)
+        return out[..., :3], out[..., 3], out[..., 4]
+
+    def state(self) -> dict[str, np.ndarray]:
+        s = {f"field/{k}": v for k, v in self.field.state().items()}
+        s["env"] = self.env.to_numpy()
+        s["occupancy"] = self.occupancy.to_numpy()
+        s["density_grid"] = self.density_grid.to_numpy()
+        s["box"] = self.box
+        return s

@@ -1,0 +1,235 @@
+"""An Instant-NGP-style NeRF trained with handwritten Taichi kernels (no autograd framework).
+
+Reads a dataset (transforms_train.json, transforms_test.json, images) from its input stage;
+writes model.npz (every parameter, the occupancy grid, the scene box, the configuration),
+metrics.json (loss curve, train and test PSNR, samples per second), checkpoints/model_NNNNN.npz
+at the iterations asked for, and test-view renders under test/.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import UserError
+
+
+@dataclass
+class Params:
+    iterations: int = 1000
+    """Training steps."""
+    target_samples: int = 65536
+    """Samples per step; the rays per step adapt to it."""
+    lr: float = 0.01
+    """Adam learning rate (decayed by 3x at 60 % and 10x at 85 % of training)."""
+    step_size: float = 0.0015
+    """Ray-marching step in world units (metres): fine enough for millimetre depth."""
+    levels: int = 8
+    """Hash-grid levels (Instant-NGP uses 16 on a GPU)."""
+    log2_table: int = 15
+    """log2 of the hash-table entries per level (Instant-NGP: 19)."""
+    base_resolution: int = 16
+    """Coarsest grid resolution."""
+    max_resolution: int = 512
+    """Finest grid resolution over the scene box."""
+    hidden: int = 32
+    """Hidden-layer width of both networks (Instant-NGP: 64)."""
+    occupancy_resolution: int = 64
+    """Cells per side of the occupancy grid."""
+    occupancy_threshold: float = 5.0
+    """Density per metre above which a cell is marched through; must stay below the depth
+    threshold m (15 per metre), or glass is skipped as empty."""
+    occupancy_warmup: int = 64
+    """Steps before empty space is skipped."""
+    checkpoints: list[int] = field(default_factory=list)
+    """Iterations at which to save checkpoints/model_NNNNN.npz as well."""
+    preview_every: int = 100
+    """Log a preview of a held-out view to Rerun every this many steps (0: never)."""
+    test_views: int = 0
+    """Held-out views to evaluate at the end (0: all)."""
+
+
+def run(ctx, p: Params) -> None:
+    import taichi as ti
+
+    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+
+    if not ctx.input_names:
+        raise UserError("train: needs an input stage with transforms_train.json (a scene or calibrate stage)")
+    data = ctx.input(ctx.input_names[0])
+    if p.occupancy_threshold >= 15.0:
+        raise UserError("train: occupancy_threshold must stay below the depth threshold m = 15 per metre")
+    arch = _init_taichi(ti, ctx.device, ctx.seed)
+    train, doc, _ = _load_views(data / "transforms_train.json")
+    box = np.asarray(doc.get("aabb") or [], dtype=np.float64)
+    if box.shape != (2, 3) or np.any(box[1] <= box[0]):
+        raise UserError(f"train: {data / 'transforms_train.json'} has no usable 'aabb' (the scene box)")
+    test, _, test_cams = _load_views(data / "transforms_test.json") if (data / "transforms_test.json").exists() \
+        else (None, None, [])
+
+    fcfg = FieldConfig(p.levels, 2, p.log2_table, p.base_resolution, p.max_resolution, p.hidden)
+    tcfg = TrainConfig(iterations=p.iterations, target_samples=p.target_samples, lr=p.lr, step_size=p.step_size,
+                       occupancy_resolution=p.occupancy_resolution, occupancy_threshold=p.occupancy_threshold,
+                       occupancy_warmup=p.occupancy_warmup, seed=ctx.seed)
+    started = time.perf_counter()
+    trainer = Trainer(fcfg, tcfg, train, box)
+    setup = time.perf_counter() - started
+    (ctx.out / "checkpoints").mkdir()
+    curve, samples_total = [], 0
+    t0 = time.perf_counter()
+    with ctx.progress(p.iterations, "training") as bar:
+        for it in range(1, p.iterations + 1):
+            try:
+                loss, n = trainer.step()
+            except FloatingPointError as e:
+                raise UserError(f"train: diverged: {e}") from None
+            samples_total += n
+            if it % 10 == 0 or it == 1:
+                curve.append([it, loss])
+                ctx.log.set_time("iteration", it)
+                ctx.log.scalar("loss", loss)
+                ctx.log.scalar("psnr_train", -10 * math.log10(max(loss, 1e-12)))
+            if it % 100 == 0:
+                _check_finite(trainer, it)
+            if it in p.checkpoints:
+                np.savez(ctx.out / "checkpoints" / f"model_{it:05d}.npz", **_model(trainer, fcfg, tcfg, it))
+            if p.preview_every and it % p.preview_every == 0 and test is not None and ctx.log.enabled:
+                _preview(ctx, trainer, test, test_cams, it)
+            bar.advance()
+    train_seconds = time.perf_counter() - t0
+    np.savez(ctx.out / "model.npz", **_model(trainer, fcfg, tcfg, p.iterations))
+    ctx.timings.update({"setup and compile": setup, "training": train_seconds})
+
+    metrics = {"iterations": p.iterations, "loss_curve": curve, "final_loss": curve[-1][1],
+               "psnr_train": -10 * math.log10(max(curve[-1][1], 1e-12)), "device": arch,
+               "parameters": trainer.field.n_params, "samples_per_step_target": p.target_samples}
+    ctx.timings["samples per second"] = samples_total / max(train_seconds, 1e-9)
+    if test is not None:
+        metrics.update(_evaluate(ctx, trainer, test, test_cams, p.test_views, data))
+    ctx.write_metrics(metrics)
+
+
+def _init_taichi(ti, device: str, seed: int) -> str:
+    arch = {"cpu": ti.cpu, "cuda": ti.cuda}.get(device, ti.gpu if device == "auto" else ti.cpu)
+    ti.init(arch=arch, offline_cache=True, random_seed=seed, log_level=ti.ERROR,
+            device_memory_fraction=0.7 if arch != ti.cpu else 0.0)
+    actual = ti.lang.impl.current_cfg().arch
+    if device == "cuda" and actual != ti.cuda:
+        raise UserError("train: device = 'cuda' was asked for, but Taichi found no CUDA device")
+    return str(actual).split(".")[-1]
+
+
+def _load_views(path: Path):
+    import cv2
+
+    from pipeline.formats.transforms import read_transforms
+    from pipeline.nerf.trainer import Views
+
+    cams, files, doc = read_transforms(path)
+    if not cams:
+        raise UserError(f"train: {path} lists no frames")
+    images = []
+    for cam, f in zip(cams, files):
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if img is None:
+            raise UserError(f"train: {f}: unreadable image")
+        if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+            raise UserError(f"train: {f} is {img.shape[1]}x{img.shape[0]} but its camera in {path.name} is "
+                            f"{cam.width}x{cam.height}")
+        images.append(img[..., ::-1])
+    if len({im.shape for im in images}) != 1:
+        raise UserError(f"train: the images of {path} differ in size")
+    views = Views(np.stack(images).astype(np.float32) / 255.0, np.stack([c.c2w for c in cams]).astype(np.float32),
+                  np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32))
+    return views, doc, cams
+
+
+def _model(trainer, fcfg, tcfg, it: int) -> dict:
+    state = trainer.state()
+    state["config"] = np.array(json.dumps({"field": asdict(fcfg), "train": asdict(tcfg), "iteration": it,
+                                           "density": "sigma = exp(raw), per world unit (metres)"}))
+    return state
+
+
+def _check_finite(trainer, it: int) -> None:
+    for name, arr in trainer.params.items():
+        if not np.all(np.isfinite(arr.to_numpy())):
+            raise UserError(f"train: parameter {name} holds NaN or Inf at step {it}")
+
+
+def _preview(ctx, trainer, test, cams, it: int) -> None:
+    cam = cams[0]
+    scale = 4
+    w, h = max(cam.width // scale, 8), max(cam.height // scale, 8)
+    intr = np.array([cam.fx / scale, cam.fy / scale, cam.cx / scale, cam.cy / scale])
+    rgb, _, _ = trainer.render_view(cam.c2w, intr, w, h)
+    ctx.log.image("preview", (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
+
+
+def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
+    """PSNR on held-out views, and expected-depth error on opaque surfaces when the views are a
+    synthetic scene's (gt/ beside the images, found through the images' hard links)."""
+    import cv2
+
+    out = ctx.out / "test"
+    out.mkdir()
+    psnrs, depth_errors = [], []
+    gt = _ground_truth_index(data)
+    chosen = range(len(cams)) if not limit else range(min(limit, len(cams)))
+    for k in chosen:
+        cam = cams[k]
+        rgb, dist, opacity = trainer.render_view(cam.c2w, np.array([cam.fx, cam.fy, cam.cx, cam.cy]), cam.width, cam.height)
+        mse = float(((np.clip(rgb, 0, 1) - test.images[k]) ** 2).mean())
+        psnrs.append(-10 * math.log10(max(mse, 1e-12)))
+        cv2.imwrite(str(out / f"{k:03d}.png"), (np.clip(rgb, 0, 1)[..., ::-1] * 255).round().astype(np.uint8))
+        ctx.log.set_time("test_view", k)
+        ctx.log.image("test/render", (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
+        truth = gt.get(k)
+        if truth is not None:
+            first, opaque, mask = truth
+            rows, cols = np.mgrid[0:cam.height, 0:cam.width]
+            d = np.stack([(cols + 0.5 - cam.cx) / cam.fx, -(rows + 0.5 - cam.cy) / cam.fy,
+                          -np.ones_like(rows, float)], -1)
+            # Expected distance given that the ray ended in the box (D / A), then z-depth.
+            z = dist / np.maximum(opacity, 1e-6) / np.linalg.norm(d, axis=-1)
+            sel = np.isfinite(opaque) & (first == opaque) & (opacity > 0.5)
+            if sel.any():
+                depth_errors.append(np.abs(z[sel] - opaque[sel]))
+    metrics = {"psnr_test": float(np.mean(psnrs)), "psnr_test_per_view": psnrs}
+    if depth_errors:
+        e = np.concatenate(depth_errors)
+        metrics["expected_depth_error_opaque_median_mm"] = float(1000 * np.median(e))
+    return metrics
+
+
+def _ground_truth_index(data: Path) -> dict:
+    """Test view k -> (first-surface depth, opaque depth, mask) from the synthetic scene behind
+    these images: our own folder's gt/, or the scene a calibrate stage hard-linked them from."""
+    from pipeline.formats.transforms import read_transforms
+
+    _, files, _ = read_transforms(data / "transforms_test.json")
+    found = {}
+    for k, f in enumerate(files):
+        src = Path(os.path.realpath(f))
+        if not (src.parent.parent / "gt").is_dir():
+            report = data / "report.json"
+            if report.exists():
+                written = {w["image"]: w["source"] for w in json.loads(report.read_text()).get("written", [])}
+                rel = f.relative_to(data).as_posix() if f.is_relative_to(data) else None
+                if rel in written:
+                    src = Path(os.path.realpath(written[rel]))
+        gt = src.parent.parent / "gt"
+        stem = src.stem
+        if (gt / "depth" / f"{stem}.npy").exists():
+            import cv2
+
+            found[k] = (np.load(gt / "depth" / f"{stem}.npy"), np.load(gt / "depth_opaque" / f"{stem}.npy"),
+                        cv2.imread(str(gt / "mask" / f"{stem}.png"), cv2.IMREAD_UNCHANGED))
+    return found

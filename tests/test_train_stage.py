@@ -1,0 +1,82 @@
+"""The train stage end to end on a tiny scene: it learns, writes its model and metrics, and
+refuses bad data before training."""
+
+import json
+
+import cv2
+import numpy as np
+
+STAGES = """
+[pipeline]
+name = "t"
+device = "cpu"
+
+[stages.scene]
+kind = "scene"
+objects = [{ shape = "tumbler" }]
+layout = "singulated"
+spp = 1
+[stages.scene.sensor]
+enabled = false
+[stages.scene.cameras]
+width = 64
+height = 48
+elevations = [35.0, 60.0]
+per_ring = [10, 6]
+test_every = 8
+
+[stages.train]
+kind = "train"
+inputs = ["scene"]
+iterations = 300
+target_samples = 8192
+levels = 4
+log2_table = 12
+max_resolution = 128
+hidden = 16
+occupancy_resolution = 32
+occupancy_warmup = 32
+checkpoints = [50]
+"""
+
+
+def test_train_learns_and_writes_model_and_metrics(project):
+    project.stages(STAGES)
+    code, _, err = project.cli("run")
+    assert code == 0, err
+    art = project.root / "outputs" / "t" / "train"
+    metrics = json.loads((art / "metrics.json").read_text())
+    curve = metrics["loss_curve"]
+    assert curve[0][0] == 1 and curve[-1][0] == 300
+    first, last = np.mean([l for _, l in curve[:2]]), np.mean([l for _, l in curve[-3:]])
+    assert last < 0.5 * first  # it learns
+    assert metrics["psnr_test"] > 14 and len(metrics["psnr_test_per_view"]) == 2
+    assert np.isfinite(metrics["expected_depth_error_opaque_median_mm"])
+    model = np.load(art / "model.npz")
+    assert model["field/table"].shape == (4, 4096, 2) and np.all(np.isfinite(model["field/density_w1"]))
+    assert json.loads(str(model["config"]))["iteration"] == 300
+    assert (art / "checkpoints" / "model_00050.npz").exists()
+    assert cv2.imread(str(art / "test" / "000.png")).shape == (48, 64, 3)
+    from rerun.chunk import RrdReader
+
+    entities = {l.split()[0] for l in RrdReader(project.root / "outputs" / "t.rrd").stream().collect().summary().splitlines()}
+    assert {"/train/loss", "/train/psnr_train", "/train/preview", "/train/test/render"} <= entities
+
+
+def test_images_that_do_not_match_their_cameras_are_refused(project):
+    project.stages(STAGES)
+    assert project.cli("run", "--rerun", "off", "--until", "scene")[0] == 0
+    scene = project.root / "outputs" / "t" / "scene"
+    bad = project.root / "bad"
+    bad.mkdir()
+    doc = json.loads((scene / "transforms_train.json").read_text())
+    for f in doc["frames"]:
+        img = cv2.imread(str(scene / f["file_path"]))
+        (bad / f["file_path"]).parent.mkdir(exist_ok=True)
+        cv2.imwrite(str(bad / f["file_path"]), cv2.resize(img, (32, 24)) if f is doc["frames"][1] else img)
+    (bad / "transforms_train.json").write_text(json.dumps(doc))
+    project.stages(STAGES.replace('inputs = ["scene"]', 'inputs = ["data"]') +
+                   f'\n[stages.data]\nkind = "calibrate"\nmethod = "known"\ndataset = "{bad}"\nmin_views = 1\n')
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 1 and "Traceback" not in err
+    assert "image is 32x24, its camera 64x48" in (project.root / "outputs" / "t" / "data" / "report.json").read_text()
