@@ -22,6 +22,20 @@ def vertex_index(c: ti.math.ivec3, res: ti.i32, size: ti.i32) -> ti.i32:
     return idx
 
 
+@ti.func
+def corner_weight(frac, corner: ti.template()):
+    """Trilinear weight of cell corner `corner` (bits: x, y, z) at position `frac` in the cell."""
+    w = 1.0
+    for d in ti.static(range(3)):
+        w *= frac[d] if (corner >> d) & 1 == 1 else 1.0 - frac[d]
+    return w
+
+
+@ti.func
+def corner_offset(corner: ti.template()):
+    return ti.math.ivec3(corner & 1, (corner >> 1) & 1, (corner >> 2) & 1)
+
+
 @ti.kernel
 def encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolution: ti.types.ndarray(),
                    features: ti.types.ndarray(), n: ti.i32):
@@ -35,11 +49,8 @@ def encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolu
         for f in range(width):
             features[i, l * width + f] = 0.0
         for corner in ti.static(range(8)):
-            off = ti.math.ivec3(corner & 1, (corner >> 1) & 1, (corner >> 2) & 1)
-            w = 1.0
-            for d in ti.static(range(3)):
-                w *= frac[d] if off[d] == 1 else 1.0 - frac[d]
-            idx = vertex_index(base + off, res, size)
+            w = corner_weight(frac, corner)
+            idx = vertex_index(base + corner_offset(corner), res, size)
             for f in range(width):
                 features[i, l * width + f] = features[i, l * width + f] + w * table[l, idx, f]
 
@@ -55,11 +66,8 @@ def encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray(
         base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
         frac = p - base
         for corner in ti.static(range(8)):
-            off = ti.math.ivec3(corner & 1, (corner >> 1) & 1, (corner >> 2) & 1)
-            w = 1.0
-            for d in ti.static(range(3)):
-                w *= frac[d] if off[d] == 1 else 1.0 - frac[d]
-            idx = vertex_index(base + off, res, size)
+            w = corner_weight(frac, corner)
+            idx = vertex_index(base + corner_offset(corner), res, size)
             for f in range(width):
                 g = grad_features[i, l * width + f]
                 if g != 0.0:

@@ -120,7 +120,10 @@ class Params:
     cameras: CameraRig = field(default_factory=CameraRig)
     """The training and test cameras."""
     spp: int = 4
-    """Samples per pixel (stratified)."""
+    """Samples per pixel (stratified) of the training views."""
+    test_spp: int = 16
+    """Samples per pixel of the held-out test views: less render noise, so that a NeRF's
+    test PSNR measures the NeRF rather than the noise of 4-sample renders."""
     max_bounces: int = 8
     """Interfaces and bounces a path may take (glass needs at least 4 to be seen through)."""
     light_samples: int = 4
@@ -167,8 +170,8 @@ def run(ctx, p: Params) -> None:
     thumbs = []
 
     def render(i: int) -> np.ndarray:
-        return renderer.render(cameras[i], p.spp, p.max_bounces, light_samples=p.light_samples,
-                               seed=_view_seed(ctx.seed, i))
+        return renderer.render(cameras[i], p.test_spp if i in test else p.spp, p.max_bounces,
+                               light_samples=p.light_samples, seed=_view_seed(ctx.seed, i))
 
     # Warp's CPU kernels run on one core and release the GIL: one thread per core renders
     # views side by side (bit-identical to rendering them in turn).
@@ -217,7 +220,7 @@ def run(ctx, p: Params) -> None:
     ctx.timings["render views"] = render_seconds
     ctx.timings["per view"] = render_seconds / max(len(cameras), 1)
     ctx.write_metrics({"views": len(cameras), "train_views": len(train), "test_views": len(test),
-                       "width": p.cameras.width, "height": p.cameras.height, "spp": p.spp,
+                       "width": p.cameras.width, "height": p.cameras.height, "spp": p.spp, "test_spp": p.test_spp,
                        "device": renderer.device, "objects": [o.name for o in objects],
                        "sensor_hole_fraction_on_objects": sensor_holes})
 
@@ -250,8 +253,8 @@ def _check(p: Params) -> None:
                             f"({', '.join(sorted(LIBRARY))}) nor \"file\"")
         if len(o.color) != 3:
             raise UserError(f"scene: objects[{i}].color needs 3 values")
-    if p.spp < 1 or p.max_bounces < 1:
-        raise UserError("scene: spp and max_bounces must be at least 1")
+    if p.spp < 1 or p.test_spp < 1 or p.max_bounces < 1:
+        raise UserError("scene: spp, test_spp and max_bounces must be at least 1")
     c = p.cameras
     if c.width < 8 or c.height < 8:
         raise UserError("scene: cameras.width and cameras.height must be at least 8")
