@@ -1,0 +1,38 @@
+"""Pack a scene stage's dataset into one compressed .npz for a machine without OpenCV (the lent
+GPU machine): train and test images (uint8), cameras, the scene box, and the test views'
+ground-truth depth and masks.
+
+    python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from pipeline.formats.transforms import read_transforms  # noqa: E402
+
+
+def main(src: str, dst: str) -> None:
+    root = Path(src)
+    out = {}
+    for split in ("train", "test"):
+        cams, files, doc = read_transforms(root / f"transforms_{split}.json")
+        out[f"{split}_images"] = np.stack([cv2.imread(str(f))[..., ::-1] for f in files])
+        out[f"{split}_c2w"] = np.stack([c.c2w for c in cams]).astype(np.float32)
+        out[f"{split}_intrinsics"] = np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32)
+        out["aabb"] = np.asarray(doc["aabb"], np.float32)
+        if split == "test":
+            out["test_depth_first"] = np.stack([np.load(root / "gt" / "depth" / f"{f.stem}.npy") for f in files])
+            out["test_depth_opaque"] = np.stack([np.load(root / "gt" / "depth_opaque" / f"{f.stem}.npy") for f in files])
+    Path(dst).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(dst, **out)
+    print(dst, f"{Path(dst).stat().st_size / 2**20:.1f} MiB")
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:3])
