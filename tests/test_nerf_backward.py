@@ -105,8 +105,9 @@ def test_linear_layer_backward(relu):
     gy = nd(weights.copy())
     if relu:
         mlp.relu_backward(y, gy, n)
-    gx, gw = zeros((n, k)), zeros((j, k))
-    mlp.linear_backward_input(gy, nd(w), gx, n)
+    gx, gw, wt = zeros((n, k)), zeros((j, k)), zeros((k, j))
+    mlp.transpose(nd(w), wt)
+    mlp.linear_forward(gy, wt, gx, n, 0)  # the input gradient: dy W
     mlp.linear_backward_weight(gy, nd(x), gw, zeros((j * 3 * k,)), n, 3)
     assert rel_error(gx.to_numpy(), finite_difference(loss_x, x.copy())) < TOL
     assert rel_error(gw.to_numpy(), finite_difference(loss_w, w.copy())) < TOL

@@ -1,6 +1,7 @@
 """Multiresolution hash encoding (Instant-NGP): forward gather and backward scatter.
 
-Shapes: points (n, 3) in [0, 1]^3 (the scene box, normalised); table (L, T, F); resolution (L,)
+Shapes: points (n, 3) in [0, 1]^3 (the scene box, normalised); table (L, T, F) with T a power of
+two; resolution (L,)
 int32, the number of cells per side at each level; features (n, L * F), level-major.
 A level whose (res + 1)^3 vertices fit in T is indexed densely, others through the spatial hash
 with the paper's primes (1, 2654435761, 805459861). The 8 cell corners are unrolled; the levels
@@ -18,7 +19,7 @@ def vertex_index(c: ti.math.ivec3, res: ti.i32, size: ti.i32) -> ti.i32:
         idx = c[0] + side * (c[1] + side * c[2])
     else:
         h = ti.u32(c[0]) ^ (ti.u32(c[1]) * ti.u32(2654435761)) ^ (ti.u32(c[2]) * ti.u32(805459861))
-        idx = ti.i32(h % ti.u32(size))
+        idx = ti.i32(h & ti.u32(size - 1))  # table sizes are powers of two: a mask, not a division
     return idx
 
 

@@ -1,4 +1,5 @@
-"""Fully connected layers without bias: forward, input gradient and weight gradient.
+"""Fully connected layers without bias: forward, weight gradient, and the transpose through
+which the input gradient runs as a forward pass (dx = dy W = linear_forward(dy, W^T)).
 
 Shapes: x (n, k), w (j, k), y (n, j). The weight gradient sums over samples in `chunks` slices
 in parallel and adds each slice's partial sum once (per-sample atomics on every weight are the
@@ -26,16 +27,6 @@ def relu_backward(y: ti.types.ndarray(), grad_y: ti.types.ndarray(), n: ti.i32):
     for i, j in ti.ndrange(n, y.shape[1]):
         if y[i, j] <= 0.0:
             grad_y[i, j] = 0.0
-
-
-@ti.kernel
-def linear_backward_input(grad_y: ti.types.ndarray(), w: ti.types.ndarray(), grad_x: ti.types.ndarray(), n: ti.i32):
-    outs, ins = w.shape[0], w.shape[1]
-    for i, k in ti.ndrange(n, ins):
-        s = 0.0
-        for j in range(outs):
-            s += w[j, k] * grad_y[i, j]
-        grad_x[i, k] = s
 
 
 @ti.kernel
@@ -72,3 +63,11 @@ def copy_columns(src: ti.types.ndarray(), dst: ti.types.ndarray(), src_col: ti.i
     """dst[:, dst_col:dst_col + width] = src[:, src_col:src_col + width] (concatenating layer inputs)."""
     for i, k in ti.ndrange(n, width):
         dst[i, dst_col + k] = src[i, src_col + k]
+
+
+@ti.kernel
+def transpose(w: ti.types.ndarray(), wt: ti.types.ndarray()):
+    """wt = w^T, so the input gradient dx = dy W runs as linear_forward(dy, W^T) with rows of
+    both operands read contiguously."""
+    for j, k in ti.ndrange(w.shape[0], w.shape[1]):
+        wt[k, j] = w[j, k]
