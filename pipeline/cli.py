@@ -268,9 +268,7 @@ def cmd_clean(args) -> int:
 
 
 def cmd_kinds(args) -> int:
-    import dataclasses
-
-    from pipeline import graph as G, params as P
+    from pipeline import graph as G
 
     names = [args.kind] if args.kind else G.known_kinds()
     if not names:

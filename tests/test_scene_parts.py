@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.cameras import Camera, look_at, phoxi_s
+from pipeline.cameras import look_at, phoxi_s
 from pipeline.scenes import board as B, lights as L, objects as O, placement, rigs
 from pipeline.scenes.renderer import PlacedObject, SceneRenderer, srgb8
 

@@ -141,7 +141,7 @@ class NerfField:
     def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
                  density_clamp: float = 15.0) -> None:
         """Accumulate d loss / d params into self.grads, after forward() on the same samples."""
-        p, g = self.params, self.grads
+        g = self.grads
         chunks = max(1, min(self.chunks, n))
         sc = self.scratch
         act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)

@@ -146,7 +146,7 @@ def run(ctx, p: Params) -> None:
 
     from pipeline.cameras import Camera, intrinsics_from_fov, look_at, phoxi_s
     from pipeline.formats.transforms import write_transforms
-    from pipeline.scenes import board as B, lights as L, placement, rigs
+    from pipeline.scenes import board as B, lights as L, rigs
     from pipeline.scenes.contact_sheet import colorize_depth, contact_sheet
     from pipeline.scenes.renderer import SceneRenderer, SensorModel, srgb8
 

@@ -59,7 +59,7 @@ def run(ctx, p: Params) -> None:
     import taichi as ti
 
     from pipeline.nerf.field import FieldConfig
-    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+    from pipeline.nerf.trainer import TrainConfig, Trainer
 
     if not ctx.input_names:
         raise UserError("train: needs an input stage with transforms_train.json (a scene or calibrate stage)")
