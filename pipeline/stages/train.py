@@ -22,10 +22,11 @@ from pipeline.errors import UserError
 
 @dataclass
 class Params:
-    iterations: int = 1000
+    iterations: int = 3000
     """Training steps."""
-    target_samples: int = 65536
-    """Samples per step; the rays per step adapt to it."""
+    target_samples: int = 16384
+    """Samples per step; the rays per step adapt to it. On 2 CPU cores many small steps learn
+    faster than few large ones (see benchmarks/RESULTS.md); a GPU wants 2^18."""
     lr: float = 0.01
     """Adam learning rate (decayed by 3x at 60 % and 10x at 85 % of training)."""
     step_size: float = 0.0015
