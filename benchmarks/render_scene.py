@@ -3,7 +3,7 @@
     python benchmarks/render_scene.py [--repeats 3] [--device cpu|cuda]
 
 Runs the scene kind with its own defaults (the glassware clutter, 5 x 5 lights) except for 50 views
-(rings of 16, 16, 12 and 6 cameras), `--repeats` times with --force, and prints the median
+(rings of 16, 16, 12 and 6 cameras) all at 4 spp (test views too), `--repeats` times with --force, and prints the median
 of the stage's "render views" time (path tracing, ground truth and writing each view) and of
 the whole stage. The first run also pays for compiling the Warp kernels once (cached after).
 """
@@ -29,6 +29,7 @@ device = "{device}"
 
 [stages.scene]
 kind = "scene"
+test_spp = 4
 
 [stages.scene.cameras]
 per_ring = [16, 16, 12, 6]
