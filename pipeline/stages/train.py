@@ -33,12 +33,12 @@ class Params:
     """Ray-marching step in world units (metres): fine enough for millimetre depth."""
     levels: int = 8
     """Hash-grid levels (Instant-NGP uses 16 on a GPU)."""
-    log2_table: int = 15
+    log2_table: int = 16
     """log2 of the hash-table entries per level (Instant-NGP: 19)."""
     base_resolution: int = 16
     """Coarsest grid resolution."""
-    max_resolution: int = 512
-    """Finest grid resolution over the scene box."""
+    max_resolution: int = 1024
+    """Finest grid resolution over the scene box (0.8 mm cells over the default 0.8 m table)."""
     hidden: int = 32
     """Hidden-layer width of both networks (Instant-NGP: 64)."""
     occupancy_resolution: int = 64
