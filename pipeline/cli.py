@@ -146,7 +146,7 @@ def cmd_run(args) -> int:
     return 1 if report.failed or report.skipped else 0
 
 
-STATE_LABEL = {"fresh": "fresh", "stale": "stale", "pending": "waiting", "blocked": "blocked"}
+STATE_LABEL = {"fresh": "fresh", "stale": "stale", "pending": "waiting"}
 
 
 def _print_plan(graph, survey, selected) -> None:

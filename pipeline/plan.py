@@ -38,7 +38,7 @@ def library_versions() -> dict[str, str]:
 class Assessment:
     stage: Stage
     state: str
-    """'fresh', 'stale' (will run), 'pending' (an input will run first) or 'blocked'."""
+    """'fresh', 'stale' (will run) or 'pending' (an input is not known yet)."""
     key: str | None = None
     components: dict[str, Any] | None = None
     reasons: list[str] = field(default_factory=list)

@@ -49,6 +49,21 @@ def scale(x):
 '''
 
 
+def run_cli(root: Path, *args: str) -> tuple[int, str, str]:
+    """`pipeline ARGS` in-process from folder `root`; (exit code, stdout, stderr)."""
+    from pipeline import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    cwd = os.getcwd()
+    os.chdir(root)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = cli.main(list(args))
+    finally:
+        os.chdir(cwd)
+    return code, out.getvalue(), err.getvalue()
+
+
 class Project:
     """A folder with kinds/ (importable as `kinds`) and a stages.toml, run in-process."""
 
@@ -77,21 +92,13 @@ class Project:
 
     def cli(self, *args: str) -> tuple[int, str, str]:
         """Run `pipeline ARGS` in-process from the project folder; (exit code, stdout, stderr)."""
-        from pipeline import cli, codehash
+        from pipeline import codehash
 
         for name in [m for m in sys.modules if m == "kinds" or m.startswith("kinds.")]:
             del sys.modules[name]
         importlib.invalidate_caches()
         codehash._top_root.cache_clear()
-        out, err = io.StringIO(), io.StringIO()
-        cwd = os.getcwd()
-        os.chdir(self.root)
-        try:
-            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-                code = cli.main(list(args))
-        finally:
-            os.chdir(cwd)
-        return code, out.getvalue(), err.getvalue()
+        return run_cli(self.root, *args)
 
     def run(self, *args: str) -> list[str]:
         """`pipeline run --rerun off ARGS`; the stage instances that ran, in order."""

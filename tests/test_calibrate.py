@@ -1,8 +1,6 @@
 """The calibrate stage: poses from markers against ground truth, importers, round trips and
 bad input."""
 
-import contextlib
-import io
 import json
 import os
 import shutil
@@ -11,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import run_cli
 from pipeline.cameras import Camera, look_at
 from pipeline.formats import colmap
 from pipeline.formats.transforms import read_transforms, write_transforms
@@ -36,26 +35,12 @@ test_every = 5
 """
 
 
-def _cli(root, *args):
-    from pipeline import cli
-
-    out, err = io.StringIO(), io.StringIO()
-    cwd = os.getcwd()
-    os.chdir(root)
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            code = cli.main(list(args))
-    finally:
-        os.chdir(cwd)
-    return code, out.getvalue(), err.getvalue()
-
-
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     """The default glassware clutter on the board, 10 views at 640 x 480, rendered once."""
     root = tmp_path_factory.mktemp("scene")
     (root / "stages.toml").write_text(SCENE)
-    code, _, err = _cli(root, "run", "--rerun", "off")
+    code, _, err = run_cli(root, "run", "--rerun", "off")
     assert code == 0, err
     return (root / "outputs" / "s" / "scene").resolve()
 

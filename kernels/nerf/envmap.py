@@ -9,22 +9,21 @@ import taichi as ti
 
 @ti.func
 def texel_coords(dx: ti.f32, dy: ti.f32, dz: ti.f32, h: ti.i32, w: ti.i32):
+    """(left column, right column (wrapped), top row, weight of the right, weight of the bottom)."""
     u = (ti.atan2(dy, dx) / (2.0 * math.pi) + 0.5) * w - 0.5
     v = ti.acos(ti.math.clamp(dz, -1.0, 1.0)) / math.pi * h - 0.5
     v = ti.math.clamp(v, 0.0, h - 1.0)
     u0 = ti.floor(u)
     v0 = ti.min(ti.floor(v), h - 2.0)
-    return u0, v0, u - u0, v - v0
+    a = (ti.i32(u0) % w + w) % w
+    return a, (a + 1) % w, ti.i32(v0), u - u0, v - v0
 
 
 @ti.kernel
 def env_forward(dirs: ti.types.ndarray(), tex: ti.types.ndarray(), out: ti.types.ndarray(), n: ti.i32):
     h, w = tex.shape[0], tex.shape[1]
     for r in range(n):
-        u0, v0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
-        a = (ti.i32(u0) % w + w) % w
-        b = (a + 1) % w
-        i0 = ti.i32(v0)
+        a, b, i0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
         for ch in ti.static(range(3)):
             top = (1.0 - fu) * tex[i0, a, ch] + fu * tex[i0, b, ch]
             bot = (1.0 - fu) * tex[i0 + 1, a, ch] + fu * tex[i0 + 1, b, ch]
@@ -36,10 +35,7 @@ def env_backward(dirs: ti.types.ndarray(), grad_out: ti.types.ndarray(), grad_te
     """grad_tex += d loss / d tex."""
     h, w = grad_tex.shape[0], grad_tex.shape[1]
     for r in range(n):
-        u0, v0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
-        a = (ti.i32(u0) % w + w) % w
-        b = (a + 1) % w
-        i0 = ti.i32(v0)
+        a, b, i0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
         for ch in ti.static(range(3)):
             g = grad_out[r, ch]
             grad_tex[i0, a, ch] += (1.0 - fu) * (1.0 - fv) * g

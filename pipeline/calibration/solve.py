@@ -49,13 +49,14 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
     except (OSError, ValueError, KeyError) as e:
         raise UserError(f"calibrate: board {board_file}: {e}") from None
     detector = make_detector(board.dictionary)
-    images = [_read(v.path)[0] for v in views]
+    reads = [_read(v.path) for v in views]
+    images = [img for img, _ in reads]
     size = _expected_size(views, images)
     records = [{"file": str(v.path), "split": v.split} for v in views]
     detections: dict[int, Detection] = {}
     for i, (v, img) in enumerate(zip(views, images)):
         if img is None:
-            records[i]["reason"] = _read(v.path)[1]
+            records[i]["reason"] = reads[i][1]
         elif (img.shape[1], img.shape[0]) != size:
             records[i]["reason"] = f"image is {img.shape[1]}x{img.shape[0]}, the others {size[0]}x{size[1]}"
         else:
