@@ -31,6 +31,11 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, default=64)
     ap.add_argument("--samples", type=int, default=1 << 18)
     ap.add_argument("--iterations", type=int, default=20000, help="for the learning-rate schedule")
+    ap.add_argument("--max-rays", type=int, default=1 << 16)
+    ap.add_argument("--step", type=float, default=0.0015, help="marching step while training, metres")
+    ap.add_argument("--occupancy-resolution", type=int, default=128)
+    ap.add_argument("--warmup", type=int, default=256)
+    ap.add_argument("--save", help="write the final test renders (rgb, depth, opacity) to this .npz")
     args = ap.parse_args()
 
     import taichi as ti
@@ -46,8 +51,9 @@ def main() -> None:
     train = Views(d["train_images"].astype(np.float32) / 255, d["train_c2w"], d["train_intrinsics"])
     test_images = d["test_images"].astype(np.float32) / 255
     fcfg = FieldConfig(args.levels, 2, args.log2_table, 16, args.max_res, args.hidden)
-    tcfg = TrainConfig(iterations=args.iterations, target_samples=args.samples, max_rays=1 << 16,
-                       occupancy_resolution=128, occupancy_warmup=256)
+    tcfg = TrainConfig(iterations=args.iterations, target_samples=args.samples, max_rays=args.max_rays,
+                       occupancy_resolution=args.occupancy_resolution, occupancy_warmup=args.warmup,
+                       step_size=args.step)
     t = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, d["aabb"])
     ti.sync()
@@ -57,12 +63,16 @@ def main() -> None:
     ti.sync()
     print(f"first step (compiles every training kernel) {time.perf_counter() - t:.2f} s", flush=True)
 
+    renders = []
+
     def evaluate() -> tuple[float, float]:
         psnrs, errors = [], []
+        renders.clear()
         for k in range(len(test_images)):
             c2w, intr = d["test_c2w"][k], d["test_intrinsics"][k]
             h, w = test_images.shape[1:3]
             rgb, dist, opacity = trainer.render_view(c2w, intr, w, h)
+            renders.append((rgb, dist, opacity))
             psnrs.append(-10 * math.log10(max(float(((np.clip(rgb, 0, 1) - test_images[k]) ** 2).mean()), 1e-12)))
             rows, cols = np.mgrid[0:h, 0:w]
             ray = np.stack([(cols + 0.5 - intr[2]) / intr[0], -(rows + 0.5 - intr[3]) / intr[1], -np.ones((h, w))], -1)
@@ -74,7 +84,7 @@ def main() -> None:
 
     trained, steps, samples, next_eval = 0.0, 1, 0, args.eval_every
     step_times = []
-    while trained < args.seconds:
+    while trained < args.seconds and steps < args.iterations:
         t = time.perf_counter()
         _, n = trainer.step()
         ti.sync()
@@ -91,6 +101,13 @@ def main() -> None:
                   f"{trainer.occupied_fraction:.3f}: test PSNR {psnr:5.2f} dB, opaque depth error {err:6.2f} mm "
                   f"(eval {time.perf_counter() - t:.1f} s)", flush=True)
             next_eval += args.eval_every
+    psnr, err = evaluate()
+    print(f"final: {trained:.1f} s trained, {steps} steps: test PSNR {psnr:5.2f} dB, opaque depth error {err:6.2f} mm",
+          flush=True)
+    if args.save:
+        np.savez_compressed(args.save, rgb=np.stack([r[0] for r in renders]), dist=np.stack([r[1] for r in renders]),
+                            opacity=np.stack([r[2] for r in renders]), occupancy=trainer.occupancy.to_numpy(),
+                            density_grid=trainer.density_grid.to_numpy())
 
 
 if __name__ == "__main__":

@@ -84,33 +84,37 @@ def test_hash_encoding_interpolates_the_table():
     np.testing.assert_allclose(out.to_numpy()[:, 0], expected, rtol=1e-12)
 
 
-@pytest.mark.parametrize("relu", [0, 1])
-def test_linear_layer_backward(relu):
+# Layers up to 16 inputs wide run an unrolled kernel, wider ones a plain loop: test both.
+@pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17)])
+def test_two_layer_mlp_backward(k, m, j):
+    """y = W2 relu(W1 x): the input gradient with the ReLU's backward fused in, and both weight
+    gradients."""
     from kernels.nerf import mlp
 
     rng = np.random.default_rng(1)
-    n, k, j = 7, 5, 4
-    x, w, weights = rng.normal(size=(n, k)), rng.normal(size=(j, k)), rng.normal(size=(n, j))
-    y = zeros((n, j))
+    n = 7
+    x, w1, w2, weights = rng.normal(size=(n, k)), rng.normal(size=(m, k)), rng.normal(size=(j, m)), rng.normal(size=(n, j))
+    h, y = zeros((n, m)), zeros((n, j))
 
-    def loss_x(xv):
-        mlp.linear_forward(nd(xv), nd(w), y, n, relu)
+    def loss(xv, w1v, w2v):
+        mlp.linear_forward(nd(xv), nd(w1v), h, n, 1)
+        mlp.linear_forward(h, nd(w2v), y, n, 0)
         return float((y.to_numpy() * weights).sum())
 
-    def loss_w(wv):
-        mlp.linear_forward(nd(x), nd(wv), y, n, relu)
-        return float((y.to_numpy() * weights).sum())
-
-    mlp.linear_forward(nd(x), nd(w), y, n, relu)
+    loss(x, w1, w2)
     gy = nd(weights.copy())
-    if relu:
-        mlp.relu_backward(y, gy, n)
-    gx, gw, wt = zeros((n, k)), zeros((j, k)), zeros((k, j))
-    mlp.transpose(nd(w), wt)
-    mlp.linear_forward(gy, wt, gx, n, 0)  # the input gradient: dy W
-    mlp.linear_backward_weight(gy, nd(x), gw, zeros((j * 3 * k,)), n, 3)
-    assert rel_error(gx.to_numpy(), finite_difference(loss_x, x.copy())) < TOL
-    assert rel_error(gw.to_numpy(), finite_difference(loss_w, w.copy())) < TOL
+    gh, gx, gw1, gw2 = zeros((n, m)), zeros((n, k)), zeros((m, k)), zeros((j, m))
+    w1t, w2t = zeros((k, m)), zeros((m, j))
+    mlp.transpose(nd(w1), w1t)
+    mlp.transpose(nd(w2), w2t)
+    mlp.linear_backward_weight(gy, h, gw2, zeros((j * 3 * m,)), n, 3)
+    mlp.linear_backward_input(gy, w2t, gh, n, gate=h)  # dy W2, zero where the ReLU clamped
+    assert 0 < (h.to_numpy() > 0).mean() < 1, "the ReLU clamps some units and passes others"
+    mlp.linear_backward_weight(gh, nd(x), gw1, zeros((m * 3 * k,)), n, 3)
+    mlp.linear_backward_input(gh, w1t, gx, n)
+    assert rel_error(gx.to_numpy(), finite_difference(lambda v: loss(v, w1, w2), x.copy())) < TOL
+    assert rel_error(gw1.to_numpy(), finite_difference(lambda v: loss(x, v, w2), w1.copy())) < TOL
+    assert rel_error(gw2.to_numpy(), finite_difference(lambda v: loss(x, w1, v), w2.copy())) < TOL
 
 
 def test_activations_backward():
@@ -172,14 +176,15 @@ def test_volume_rendering_backward(t_stop):
         assert (g_sigma.to_numpy() == 0).any()  # some samples lie past the stopping point
 
 
-def test_full_loss_backward_through_field_and_renderer():
+@pytest.mark.parametrize("hidden", [4, 20])  # narrow and wide layer kernels
+def test_full_loss_backward_through_field_and_renderer(hidden):
     """Pixels from a whole field (hash grid, both MLPs, activations) through volume rendering
     and the MSE loss, differentiated with respect to every parameter."""
     from kernels.nerf import render
     from pipeline.nerf.field import PARAM_NAMES, FieldConfig, NerfField
 
     rng = np.random.default_rng(4)
-    cfg = FieldConfig(levels=2, features=2, log2_table=5, base_resolution=2, max_resolution=5, hidden=4)
+    cfg = FieldConfig(levels=2, features=2, log2_table=5, base_resolution=2, max_resolution=5, hidden=hidden)
     counts = np.array([4, 3], np.int32)
     starts = np.array([0, 4], np.int32)
     s, r = 7, 2

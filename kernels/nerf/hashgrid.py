@@ -1,11 +1,12 @@
 """Multiresolution hash encoding (Instant-NGP): forward gather and backward scatter.
 
 Shapes: points (n, 3) in [0, 1]^3 (the scene box, normalised); table (L, T, F) with T a power of
-two; resolution (L,)
-int32, the number of cells per side at each level; features (n, L * F), level-major.
+two; resolution (L,) int32, the number of cells per side at each level; features (n, L * F),
+level-major.
 A level whose (res + 1)^3 vertices fit in T is indexed densely, others through the spatial hash
-with the paper's primes (1, 2654435761, 805459861). The 8 cell corners are unrolled; the levels
-and features are runtime loops (unrolling them multiplies compile time for no gain).
+with the paper's primes (1, 2654435761, 805459861). The 8 cell corners and the F features (a
+compile-time constant, so a level's features sit in registers) are unrolled; the levels are a
+parallel loop (unrolling them multiplies compile time for no gain).
 """
 
 import taichi as ti
@@ -37,39 +38,51 @@ def corner_offset(corner: ti.template()):
     return ti.math.ivec3(corner & 1, (corner >> 1) & 1, (corner >> 2) & 1)
 
 
-@ti.kernel
-def encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolution: ti.types.ndarray(),
-                   features: ti.types.ndarray(), n: ti.i32):
-    levels, size, width = table.shape[0], table.shape[1], table.shape[2]
-    for i, l in ti.ndrange(n, levels):
-        res = resolution[l]
-        p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
-        base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
-        frac = p - base
-        # This task owns these outputs: plain `a = a + b` (an array's `+=` would be atomic).
-        for f in range(width):
-            features[i, l * width + f] = 0.0
-        for corner in ti.static(range(8)):
-            w = corner_weight(frac, corner)
-            idx = vertex_index(base + corner_offset(corner), res, size)
-            for f in range(width):
-                features[i, l * width + f] = features[i, l * width + f] + w * table[l, idx, f]
+def encode_forward(points, table, resolution, features, n: int) -> None:
+    _encode_forward(points, table, resolution, features, n, table.shape[2])
 
 
-@ti.kernel
-def encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray(), resolution: ti.types.ndarray(),
-                    grad_table: ti.types.ndarray(), n: ti.i32):
+def encode_backward(points, grad_features, resolution, grad_table, n: int) -> None:
     """grad_table += d loss / d table (atomic scatter of the 8 corner weights)."""
-    levels, size, width = grad_table.shape[0], grad_table.shape[1], grad_table.shape[2]
+    _encode_backward(points, grad_features, resolution, grad_table, n, grad_table.shape[2])
+
+
+@ti.kernel
+def _encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolution: ti.types.ndarray(),
+                    features: ti.types.ndarray(), n: ti.i32, width: ti.template()):
+    levels, size = table.shape[0], table.shape[1]
     for i, l in ti.ndrange(n, levels):
         res = resolution[l]
         p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
         base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
         frac = p - base
+        acc = ti.Vector.zero(float, width)
         for corner in ti.static(range(8)):
             w = corner_weight(frac, corner)
             idx = vertex_index(base + corner_offset(corner), res, size)
-            for f in range(width):
-                g = grad_features[i, l * width + f]
-                if g != 0.0:
-                    grad_table[l, idx, f] += w * g
+            for f in ti.static(range(width)):
+                acc[f] += w * table[l, idx, f]
+        for f in ti.static(range(width)):
+            features[i, l * width + f] = acc[f]
+
+
+@ti.kernel
+def _encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray(), resolution: ti.types.ndarray(),
+                     grad_table: ti.types.ndarray(), n: ti.i32, width: ti.template()):
+    levels, size = grad_table.shape[0], grad_table.shape[1]
+    for i, l in ti.ndrange(n, levels):
+        g = ti.Vector.zero(float, width)
+        nonzero = False
+        for f in ti.static(range(width)):
+            g[f] = grad_features[i, l * width + f]
+            nonzero = nonzero or g[f] != 0.0
+        if nonzero:
+            res = resolution[l]
+            p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
+            base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
+            frac = p - base
+            for corner in ti.static(range(8)):
+                w = corner_weight(frac, corner)
+                idx = vertex_index(base + corner_offset(corner), res, size)
+                for f in ti.static(range(width)):
+                    grad_table[l, idx, f] += w * g[f]

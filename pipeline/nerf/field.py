@@ -146,27 +146,24 @@ class NerfField:
         sc = self.scratch
         act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)
         mlp.linear_backward_weight(self.g_raw3, self.c_hidden2, g["color_w3"], sc, n, chunks)
-        self._input_grad(self.g_raw3, "color_w3", self.g_h2, n)
-        mlp.relu_backward(self.c_hidden2, self.g_h2, n)
+        self._input_grad(self.g_raw3, "color_w3", self.g_h2, n, gate=self.c_hidden2)
         mlp.linear_backward_weight(self.g_h2, self.c_hidden1, g["color_w2"], sc, n, chunks)
-        self._input_grad(self.g_h2, "color_w2", self.g_h1, n)
-        mlp.relu_backward(self.c_hidden1, self.g_h1, n)
+        self._input_grad(self.g_h2, "color_w2", self.g_h1, n, gate=self.c_hidden1)
         mlp.linear_backward_weight(self.g_h1, self.color_in, g["color_w1"], sc, n, chunks)
         self._input_grad(self.g_h1, "color_w1", self.g_color_in, n)
         # The colour network's input starts with the density network's 16 outputs.
         mlp.copy_columns(self.g_color_in, self.g_geo, 0, 0, GEO_FEATURES, n)
         act.density_backward(self.geo, grad_sigma, self.g_geo, n, density_clamp)
         mlp.linear_backward_weight(self.g_geo, self.d_hidden, g["density_w2"], sc, n, chunks)
-        self._input_grad(self.g_geo, "density_w2", self.g_dh, n)
-        mlp.relu_backward(self.d_hidden, self.g_dh, n)
+        self._input_grad(self.g_geo, "density_w2", self.g_dh, n, gate=self.d_hidden)
         mlp.linear_backward_weight(self.g_dh, self.enc, g["density_w1"], sc, n, chunks)
         self._input_grad(self.g_dh, "density_w1", self.g_enc, n)
         hashgrid.encode_backward(points, self.g_enc, self.resolution, g["table"], n)
 
-    def _input_grad(self, grad_y: ti.Ndarray, name: str, grad_x: ti.Ndarray, n: int) -> None:
-        """grad_x = grad_y W, as a forward pass through W^T (rows read contiguously)."""
+    def _input_grad(self, grad_y: ti.Ndarray, name: str, grad_x: ti.Ndarray, n: int, gate=None) -> None:
+        """grad_x = grad_y W (zeroed where `gate`, the ReLU output W read, is clamped)."""
         mlp.transpose(self.params[name], self.transposed[name])
-        mlp.linear_forward(grad_y, self.transposed[name], grad_x, n, 0)
+        mlp.linear_backward_input(grad_y, self.transposed[name], grad_x, n, gate)
 
     def state(self) -> dict[str, np.ndarray]:
         return {name: a.to_numpy() for name, a in self.params.items()}

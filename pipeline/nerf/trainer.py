@@ -136,15 +136,14 @@ class Trainer:
             raise FloatingPointError(f"the loss is {loss} at step {it}")
         render.composite_backward(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.out_rgb, self.g_out,
                                   self.g_sigma, self.g_rgb, self.g_bg, n_rays, cfg.t_stop)
-        for g in self.grads.values():
-            g.fill(0)
+        # The gradients are zero here: they start so, and each Adam step zeroes them.
         f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp)
         envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
         for name, p in self.params.items():
             m, v = self.moments[name]
             adam.adam_step(p, self.grads[name], m, v, lr, 0.9, 0.99, 1e-15, it,
-                           0.0 if name in ("table", "env") else cfg.l2, 1 if name == "table" else 0)
+                           0.0 if name in ("table", "env") else cfg.l2, name == "table")
         if it % cfg.occupancy_every == 0:
             self.update_occupancy(warm=it < cfg.occupancy_warmup)
         # Keep about target_samples samples per step.
