@@ -32,8 +32,9 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=1 << 18)
     ap.add_argument("--iterations", type=int, default=20000, help="for the learning-rate schedule")
     ap.add_argument("--max-rays", type=int, default=1 << 16)
+    ap.add_argument("--env", type=int, nargs=2, default=[16, 32], metavar=("H", "W"), help="environment texels")
     ap.add_argument("--step", type=float, default=0.0015, help="marching step while training, metres")
-    ap.add_argument("--occupancy-resolution", type=int, default=128)
+    ap.add_argument("--occupancy-cell", type=float, default=0.006, help="metres")
     ap.add_argument("--warmup", type=int, default=256)
     ap.add_argument("--save", help="write the final test renders (rgb, depth, opacity) to this .npz")
     args = ap.parse_args()
@@ -52,8 +53,8 @@ def main() -> None:
     test_images = d["test_images"].astype(np.float32) / 255
     fcfg = FieldConfig(args.levels, 2, args.log2_table, 16, args.max_res, args.hidden)
     tcfg = TrainConfig(iterations=args.iterations, target_samples=args.samples, max_rays=args.max_rays,
-                       occupancy_resolution=args.occupancy_resolution, occupancy_warmup=args.warmup,
-                       step_size=args.step)
+                       occupancy_cell=args.occupancy_cell, occupancy_warmup=args.warmup,
+                       step_size=args.step, env_height=args.env[0], env_width=args.env[1])
     t = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, d["aabb"])
     ti.sync()

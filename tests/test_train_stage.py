@@ -34,7 +34,7 @@ levels = 4
 log2_table = 12
 max_resolution = 128
 hidden = 16
-occupancy_resolution = 32
+occupancy_cell = 0.02
 occupancy_warmup = 32
 checkpoints = [50]
 """

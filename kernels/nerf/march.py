@@ -3,7 +3,7 @@ samples only where the grid is occupied. Two passes keep the packing determinist
 samples of each ray, scan the counts into offsets, then write the samples.
 
 Box: [box_min, box_max] in world units; samples carry box-normalised positions in [0, 1]^3 (the
-field's input), the world-space step `delta` and distance `t`. occupancy (g, g, g) uint8 over
+field's input), the world-space step `delta` and distance `t`. occupancy (gx, gy, gz) uint8 over
 the box. A ray gets at most `max_per_ray` samples; the packed arrays hold `capacity`.
 """
 
@@ -24,7 +24,7 @@ def box_span(o: ti.math.vec3, d: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec
 
 @ti.func
 def occupied(occ: ti.template(), p: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec3) -> ti.i32:
-    g = occ.shape[0]
+    g = ti.math.ivec3(occ.shape[0], occ.shape[1], occ.shape[2])
     u = (p - lo) / (hi - lo)
     c = ti.math.clamp(ti.floor(u * g, ti.i32), 0, g - 1)
     return ti.i32(occ[c[0], c[1], c[2]])

@@ -1,31 +1,47 @@
 """The occupancy grid: a density estimate per cell, decayed and refreshed from the field, and
-the bitfield the marcher reads. Cells (g, g, g) cover the scene box."""
+the bitfield the marcher reads. Cells (gx, gy, gz) cover the scene box, each axis with its own
+count so that cells stay near-cubic in a flat box (a table top is 4x wider than it is tall).
+
+A refresh (Instant-NGP's): every cell's estimate decays, then a chosen list of cells (all of them
+early on; later a random share plus every occupied cell) is sampled at one random point each,
+and each estimate becomes max(decayed estimate, sampled density).
+"""
 
 import taichi as ti
 
 
-@ti.kernel
-def cell_points(offsets: ti.types.ndarray(), first: ti.i32, count: ti.i32, g: ti.i32, points: ti.types.ndarray()):
-    """points[i] = box-normalised position of cell first + i, at its random offset (in [0, 1)^3)."""
-    for i in range(count):
-        c = first + i
-        z = c // (g * g)
-        y = (c // g) % g
-        x = c % g
-        points[i, 0] = (x + offsets[i, 0]) / g
-        points[i, 1] = (y + offsets[i, 1]) / g
-        points[i, 2] = (z + offsets[i, 2]) / g
+@ti.func
+def cell_coords(c: ti.i32, gy: ti.i32, gz: ti.i32) -> ti.math.ivec3:
+    """Flat index -> cell, in C order over (gx, gy, gz) as numpy's flatnonzero counts."""
+    return ti.math.ivec3(c // (gy * gz), (c // gz) % gy, c % gz)
 
 
 @ti.kernel
-def update_density(density: ti.types.ndarray(), sigma: ti.types.ndarray(), first: ti.i32, count: ti.i32,
-                   g: ti.i32, decay: ti.f32):
+def cell_points(cells: ti.types.ndarray(), offsets: ti.types.ndarray(), count: ti.i32, density: ti.types.ndarray(),
+                points: ti.types.ndarray()):
+    """points[i] = box-normalised position of cell cells[i] (flat index) at its random offset
+    (in [0, 1)^3)."""
+    gx, gy, gz = density.shape[0], density.shape[1], density.shape[2]
     for i in range(count):
-        c = first + i
-        z = c // (g * g)
-        y = (c // g) % g
-        x = c % g
-        density[x, y, z] = ti.max(density[x, y, z] * decay, sigma[i])
+        c = cell_coords(cells[i], gy, gz)
+        points[i, 0] = (c[0] + offsets[i, 0]) / gx
+        points[i, 1] = (c[1] + offsets[i, 1]) / gy
+        points[i, 2] = (c[2] + offsets[i, 2]) / gz
+
+
+@ti.kernel
+def decay(density: ti.types.ndarray(), factor: ti.f32):
+    for I in ti.grouped(density):
+        density[I] *= factor
+
+
+@ti.kernel
+def splat_max(density: ti.types.ndarray(), cells: ti.types.ndarray(), sigma: ti.types.ndarray(), count: ti.i32):
+    """density[cells[i]] = max(density[cells[i]], sigma[i]); a cell may appear twice in a list."""
+    gy, gz = density.shape[1], density.shape[2]
+    for i in range(count):
+        c = cell_coords(cells[i], gy, gz)
+        ti.atomic_max(density[c[0], c[1], c[2]], sigma[i])
 
 
 @ti.kernel

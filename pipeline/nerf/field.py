@@ -94,7 +94,9 @@ class NerfField:
         self.g_geo = self._array((n, GEO_FEATURES))
         self.g_dh = self._array((n, h))
         self.g_enc = self._array((n, enc))
-        self.chunks = 64
+        # Slices of samples the weight gradients sum in parallel: 64 keep 2 CPU cores busy; a GPU
+        # wants thousands of threads (outputs x slices).
+        self.chunks = 64 if ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64) else 1024
         widest = max(enc, GEO_FEATURES + SH_COEFFS, h)
         self.scratch = self._array((max(h, GEO_FEATURES) * self.chunks * widest,))
 

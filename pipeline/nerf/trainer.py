@@ -26,10 +26,14 @@ class TrainConfig:
     lr: float = 1e-2
     step_size: float = 0.0015
     """Marching step, world units (1.5 mm)."""
-    occupancy_resolution: int = 64
+    occupancy_cell: float = 0.006
+    """Edge of an occupancy cell, world units; each axis of the box gets as many cells as fit
+    (at most 512)."""
     occupancy_every: int = 16
     occupancy_warmup: int = 256
     occupancy_decay: float = 0.95
+    occupancy_uniform: float = 0.125
+    """Share of all cells sampled at random in a refresh after warm-up, besides every occupied cell."""
     occupancy_threshold: float = 5.0
     """A cell is occupied when its density exceeds this (per world unit); keep it below m."""
     env_height: int = 16
@@ -75,10 +79,12 @@ class Trainer:
         self.c2w = _nd(train.c2w)
         self.intrinsics = _nd(train.intrinsics)
         self.n_pixels = train.images.shape[1] * train.images.shape[2]
-        g = cfg.occupancy_resolution
-        self.density_grid = _nd(np.zeros((g, g, g), np.float32))
-        self.occupancy = ti.ndarray(ti.u8, shape=(g, g, g))
+        dims = tuple(int(np.clip(math.ceil(e / cfg.occupancy_cell), 1, 512)) for e in self.box[1] - self.box[0])
+        self.density_grid = _nd(np.zeros(dims, np.float32))
+        self.occupancy = ti.ndarray(ti.u8, shape=dims)
         self.occupancy.fill(1)
+        self.cell_list = ti.ndarray(ti.i32, shape=(self.capacity,))
+        self.cell_offsets = _nd(np.zeros((self.capacity, 3), np.float32))
         self.occupied_fraction = 1.0
         self.max_per_ray = int(math.ceil(np.linalg.norm(self.box[1] - self.box[0]) / cfg.step_size)) + 1
         self.n_rays = min(cfg.max_rays, 1024)
@@ -161,25 +167,32 @@ class Trainer:
         return n
 
     def update_occupancy(self, warm: bool = False) -> None:
-        """Refresh every cell's density from the field (at a random point in it) and the bitfield;
-        while `warm`, every cell stays occupied."""
+        """Refresh the density estimates from the field and the bitfield: while `warm`, every
+        cell is sampled and every cell stays occupied; after that, a random share of the cells
+        plus every occupied one."""
         cfg = self.cfg
-        g = cfg.occupancy_resolution
-        cells = g ** 3
+        cells = int(np.prod(self.density_grid.shape))
+        if warm:
+            chosen = np.arange(cells)
+        else:
+            occupied = np.flatnonzero(self.occupancy.to_numpy())
+            chosen = np.concatenate([self.rng.integers(0, cells, int(cells * cfg.occupancy_uniform)), occupied])
+        occupancy.decay(self.density_grid, cfg.occupancy_decay)
         chunk = self.capacity
-        for first in range(0, cells, chunk):
-            count = min(chunk, cells - first)
-            offsets = _nd(self.rng.random((count, 3)).astype(np.float32))
-            occupancy.cell_points(offsets, first, count, g, self.points)
+        for first in range(0, len(chosen), chunk):
+            part = chosen[first:first + chunk].astype(np.int32)
+            count = len(part)
+            self.cell_list.from_numpy(np.pad(part, (0, chunk - count)))
+            self.cell_offsets.from_numpy(self.rng.random((chunk, 3), np.float32))
+            occupancy.cell_points(self.cell_list, self.cell_offsets, count, self.density_grid, self.points)
             sigma = self.field.sigma_only(self.points, count)
-            occupancy.update_density(self.density_grid, sigma, first, count, g, cfg.occupancy_decay)
+            occupancy.splat_max(self.density_grid, self.cell_list, sigma, count)
         if warm:
             return
         # As Instant-NGP: early on, when no density has grown yet, the mean keeps the grid from
         # emptying; later the fixed threshold (below the depth threshold m) decides.
         threshold = min(occupancy.grid_mean(self.density_grid), cfg.occupancy_threshold)
-        occupied = occupancy.binarize(self.density_grid, self.occupancy, threshold)
-        self.occupied_fraction = occupied / cells
+        self.occupied_fraction = occupancy.binarize(self.density_grid, self.occupancy, threshold) / cells
 
     # -- rendering ----------------------------------------------------------------------------
 

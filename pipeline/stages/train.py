@@ -41,8 +41,9 @@ class Params:
     """Finest grid resolution over the scene box (0.8 mm cells over the default 0.8 m table)."""
     hidden: int = 32
     """Hidden-layer width of both networks (Instant-NGP: 64)."""
-    occupancy_resolution: int = 64
-    """Cells per side of the occupancy grid."""
+    occupancy_cell: float = 0.006
+    """Edge of an occupancy-grid cell in metres (each axis of the scene box gets as many cells
+    as fit, at most 512)."""
     occupancy_threshold: float = 5.0
     """Density per metre above which a cell is marched through; must stay below the depth
     threshold m (15 per metre), or glass is skipped as empty."""
@@ -77,7 +78,7 @@ def run(ctx, p: Params) -> None:
 
     fcfg = FieldConfig(p.levels, 2, p.log2_table, p.base_resolution, p.max_resolution, p.hidden)
     tcfg = TrainConfig(iterations=p.iterations, target_samples=p.target_samples, lr=p.lr, step_size=p.step_size,
-                       occupancy_resolution=p.occupancy_resolution, occupancy_threshold=p.occupancy_threshold,
+                       occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
                        occupancy_warmup=p.occupancy_warmup, seed=ctx.seed)
     started = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, box)
