@@ -80,3 +80,39 @@ def test_images_that_do_not_match_their_cameras_are_refused(project):
     code, _, err = project.cli("run", "--rerun", "off")
     assert code == 1 and "Traceback" not in err
     assert "image is 32x24, its camera 64x48" in (project.root / "outputs" / "t" / "data" / "report.json").read_text()
+
+
+def test_cut_out_rgba_images_train_on_random_backgrounds(project):
+    """A dataset of RGBA cut-outs (Blender's NeRF format): the object on a transparent
+    background. Each ray gets a random background colour, so the field learns nothing where
+    alpha is 0, and the held-out views, scored on white, come out white around the object."""
+    project.stages(STAGES)
+    assert project.cli("run", "--rerun", "off", "--until", "scene")[0] == 0
+    scene = project.root / "outputs" / "t" / "scene"
+    cut = project.root / "cut"
+    (cut / "images").mkdir(parents=True)
+    masks = {}
+    for split in ("train", "test"):
+        doc = json.loads((scene / f"transforms_{split}.json").read_text())
+        for f in doc["frames"]:
+            img = cv2.imread(str(scene / f["file_path"]))
+            stem = f["file_path"].split("/")[-1].split(".")[0]
+            mask = cv2.imread(str(scene / "gt" / "mask" / f"{stem}.png"), cv2.IMREAD_UNCHANGED) > 0
+            masks[stem] = mask
+            cv2.imwrite(str(cut / f["file_path"]), np.dstack([img, np.where(mask, 255, 0).astype(np.uint8)]))
+        (cut / f"transforms_{split}.json").write_text(json.dumps(doc))
+    project.stages(STAGES.replace('inputs = ["scene"]', 'inputs = ["data"]') +
+                   f'\n[stages.data]\nkind = "calibrate"\nmethod = "known"\ndataset = "{cut}"\nmin_views = 1\n')
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    art = project.root / "outputs" / "t" / "train"
+    model = np.load(art / "model.npz")
+    assert np.all(model["env"] == 0.5)  # no environment to learn: it keeps its initial grey
+    metrics = json.loads((art / "metrics.json").read_text())
+    assert metrics["psnr_test"] > 16
+    render = cv2.imread(str(art / "test" / "000.png")).astype(np.float32) / 255
+    test_doc = json.loads((cut / "transforms_test.json").read_text())
+    stem = test_doc["frames"][0]["file_path"].split("/")[-1].split(".")[0]
+    background = ~cv2.dilate(masks[stem].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert background.mean() > 0.5
+    assert render[background].mean() > 0.9  # white: no geometry painted where alpha was 0

@@ -27,3 +27,14 @@ def pixel_rays(images: ti.types.ndarray(), c2w: ti.types.ndarray(), intrinsics: 
             dirs[r, k] = d[k]
             origins[r, k] = c2w[img, k, 3]
             target[r, k] = images[img, row, col, k]
+
+
+@ti.kernel
+def composite_target(alpha: ti.types.ndarray(), pixels: ti.types.ndarray(), bg: ti.types.ndarray(),
+                     target: ti.types.ndarray(), n_rays: ti.i32):
+    """target = a * target + (1 - a) * bg for cut-out images with alpha (n_img, h, w)."""
+    width = alpha.shape[2]
+    for r in range(n_rays):
+        a = alpha[pixels[r, 0], pixels[r, 1] // width, pixels[r, 1] % width]
+        for k in ti.static(range(3)):
+            target[r, k] = a * target[r, k] + (1.0 - a) * bg[r, k]

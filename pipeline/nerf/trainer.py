@@ -46,11 +46,13 @@ class TrainConfig:
 
 @dataclass
 class Views:
-    """Images (n, h, w, 3) float32 in [0, 1], camera-to-world (n, 4, 4), intrinsics (n, 4)."""
+    """Images (n, h, w, 3) float32 in [0, 1], camera-to-world (n, 4, 4), intrinsics (n, 4), and
+    for cut-out images (RGBA, as Blender's NeRF datasets) their alpha (n, h, w) in [0, 1]."""
 
     images: np.ndarray
     c2w: np.ndarray
     intrinsics: np.ndarray
+    alpha: np.ndarray | None = None
 
 
 def _nd(values: np.ndarray, dtype=ti.f32) -> ti.Ndarray:
@@ -70,12 +72,16 @@ class Trainer:
         self.field = NerfField(field_cfg, self.capacity, ti.f32, cfg.seed)
         self.env = _nd(np.full((cfg.env_height, cfg.env_width, 3), 0.5, np.float32))
         self.env_grad = _nd(np.zeros((cfg.env_height, cfg.env_width, 3), np.float32))
-        self.params = dict(self.field.params, env=self.env)
-        self.grads = dict(self.field.grads, env=self.env_grad)
+        self.params = dict(self.field.params, env=self.env) if train.alpha is None else dict(self.field.params)
+        self.grads = {name: self.env_grad if name == "env" else self.field.grads[name] for name in self.params}
         self.moments = {k: (_nd(np.zeros(p.shape, np.float32)), _nd(np.zeros(p.shape, np.float32)))
                         for k, p in self.params.items()}
         self.train = train
         self.images = _nd(train.images)
+        # Cut-out images have no background to learn: each ray gets a random background colour,
+        # composited under its target too, so the field cannot paint geometry into the
+        # background. Photographs (no alpha) learn the environment map instead.
+        self.alpha = _nd(train.alpha) if train.alpha is not None else None
         self.c2w = _nd(train.c2w)
         self.intrinsics = _nd(train.intrinsics)
         self.n_pixels = train.images.shape[1] * train.images.shape[2]
@@ -134,7 +140,11 @@ class Trainer:
         n_samples = self._march(n_rays)
         f = self.field
         sigma, rgb = f.forward(self.points, self.sdirs, n_samples)
-        envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
+        if self.alpha is None:
+            envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
+        else:
+            self.bg.from_numpy(self.rng.random((cfg.max_rays, 3), np.float32))
+            rays.composite_target(self.alpha, self.pixels, self.bg, self.target, n_rays)
         render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg, self.out_rgb,
                                  self.out_depth, self.out_opacity, n_rays, cfg.t_stop)
         loss = render.mse_loss(self.out_rgb, self.target, self.g_out, n_rays)
@@ -144,7 +154,8 @@ class Trainer:
                                   self.g_sigma, self.g_rgb, self.g_bg, n_rays, cfg.t_stop)
         # The gradients are zero here: they start so, and each Adam step zeroes them.
         f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp)
-        envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
+        if self.alpha is None:
+            envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
         for name, p in self.params.items():
             m, v = self.moments[name]
@@ -230,7 +241,10 @@ class Trainer:
                 self.dirs.from_numpy(np.pad(d[first + a:first + b], ((0, r - m), (0, 0))).astype(np.float32))
                 ns = self._march(m)
                 sigma, rgb = self.field.forward(self.points, self.sdirs, ns)
-                envmap.env_forward(self.dirs, self.env, self.bg, m)
+                if self.alpha is None:
+                    envmap.env_forward(self.dirs, self.env, self.bg, m)
+                else:
+                    self.bg.fill(1.0)  # cut-outs render onto white, as their references are scored
                 render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg,
                                          self.out_rgb, self.out_depth, self.out_opacity, m, self.cfg.t_stop)
                 out[first + a:first + b, :3] = self.out_rgb.to_numpy()[:m]

@@ -105,10 +105,10 @@ def run(ctx, p: Params) -> None:
         reasons = "; ".join(f"{r['file']}: {r['reason']}" for r in result.report["views"] if r.get("reason"))
         raise UserError(f"calibrate: {len(usable)} usable view(s), fewer than min_views = {p.min_views}"
                         + (f" ({reasons})" if reasons else ""))
-    _write_dataset(ctx, usable, result, upstream)
+    _write_dataset(ctx, usable, result, upstream, _scene_box(upstream, p.dataset))
 
 
-def _write_dataset(ctx, usable, result, upstream) -> None:
+def _write_dataset(ctx, usable, result, upstream, aabb) -> None:
     from pipeline.calibration.views import link_or_copy
     from pipeline.formats.transforms import write_transforms
 
@@ -126,7 +126,6 @@ def _write_dataset(ctx, usable, result, upstream) -> None:
         cams.append(v.camera)
         splits.append(v.split)
     extra = {"calibration": result.method}
-    aabb = _upstream_aabb(upstream)
     if aabb is not None:
         extra["aabb"] = aabb
     train = [k for k, s in enumerate(splits) if s == "train"]
@@ -141,10 +140,16 @@ def _write_dataset(ctx, usable, result, upstream) -> None:
     ctx.write_metrics(metrics)
 
 
-def _upstream_aabb(upstream: Path | None):
-    if upstream is None or not (upstream / "transforms.json").is_file():
-        return None
-    return json.loads((upstream / "transforms.json").read_text()).get("aabb")
+def _scene_box(upstream: Path | None, dataset) -> list | None:
+    """The scene box ("aabb") the NeRF samples in, passed on from the upstream stage's or the
+    dataset's transforms files, whichever has one."""
+    for folder in (upstream, Path(dataset) if dataset else None):
+        for name in ("transforms.json", "transforms_train.json"):
+            if folder is not None and (folder / name).is_file():
+                aabb = json.loads((folder / name).read_text()).get("aabb")
+                if aabb is not None:
+                    return aabb
+    return None
 
 
 def _errors_against_truth(usable, upstream: Path | None) -> dict:

@@ -139,17 +139,24 @@ def _load_views(path: Path):
         raise UserError(f"train: {path} lists no frames")
     images = []
     for cam, f in zip(cams, files):
-        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise UserError(f"train: {f}: unreadable image")
         if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
             raise UserError(f"train: {f} is {img.shape[1]}x{img.shape[0]} but its camera in {path.name} is "
                             f"{cam.width}x{cam.height}")
-        images.append(img[..., ::-1])
+        if img.dtype not in (np.uint8, np.uint16):
+            raise UserError(f"train: {f}: {img.dtype} pixels; expected 8- or 16-bit")
+        img = img.astype(np.float32) / np.iinfo(img.dtype).max
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=2)
+        images.append(np.concatenate([img[..., 2::-1], img[..., 3:]], axis=2))  # BGR(A) -> RGB(A)
     if len({im.shape for im in images}) != 1:
-        raise UserError(f"train: the images of {path} differ in size")
-    views = Views(np.stack(images).astype(np.float32) / 255.0, np.stack([c.c2w for c in cams]).astype(np.float32),
-                  np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32))
+        raise UserError(f"train: the images of {path} differ in size or channels (all RGB, or all RGBA)")
+    stack = np.stack(images)
+    views = Views(stack[..., :3], np.stack([c.c2w for c in cams]).astype(np.float32),
+                  np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32),
+                  stack[..., 3] if stack.shape[-1] == 4 else None)
     return views, doc, cams
 
 
@@ -188,7 +195,10 @@ def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
     for k in chosen:
         cam = cams[k]
         rgb, dist, opacity = trainer.render_view(cam.c2w, np.array([cam.fx, cam.fy, cam.cx, cam.cy]), cam.width, cam.height)
-        mse = float(((np.clip(rgb, 0, 1) - test.images[k]) ** 2).mean())
+        reference = test.images[k]
+        if test.alpha is not None:  # cut-outs are scored on white, where the trainer renders them
+            reference = reference * test.alpha[k][..., None] + (1.0 - test.alpha[k][..., None])
+        mse = float(((np.clip(rgb, 0, 1) - reference) ** 2).mean())
         psnrs.append(-10 * math.log10(max(mse, 1e-12)))
         cv2.imwrite(str(out / f"{k:03d}.png"), (np.clip(rgb, 0, 1)[..., ::-1] * 255).round().astype(np.uint8))
         ctx.log.set_time("test_view", k)
