@@ -51,6 +51,7 @@ def test_train_learns_and_writes_model_and_metrics(project):
     first, last = np.mean([l for _, l in curve[:2]]), np.mean([l for _, l in curve[-3:]])
     assert last < 0.5 * first  # it learns
     assert metrics["psnr_test"] > 14 and len(metrics["psnr_test_per_view"]) == 2
+    assert metrics["seconds_training"] > 0 and metrics["samples_per_second"] > 0
     assert np.isfinite(metrics["expected_depth_error_opaque_median_mm"])
     model = np.load(art / "model.npz")
     assert model["field/table"].shape == (4, 4096, 2) and np.all(np.isfinite(model["field/density_w1"]))
@@ -60,7 +61,7 @@ def test_train_learns_and_writes_model_and_metrics(project):
     from rerun.chunk import RrdReader
 
     entities = {l.split()[0] for l in RrdReader(project.root / "outputs" / "t.rrd").stream().collect().summary().splitlines()}
-    assert {"/train/loss", "/train/psnr_train", "/train/preview", "/train/test/render"} <= entities
+    assert {"/train/loss", "/train/psnr_train", "/train/preview", "/train/test/render", "/train/occupancy"} <= entities
 
 
 def test_images_that_do_not_match_their_cameras_are_refused(project):

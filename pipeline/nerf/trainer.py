@@ -205,6 +205,12 @@ class Trainer:
         threshold = min(occupancy.grid_mean(self.density_grid), cfg.occupancy_threshold)
         self.occupied_fraction = occupancy.binarize(self.density_grid, self.occupancy, threshold) / cells
 
+    def occupied_cells(self) -> np.ndarray:
+        """(k, 3) world positions of the occupied cells' centres."""
+        occ = self.occupancy.to_numpy()
+        idx = np.argwhere(occ > 0)
+        return self.box[0] + (idx + 0.5) / np.array(occ.shape) * (self.box[1] - self.box[0])
+
     # -- rendering ----------------------------------------------------------------------------
 
     def render_view(self, c2w: np.ndarray, intr: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

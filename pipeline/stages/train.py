@@ -2,7 +2,7 @@
 
 Reads a dataset (transforms_train.json, transforms_test.json, images) from its input stage;
 writes model.npz (every parameter, the occupancy grid, the scene box, the configuration),
-metrics.json (loss curve, train and test PSNR, samples per second), checkpoints/model_NNNNN.npz
+metrics.json (loss curve, train and test PSNR, seconds, samples per second), checkpoints/model_NNNNN.npz
 at the iterations asked for, and test-view renders under test/.
 """
 
@@ -53,6 +53,9 @@ class Params:
     """Iterations at which to save checkpoints/model_NNNNN.npz as well."""
     preview_every: int = 100
     """Log a preview of a held-out view to Rerun every this many steps (0: never)."""
+    occupancy_log_every: int = 500
+    """Log the occupied cells of the occupancy grid to Rerun as points every this many steps
+    (0: never)."""
     test_views: int = 0
     """Held-out views to evaluate at the end (0: all)."""
 
@@ -104,6 +107,9 @@ def run(ctx, p: Params) -> None:
                 np.savez(ctx.out / "checkpoints" / f"model_{it:05d}.npz", **_model(trainer, fcfg, tcfg, it))
             if p.preview_every and it % p.preview_every == 0 and test is not None and ctx.log.enabled:
                 _preview(ctx, trainer, test, test_cams, it)
+            if p.occupancy_log_every and (it % p.occupancy_log_every == 0 or it == p.iterations) and ctx.log.enabled:
+                ctx.log.points("occupancy", trainer.occupied_cells(), colors=[90, 160, 255],
+                               radii=0.4 * tcfg.occupancy_cell)
             bar.advance()
     train_seconds = time.perf_counter() - t0
     np.savez(ctx.out / "model.npz", **_model(trainer, fcfg, tcfg, p.iterations))
@@ -111,8 +117,12 @@ def run(ctx, p: Params) -> None:
 
     metrics = {"iterations": p.iterations, "loss_curve": curve, "final_loss": curve[-1][1],
                "psnr_train": -10 * math.log10(max(curve[-1][1], 1e-12)), "device": arch,
-               "parameters": trainer.field.n_params, "samples_per_step_target": p.target_samples}
-    ctx.timings["samples per second"] = samples_total / max(train_seconds, 1e-9)
+               "parameters": trainer.field.n_params, "samples_per_step_target": p.target_samples,
+               # DESIGN.md's contract: the model's own cost. (A retrained model differs anyway, so
+               # the timings here cost no early cutoff.)
+               "seconds_training": train_seconds, "seconds_setup_and_compile": setup,
+               "samples_per_second": samples_total / max(train_seconds, 1e-9), "samples_total": samples_total}
+    ctx.timings["samples per second"] = metrics["samples_per_second"]
     if test is not None:
         metrics.update(_evaluate(ctx, trainer, test, test_cams, p.test_views, data))
     ctx.write_metrics(metrics)
