@@ -84,8 +84,9 @@ def test_hash_encoding_interpolates_the_table():
     np.testing.assert_allclose(out.to_numpy()[:, 0], expected, rtol=1e-12)
 
 
-# Layers up to 16 inputs wide run an unrolled kernel, wider ones a plain loop: test both.
-@pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17)])
+# Layers with outputs in multiples of 4 run register-blocked (with a tail of n % 4 samples),
+# others one output per task, unrolled up to 16 inputs, a plain loop beyond: test each.
+@pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17), (24, 20, 8)])
 def test_two_layer_mlp_backward(k, m, j):
     """y = W2 relu(W1 x): the input gradient with the ReLU's backward fused in, and both weight
     gradients."""

@@ -22,8 +22,8 @@ from pipeline.errors import UserError
 
 @dataclass
 class Params:
-    iterations: int = 3000
-    """Training steps."""
+    iterations: int = 5000
+    """Training steps (about 3.7 minutes for the default scene on 2 CPU cores)."""
     target_samples: int = 16384
     """Samples per step; the rays per step adapt to it. On 2 CPU cores many small steps learn
     faster than few large ones (see benchmarks/RESULTS.md); a GPU wants 2^18."""
