@@ -1,7 +1,8 @@
 """Progress for a run: which stage, how long, and a bar for a stage's inner loop.
 
 On a terminal this is a rich live display on stderr; elsewhere (CI, a pipe, a log file) it
-prints one plain line as each stage starts and ends, and inner loops stay quiet.
+prints one plain line as each stage starts and ends, and a line every half minute for a long
+inner loop ("  training: 1200/5000 (24 %), 55 s").
 """
 
 from __future__ import annotations
@@ -39,6 +40,35 @@ class Task:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+class PlainTask(Task):
+    """An inner loop's progress as a line every `every` seconds, for logs and pipes."""
+
+    def __init__(self, description: str, total: float | None, say, every: float = 30.0):
+        super().__init__(None, None)
+        self._description, self._total, self._say, self._every = description, total, say, every
+        self._done = 0.0
+        self._started = self._last = time.monotonic()
+
+    def advance(self, n: float = 1) -> None:
+        self._done += n
+        self._maybe_say()
+
+    def update(self, completed: float | None = None, description: str | None = None, **fields: Any) -> None:
+        if completed is not None:
+            self._done = completed
+        if description is not None:
+            self._description = description
+        self._maybe_say()
+
+    def _maybe_say(self) -> None:
+        now = time.monotonic()
+        if now - self._last < self._every:
+            return
+        self._last = now
+        count = f"{self._done:g}" + (f"/{self._total:g} ({100 * self._done / self._total:.0f} %)" if self._total else "")
+        self._say(f"  {self._description}: {count}, {now - self._started:.0f} s")
 
 
 class RunProgress:
@@ -93,7 +123,7 @@ class RunProgress:
 
     def task(self, description: str, total: float | None = None) -> Task:
         if self._progress is None:
-            return Task(None, None)
+            return PlainTask(description, total, self.say)
         return Task(self._progress, self._progress.add_task("  " + description, total=total))
 
     def track(self, items: Iterable[T], description: str, total: float | None = None) -> Iterator[T]:

@@ -24,3 +24,18 @@ def test_plain_mode_prints_one_line_per_stage_event(capsys):
         progress.stage_finished("depth@threshold=15", 3, 7, "done")
     err = capsys.readouterr().err.splitlines()
     assert err[0] == "[3/7] depth@threshold=15 ..." and err[1].startswith("[3/7] depth@threshold=15 done in")
+
+
+def test_plain_mode_reports_a_long_inner_loop_now_and_then(capsys, monkeypatch):
+    import pipeline.progress as P
+
+    clock = iter(range(0, 1000, 10))  # each call to the clock: 10 s later
+    monkeypatch.setattr(P.time, "monotonic", lambda: next(clock))
+    with RunProgress(live=False) as progress:
+        with progress.task("training", total=8) as bar:
+            for _ in range(8):
+                bar.advance()
+    lines = capsys.readouterr().err.splitlines()
+    assert lines and all(l.startswith("  training: ") for l in lines)
+    assert len(lines) == 2  # one line per 30 s of the 80 s, not one per step
+    assert lines[0] == "  training: 3/8 (38 %), 30 s"

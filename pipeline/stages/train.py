@@ -61,9 +61,8 @@ class Params:
 
 
 def run(ctx, p: Params) -> None:
-    import taichi as ti
-
     from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.taichi_device import init_taichi
     from pipeline.nerf.trainer import TrainConfig, Trainer
 
     if not ctx.input_names:
@@ -71,7 +70,7 @@ def run(ctx, p: Params) -> None:
     data = ctx.input(ctx.input_names[0])
     if p.occupancy_threshold >= 15.0:
         raise UserError("train: occupancy_threshold must stay below the depth threshold m = 15 per metre")
-    arch = _init_taichi(ti, ctx.device, ctx.seed)
+    arch = init_taichi(ctx.device, ctx.seed, "train")
     train, doc, _ = _load_views(data / "transforms_train.json")
     box = np.asarray(doc.get("aabb") or [], dtype=np.float64)
     if box.shape != (2, 3) or np.any(box[1] <= box[0]):
@@ -126,16 +125,6 @@ def run(ctx, p: Params) -> None:
     if test is not None:
         metrics.update(_evaluate(ctx, trainer, test, test_cams, p.test_views, data))
     ctx.write_metrics(metrics)
-
-
-def _init_taichi(ti, device: str, seed: int) -> str:
-    arch = {"cpu": ti.cpu, "cuda": ti.cuda}.get(device, ti.gpu if device == "auto" else ti.cpu)
-    ti.init(arch=arch, offline_cache=True, random_seed=seed, log_level=ti.ERROR,
-            device_memory_fraction=0.7 if arch != ti.cpu else 0.0)
-    actual = ti.lang.impl.current_cfg().arch
-    if device == "cuda" and actual != ti.cuda:
-        raise UserError("train: device = 'cuda' was asked for, but Taichi found no CUDA device")
-    return str(actual).split(".")[-1]
 
 
 def _load_views(path: Path):
