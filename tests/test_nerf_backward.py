@@ -86,7 +86,8 @@ def test_hash_encoding_interpolates_the_table():
 
 # Layers with outputs in multiples of 4 run register-blocked (with a tail of n % 4 samples),
 # others one output per task, unrolled up to 16 inputs, a plain loop beyond: test each.
-@pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17), (24, 20, 8)])
+# Weight gradients of inputs wider than 32 are summed in blocks of 32 (40: a partial block).
+@pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17), (24, 20, 8), (40, 36, 4)])
 def test_two_layer_mlp_backward(k, m, j):
     """y = W2 relu(W1 x): the input gradient with the ReLU's backward fused in, and both weight
     gradients."""

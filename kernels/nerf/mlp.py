@@ -116,7 +116,11 @@ def linear_backward_weight(grad_y, x, grad_w, scratch, n: int, chunks: int) -> N
     has finished (Taichi runs a kernel's top-level loops one after the other), each weight adds
     up its `chunks` partials. No atomics. scratch holds at least outs * chunks * ins values.
     """
-    _linear_backward_weight(grad_y, x, grad_w, scratch, n, chunks, grad_w.shape[1])
+    ins = grad_w.shape[1]
+    if ins <= 32:
+        _linear_backward_weight(grad_y, x, grad_w, scratch, n, chunks, ins)
+    else:  # wider inputs in blocks of 32: more unrolling only costs compile time
+        _linear_backward_weight_wide(grad_y, x, grad_w, scratch, n, chunks, 32, ins % 32 == 0)
 
 
 @ti.kernel
@@ -134,10 +138,46 @@ def _linear_backward_weight(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), g
         row = (j * chunks + c) * ins
         for k in ti.static(range(ins)):
             scratch[row + k] = acc[k]
-    for j, k in ti.ndrange(outs, ins):
+    _sum_slices(scratch, grad_w, chunks)
+
+
+@ti.kernel
+def _linear_backward_weight_wide(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
+                                 scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32, width: ti.template(),
+                                 exact: ti.template()):
+    """One task per (output, block of `width` inputs, slice); `exact`: the blocks tile the
+    input, no bounds check."""
+    outs, ins = grad_w.shape[0], grad_w.shape[1]
+    blocks = (ins + width - 1) // width
+    per = (n + chunks - 1) // chunks
+    for j, b, c in ti.ndrange(outs, blocks, chunks):
+        acc = ti.Vector.zero(float, width)
+        first = b * width
+        for i in range(c * per, ti.min((c + 1) * per, n)):
+            g = grad_y[i, j]
+            if g != 0.0:
+                for k in ti.static(range(width)):
+                    if ti.static(exact):
+                        acc[k] += g * x[i, first + k]
+                    elif first + k < ins:
+                        acc[k] += g * x[i, first + k]
+        row = (j * chunks + c) * ins + first
+        for k in ti.static(range(width)):
+            if ti.static(exact):
+                scratch[row + k] = acc[k]
+            elif first + k < ins:
+                scratch[row + k] = acc[k]
+    _sum_slices(scratch, grad_w, chunks)
+
+
+@ti.func
+def _sum_slices(scratch: ti.template(), grad_w: ti.template(), chunks: ti.i32):
+    """grad_w += the sum over slices of the partials in scratch (a top-level loop of its own:
+    Taichi runs a kernel's top-level loops one after the other)."""
+    for j, k in ti.ndrange(grad_w.shape[0], grad_w.shape[1]):
         s = 0.0
         for c in range(chunks):
-            s += scratch[(j * chunks + c) * ins + k]
+            s += scratch[(j * chunks + c) * grad_w.shape[1] + k]
         grad_w[j, k] = grad_w[j, k] + s
 
 
