@@ -117,3 +117,31 @@ def test_cut_out_rgba_images_train_on_random_backgrounds(project):
     background = ~cv2.dilate(masks[stem].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     assert background.mean() > 0.5
     assert render[background].mean() > 0.9  # white: no geometry painted where alpha was 0
+
+
+def test_divergence_stops_training_naming_the_step(project):
+    """A learning rate that blows the parameters up: training stops with a clear error that
+    names the step, and leaves no model behind."""
+    project.stages(STAGES.replace("iterations = 300", "iterations = 300\nlr = 1e30"))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 1 and "Traceback" not in err
+    assert "train: diverged" in err and "at step" in err
+    assert not (project.root / "outputs" / "t" / "train").exists()
+
+
+def test_the_train_stage_itself_refuses_images_that_do_not_match_their_cameras(tmp_path):
+    """Its own check, for input stages that do not check (calibrate's is tested above)."""
+    import pytest
+
+    from pipeline.cameras import Camera, look_at
+    from pipeline.errors import UserError
+    from pipeline.formats.transforms import write_transforms
+    from pipeline.stages.train import _load_views
+
+    cams = [Camera(64, 48, 50.0, 50.0, 32.0, 24.0, look_at((0.5, 0.0, 0.4), (0.0, 0.0, 0.0))) for _ in range(2)]
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "0.png"), np.zeros((48, 64, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "images" / "1.png"), np.zeros((24, 32, 3), np.uint8))
+    write_transforms(tmp_path / "transforms_train.json", cams, ["images/0.png", "images/1.png"])
+    with pytest.raises(UserError, match=r"1\.png is 32x24 but its camera in transforms_train.json is 64x48"):
+        _load_views(tmp_path / "transforms_train.json")
