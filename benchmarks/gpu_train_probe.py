@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--step", type=float, default=0.0015, help="marching step while training, metres")
     ap.add_argument("--occupancy-cell", type=float, default=0.006, help="metres")
     ap.add_argument("--warmup", type=int, default=256)
+    ap.add_argument("--occupancy-threshold", type=float, default=5.0, help="per metre")
     ap.add_argument("--save", help="write the final test renders (rgb, depth, opacity) to this .npz")
     args = ap.parse_args()
 
@@ -54,6 +55,7 @@ def main() -> None:
     fcfg = FieldConfig(args.levels, 2, args.log2_table, 16, args.max_res, args.hidden)
     tcfg = TrainConfig(iterations=args.iterations, target_samples=args.samples, max_rays=args.max_rays,
                        occupancy_cell=args.occupancy_cell, occupancy_warmup=args.warmup,
+                       occupancy_threshold=args.occupancy_threshold,
                        step_size=args.step, env_height=args.env[0], env_width=args.env[1])
     t = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, d["aabb"])
