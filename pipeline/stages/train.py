@@ -24,23 +24,24 @@ from pipeline.errors import UserError
 class Params:
     iterations: int = 5000
     """Training steps (about 3.7 minutes for the default scene on 2 CPU cores)."""
-    target_samples: int = 16384
-    """Samples per step; the rays per step adapt to it. On 2 CPU cores many small steps learn
-    faster than few large ones (see benchmarks/RESULTS.md); a GPU wants 2^18."""
+    target_samples: int | None = None
+    """Samples per step; the rays per step adapt to it. Unset: 16384 on the CPU (on 2 cores many
+    small steps learn faster than few large ones, see benchmarks/RESULTS.md), 2^18 on CUDA."""
     lr: float = 0.01
     """Adam learning rate (decayed by 3x at 60 % and 10x at 85 % of training)."""
     step_size: float = 0.0015
     """Ray-marching step in world units (metres): fine enough for millimetre depth."""
-    levels: int = 8
-    """Hash-grid levels (Instant-NGP uses 16 on a GPU)."""
-    log2_table: int = 16
-    """log2 of the hash-table entries per level (Instant-NGP: 19)."""
+    levels: int | None = None
+    """Hash-grid levels. Unset: 8 on the CPU, 16 on CUDA (Instant-NGP's)."""
+    log2_table: int | None = None
+    """log2 of the hash-table entries per level. Unset: 16 on the CPU, 19 on CUDA."""
     base_resolution: int = 16
     """Coarsest grid resolution."""
-    max_resolution: int = 1024
-    """Finest grid resolution over the scene box (0.8 mm cells over the default 0.8 m table)."""
-    hidden: int = 32
-    """Hidden-layer width of both networks (Instant-NGP: 64)."""
+    max_resolution: int | None = None
+    """Finest grid resolution over the scene box. Unset: 1024 on the CPU (0.8 mm cells over the
+    default 0.8 m table), 2048 on CUDA."""
+    hidden: int | None = None
+    """Hidden-layer width of both networks. Unset: 32 on the CPU, 64 on CUDA."""
     occupancy_cell: float = 0.006
     """Edge of an occupancy-grid cell in metres (each axis of the scene box gets as many cells
     as fit, at most 512)."""
@@ -58,6 +59,13 @@ class Params:
     (0: never)."""
     test_views: int = 0
     """Held-out views to evaluate at the end (0: all)."""
+
+
+DEVICE_DEFAULTS = {
+    # Measured on 2 CPU cores (benchmarks/RESULTS.md); Instant-NGP's sizes on CUDA.
+    "cpu": {"target_samples": 16384, "levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32},
+    "cuda": {"target_samples": 1 << 18, "levels": 16, "log2_table": 19, "max_resolution": 2048, "hidden": 64},
+}
 
 
 def run(ctx, p: Params) -> None:
@@ -78,8 +86,12 @@ def run(ctx, p: Params) -> None:
     test, _, test_cams = _load_views(data / "transforms_test.json") if (data / "transforms_test.json").exists() \
         else (None, None, [])
 
-    fcfg = FieldConfig(p.levels, 2, p.log2_table, p.base_resolution, p.max_resolution, p.hidden)
-    tcfg = TrainConfig(iterations=p.iterations, target_samples=p.target_samples, lr=p.lr, step_size=p.step_size,
+    sizes = {k: v if getattr(p, k) is None else getattr(p, k)
+             for k, v in (DEVICE_DEFAULTS["cuda" if arch == "cuda" else "cpu"]).items()}
+    fcfg = FieldConfig(sizes["levels"], 2, sizes["log2_table"], p.base_resolution, sizes["max_resolution"],
+                       sizes["hidden"])
+    tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
+                       max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
                        occupancy_warmup=p.occupancy_warmup, seed=ctx.seed)
     started = time.perf_counter()
@@ -116,7 +128,7 @@ def run(ctx, p: Params) -> None:
 
     metrics = {"iterations": p.iterations, "loss_curve": curve, "final_loss": curve[-1][1],
                "psnr_train": -10 * math.log10(max(curve[-1][1], 1e-12)), "device": arch,
-               "parameters": trainer.field.n_params, "samples_per_step_target": p.target_samples,
+               "parameters": trainer.field.n_params, "samples_per_step_target": sizes["target_samples"],
                # DESIGN.md's contract: the model's own cost. (A retrained model differs anyway, so
                # the timings here cost no early cutoff.)
                "seconds_training": train_seconds, "seconds_setup_and_compile": setup,
