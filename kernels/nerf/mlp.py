@@ -39,6 +39,7 @@ def _linear(x, w, y, n, relu, gate, gated) -> None:
 
 @ti.func
 def _activate(s, i, j, relu: ti.i32, gate: ti.template(), gated: ti.template()):
+    """The ReLU (forward) or the ReLU gate of the layer's input (input gradient) on output (i, j)."""
     if relu != 0 and s < 0.0:
         s = 0.0
     if ti.static(gated):
@@ -79,12 +80,7 @@ def _linear_wide(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.ndarr
         s = 0.0
         for k in range(ins):
             s += w[j, k] * x[i, k]
-        if relu != 0 and s < 0.0:
-            s = 0.0
-        if ti.static(gated):
-            if gate[i, j] <= 0.0:
-                s = 0.0
-        y[i, j] = s
+        y[i, j] = _activate(s, i, j, relu, gate, gated)
 
 
 @ti.kernel
@@ -99,12 +95,7 @@ def _linear_narrow(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.nda
             s = 0.0
             for k in ti.static(range(ins)):
                 s += w[j, k] * row[k]
-            if relu != 0 and s < 0.0:
-                s = 0.0
-            if ti.static(gated):
-                if gate[i, j] <= 0.0:
-                    s = 0.0
-            y[i, j] = s
+            y[i, j] = _activate(s, i, j, relu, gate, gated)
 
 
 def linear_backward_weight(grad_y, x, grad_w, scratch, n: int, chunks: int) -> None:
