@@ -9,7 +9,6 @@ and opaque-surface depth error against training time. Needs only numpy and taich
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -46,6 +45,7 @@ def main() -> None:
     ti.init(arch=getattr(ti, args.arch), offline_cache=True, log_level=ti.ERROR, random_seed=0,
             device_memory_fraction=0.8 if args.arch != "cpu" else 0.0)
     print(f"ti.init {time.perf_counter() - t:.2f} s on {ti.lang.impl.current_cfg().arch}", flush=True)
+    from pipeline.nerf.evaluation import expected_z_depth, opaque_depth_errors, psnr
     from pipeline.nerf.field import FieldConfig
     from pipeline.nerf.trainer import TrainConfig, Trainer, Views
 
@@ -76,13 +76,9 @@ def main() -> None:
             h, w = test_images.shape[1:3]
             rgb, dist, opacity = trainer.render_view(c2w, intr, w, h)
             renders.append((rgb, dist, opacity))
-            psnrs.append(-10 * math.log10(max(float(((np.clip(rgb, 0, 1) - test_images[k]) ** 2).mean()), 1e-12)))
-            rows, cols = np.mgrid[0:h, 0:w]
-            ray = np.stack([(cols + 0.5 - intr[2]) / intr[0], -(rows + 0.5 - intr[3]) / intr[1], -np.ones((h, w))], -1)
-            z = dist / np.maximum(opacity, 1e-6) / np.linalg.norm(ray, axis=-1)
-            first, opaque = d["test_depth_first"][k], d["test_depth_opaque"][k]
-            sel = np.isfinite(opaque) & (first == opaque) & (opacity > 0.5)
-            errors.append(np.abs(z[sel] - opaque[sel]))
+            psnrs.append(psnr(rgb, test_images[k]))
+            z = expected_z_depth(dist, opacity, intr, w, h)
+            errors.append(opaque_depth_errors(z, opacity, d["test_depth_first"][k], d["test_depth_opaque"][k]))
         return float(np.mean(psnrs)), float(1000 * np.median(np.concatenate(errors)))
 
     trained, steps, samples, next_eval = 0.0, 1, 0, args.eval_every

@@ -67,6 +67,13 @@ class Camera:
         return Camera(width, height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5, c2w)
 
 
+def pixel_directions(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """(height, width, 3) camera-frame directions through the pixel centres, OpenGL axes,
+    z = -1 (not normalised: a z-depth times this is the camera-frame point)."""
+    rows, cols = np.mgrid[0:height, 0:width]
+    return np.stack([(cols + 0.5 - cx) / fx, -(rows + 0.5 - cy) / fy, -np.ones((height, width))], -1)
+
+
 def intrinsics_from_fov(width: int, height: int, fov_x_deg: float) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) for a horizontal field of view, square pixels, centred principal point."""
     fx = width / (2.0 * math.tan(math.radians(fov_x_deg) / 2.0))

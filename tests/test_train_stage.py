@@ -5,6 +5,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 STAGES = """
 [pipeline]
@@ -131,8 +132,6 @@ def test_divergence_stops_training_naming_the_step(project):
 
 def test_the_train_stage_itself_refuses_images_that_do_not_match_their_cameras(tmp_path):
     """Its own check, for input stages that do not check (calibrate's is tested above)."""
-    import pytest
-
     from pipeline.cameras import Camera, look_at
     from pipeline.errors import UserError
     from pipeline.formats.transforms import write_transforms

@@ -14,6 +14,7 @@ import numpy as np
 import taichi as ti
 
 from kernels.nerf import adam, envmap, march, occupancy, rays, render
+from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import FieldConfig, NerfField
 
 
@@ -216,10 +217,7 @@ class Trainer:
     def render_view(self, c2w: np.ndarray, intr: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rgb (h, w, 3), expected distance along the ray (h, w), opacity (h, w)) of a camera."""
         n = width * height
-        rows, cols = np.divmod(np.arange(n), width)
-        x = (cols + 0.5 - intr[2]) / intr[0]
-        y = -(rows + 0.5 - intr[3]) / intr[1]
-        d = np.stack([x, y, -np.ones_like(x)], 1) @ c2w[:3, :3].T
+        d = pixel_directions(width, height, *intr).reshape(n, 3) @ c2w[:3, :3].T
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         o = np.broadcast_to(c2w[:3, 3], d.shape)
         out = np.zeros((n, 5), np.float32)

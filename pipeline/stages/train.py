@@ -198,6 +198,8 @@ def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
     synthetic scene's (gt/ beside the images, found through the images' hard links)."""
     import cv2
 
+    from pipeline.nerf.evaluation import expected_z_depth, opaque_depth_errors, psnr
+
     out = ctx.out / "test"
     out.mkdir()
     psnrs, depth_errors = [], []
@@ -205,54 +207,45 @@ def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
     chosen = range(len(cams)) if not limit else range(min(limit, len(cams)))
     for k in chosen:
         cam = cams[k]
-        rgb, dist, opacity = trainer.render_view(cam.c2w, np.array([cam.fx, cam.fy, cam.cx, cam.cy]), cam.width, cam.height)
+        intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy])
+        rgb, dist, opacity = trainer.render_view(cam.c2w, intr, cam.width, cam.height)
         reference = test.images[k]
         if test.alpha is not None:  # cut-outs are scored on white, where the trainer renders them
             reference = reference * test.alpha[k][..., None] + (1.0 - test.alpha[k][..., None])
-        mse = float(((np.clip(rgb, 0, 1) - reference) ** 2).mean())
-        psnrs.append(-10 * math.log10(max(mse, 1e-12)))
-        cv2.imwrite(str(out / f"{k:03d}.png"), (np.clip(rgb, 0, 1)[..., ::-1] * 255).round().astype(np.uint8))
+        psnrs.append(psnr(rgb, reference))
+        rgb8 = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+        cv2.imwrite(str(out / f"{k:03d}.png"), rgb8[..., ::-1])
         ctx.log.set_time("test_view", k)
-        ctx.log.image("test/render", (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
+        ctx.log.image("test/render", rgb8)
         truth = gt.get(k)
         if truth is not None:
-            first, opaque, mask = truth
-            rows, cols = np.mgrid[0:cam.height, 0:cam.width]
-            d = np.stack([(cols + 0.5 - cam.cx) / cam.fx, -(rows + 0.5 - cam.cy) / cam.fy,
-                          -np.ones_like(rows, float)], -1)
-            # Expected distance given that the ray ended in the box (D / A), then z-depth.
-            z = dist / np.maximum(opacity, 1e-6) / np.linalg.norm(d, axis=-1)
-            sel = np.isfinite(opaque) & (first == opaque) & (opacity > 0.5)
-            if sel.any():
-                depth_errors.append(np.abs(z[sel] - opaque[sel]))
+            first, opaque = truth
+            z = expected_z_depth(dist, opacity, intr, cam.width, cam.height)
+            depth_errors.append(opaque_depth_errors(z, opacity, first, opaque))
     metrics = {"psnr_test": float(np.mean(psnrs)), "psnr_test_per_view": psnrs}
-    if depth_errors:
-        e = np.concatenate(depth_errors)
+    e = np.concatenate(depth_errors) if depth_errors else np.zeros(0)
+    if e.size:
         metrics["expected_depth_error_opaque_median_mm"] = float(1000 * np.median(e))
     return metrics
 
 
 def _ground_truth_index(data: Path) -> dict:
-    """Test view k -> (first-surface depth, opaque depth, mask) from the synthetic scene behind
-    these images: our own folder's gt/, or the scene a calibrate stage hard-linked them from."""
+    """Test view k -> (first-surface depth, opaque depth) from the synthetic scene behind these
+    images: our own folder's gt/, or the scene a calibrate stage hard-linked them from."""
     from pipeline.formats.transforms import read_transforms
 
     _, files, _ = read_transforms(data / "transforms_test.json")
+    report = data / "report.json"
+    written = ({w["image"]: w["source"] for w in json.loads(report.read_text()).get("written", [])}
+               if report.exists() else {})
     found = {}
     for k, f in enumerate(files):
         src = Path(os.path.realpath(f))
         if not (src.parent.parent / "gt").is_dir():
-            report = data / "report.json"
-            if report.exists():
-                written = {w["image"]: w["source"] for w in json.loads(report.read_text()).get("written", [])}
-                rel = f.relative_to(data).as_posix() if f.is_relative_to(data) else None
-                if rel in written:
-                    src = Path(os.path.realpath(written[rel]))
+            rel = f.relative_to(data).as_posix() if f.is_relative_to(data) else None
+            if rel in written:
+                src = Path(os.path.realpath(written[rel]))
         gt = src.parent.parent / "gt"
-        stem = src.stem
-        if (gt / "depth" / f"{stem}.npy").exists():
-            import cv2
-
-            found[k] = (np.load(gt / "depth" / f"{stem}.npy"), np.load(gt / "depth_opaque" / f"{stem}.npy"),
-                        cv2.imread(str(gt / "mask" / f"{stem}.png"), cv2.IMREAD_UNCHANGED))
+        if (gt / "depth" / f"{src.stem}.npy").exists():
+            found[k] = (np.load(gt / "depth" / f"{src.stem}.npy"), np.load(gt / "depth_opaque" / f"{src.stem}.npy"))
     return found
