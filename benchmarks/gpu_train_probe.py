@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--occupancy-cell", type=float, default=0.006, help="metres")
     ap.add_argument("--warmup", type=int, default=256)
     ap.add_argument("--occupancy-threshold", type=float, default=5.0, help="per metre")
+    ap.add_argument("--shuffle", action="store_true", help="pixels without replacement")
     ap.add_argument("--save", help="write the final test renders (rgb, depth, opacity) to this .npz")
     args = ap.parse_args()
 
@@ -56,7 +57,7 @@ def main() -> None:
     tcfg = TrainConfig(iterations=args.iterations, target_samples=args.samples, max_rays=args.max_rays,
                        occupancy_cell=args.occupancy_cell, occupancy_warmup=args.warmup,
                        occupancy_threshold=args.occupancy_threshold,
-                       step_size=args.step, env_height=args.env[0], env_width=args.env[1])
+                       step_size=args.step, shuffle=args.shuffle, env_height=args.env[0], env_width=args.env[1])
     t = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, d["aabb"])
     ti.sync()
@@ -94,14 +95,14 @@ def main() -> None:
         step_times.append(dt)
         if trained >= next_eval:
             t = time.perf_counter()
-            psnr, err = evaluate()
+            score, err = evaluate()
             print(f"{trained:7.1f} s trained, step {steps:6d}, {1000 * np.median(step_times[-50:]):6.1f} ms/step, "
                   f"{samples / trained / 1e6:6.2f} M samples/s, rays {trainer.n_rays}, occupied "
-                  f"{trainer.occupied_fraction:.3f}: test PSNR {psnr:5.2f} dB, opaque depth error {err:6.2f} mm "
+                  f"{trainer.occupied_fraction:.3f}: test PSNR {score:5.2f} dB, opaque depth error {err:6.2f} mm "
                   f"(eval {time.perf_counter() - t:.1f} s)", flush=True)
             next_eval += args.eval_every
-    psnr, err = evaluate()
-    print(f"final: {trained:.1f} s trained, {steps} steps: test PSNR {psnr:5.2f} dB, opaque depth error {err:6.2f} mm",
+    score, err = evaluate()
+    print(f"final: {trained:.1f} s trained, {steps} steps: test PSNR {score:5.2f} dB, opaque depth error {err:6.2f} mm",
           flush=True)
     if args.save:
         np.savez_compressed(args.save, rgb=np.stack([r[0] for r in renders]), dist=np.stack([r[1] for r in renders]),

@@ -40,6 +40,8 @@ class TrainConfig:
     env_height: int = 16
     env_width: int = 32
     t_stop: float = 1e-4
+    shuffle: bool = False
+    """Draw pixels without replacement, epoch by epoch, instead of independently each step."""
     density_clamp: float = 15.0
     l2: float = 1e-6
     seed: int = 0
@@ -105,6 +107,8 @@ class Trainer:
         self.g_sigma = _nd(np.zeros(s, np.float32))
         self.g_rgb = _nd(np.zeros((s, 3), np.float32))
         self.step_count = 0
+        self._order: np.ndarray | None = None
+        self._cursor = 0
 
     def _ray_buffers(self, r: int) -> None:
         self.pixels = ti.ndarray(ti.i32, shape=(r, 2))
@@ -133,8 +137,7 @@ class Trainer:
         self.step_count += 1
         it = self.step_count
         n_rays = self.n_rays
-        n_img = self.train.images.shape[0]
-        pix = np.stack([self.rng.integers(0, n_img, n_rays), self.rng.integers(0, self.n_pixels, n_rays)], 1)
+        pix = self._next_pixels(n_rays)
         self.pixels.from_numpy(np.pad(pix, ((0, self.cfg.max_rays - n_rays), (0, 0))).astype(np.int32))
         self.jitter.from_numpy(np.pad(self.rng.random(n_rays), (0, self.cfg.max_rays - n_rays)).astype(np.float32))
         rays.pixel_rays(self.images, self.c2w, self.intrinsics, self.pixels, self.origins, self.dirs, self.target, n_rays)
@@ -169,6 +172,20 @@ class Trainer:
             scale = cfg.target_samples / n_samples
             self.n_rays = int(np.clip(n_rays * min(max(scale, 0.5), 2.0), 256, cfg.max_rays))
         return loss, n_samples
+
+    def _next_pixels(self, n: int) -> np.ndarray:
+        """(n, 2) (image, pixel) pairs: every training pixel once per epoch, in a fresh random
+        order each epoch (a short training sees more distinct pixels than with replacement)."""
+        if self.cfg.shuffle:
+            total = self.train.images.shape[0] * self.n_pixels
+            if self._order is None or self._cursor + n > total:
+                self._order = self.rng.permutation(total)
+                self._cursor = 0
+            idx = self._order[self._cursor:self._cursor + n]
+            self._cursor += n
+            return np.stack([idx // self.n_pixels, idx % self.n_pixels], 1)
+        n_img = self.train.images.shape[0]
+        return np.stack([self.rng.integers(0, n_img, n), self.rng.integers(0, self.n_pixels, n)], 1)
 
     def _march(self, n_rays: int) -> int:
         march.march_count(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy, self.cfg.step_size,
