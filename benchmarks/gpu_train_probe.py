@@ -37,6 +37,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=256)
     ap.add_argument("--occupancy-threshold", type=float, default=5.0, help="per metre")
     ap.add_argument("--shuffle", action="store_true", help="pixels without replacement")
+    ap.add_argument("--train-views", type=int, default=3, help="training views scored at the end (fit against generalisation)")
     ap.add_argument("--save", help="write the final test renders (rgb, depth, opacity) to this .npz")
     args = ap.parse_args()
 
@@ -104,6 +105,13 @@ def main() -> None:
     score, err = evaluate()
     print(f"final: {trained:.1f} s trained, {steps} steps: test PSNR {score:5.2f} dB, opaque depth error {err:6.2f} mm",
           flush=True)
+    fit = []
+    for k in np.linspace(0, len(train.images) - 1, args.train_views).astype(int):
+        h, w = train.images.shape[1:3]
+        rgb, _, _ = trainer.render_view(d["train_c2w"][k], d["train_intrinsics"][k], w, h)
+        fit.append(psnr(rgb, train.images[k]))
+    if fit:
+        print(f"training views {len(fit)}: PSNR {np.mean(fit):5.2f} dB (held-out {score:5.2f} dB)", flush=True)
     if args.save:
         np.savez_compressed(args.save, rgb=np.stack([r[0] for r in renders]), dist=np.stack([r[1] for r in renders]),
                             opacity=np.stack([r[2] for r in renders]), occupancy=trainer.occupancy.to_numpy(),

@@ -31,13 +31,22 @@ def test_adam_matches_reference(shape, skip_zero):
     p = rng.normal(size=shape)
     m, v = rng.normal(size=shape) * 0.1, rng.random(shape) * 0.1
     g = rng.normal(size=shape) * (rng.random(shape) < 0.5)
+    if len(shape) == 3:
+        g[1, 5:] = g[3, 3:] = 0.0  # the backward never writes entries a level does not use
     arrays = []
     for a in (p, g, m, v):
         nd = ti.ndarray(ti.f64, shape=shape)
         nd.from_numpy(a)
         arrays.append(nd)
-    adam.adam_step(*arrays, 0.01, 0.9, 0.99, 1e-15, 7, 1e-3, skip_zero)
+    rows = None
+    if len(shape) == 3:  # a hash table: levels 1 and 3 use fewer entries (dense coarse levels)
+        rows = ti.ndarray(ti.i32, shape=(shape[0],))
+        rows.from_numpy(np.array([8, 5, 8, 3], np.int32))
+    adam.adam_step(*arrays, 0.01, 0.9, 0.99, 1e-15, 7, 1e-3, skip_zero, rows)
     expected = adam_reference(p, g, m, v, 0.01, 0.9, 0.99, 1e-15, 7, 1e-3, skip_zero)
+    if rows is not None:
+        unused = np.arange(shape[1])[None, :, None] >= rows.to_numpy()[:, None, None]
+        expected = [np.where(unused, old, new) for old, new in zip((p, m, v), expected)]
     for got, want in zip((arrays[0], arrays[2], arrays[3]), expected):
         np.testing.assert_allclose(got.to_numpy(), want, rtol=1e-10, atol=1e-14)
     assert not arrays[1].to_numpy().any(), "the step leaves the gradient zeroed for the next backward"

@@ -47,7 +47,8 @@ def rel_error(a, b) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
 
 
-def test_hash_encoding_backward():
+@pytest.mark.parametrize("per_level", [False, True])  # atomic scatter (GPU) and level-owned (CPU)
+def test_hash_encoding_backward(per_level):
     from kernels.nerf import hashgrid
 
     rng = np.random.default_rng(0)
@@ -63,7 +64,7 @@ def test_hash_encoding_backward():
         return float((out.to_numpy() * weights).sum())
 
     grad = zeros(table.shape)
-    hashgrid.encode_backward(pts, nd(weights), res_nd, grad, n)
+    hashgrid.encode_backward(pts, nd(weights), res_nd, grad, n, per_level)
     analytic = grad.to_numpy()
     assert rel_error(analytic, finite_difference(loss, table.copy())) < TOL
     assert np.count_nonzero(analytic[1]) > 0 and np.count_nonzero(analytic[2]) > 0

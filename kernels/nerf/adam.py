@@ -3,20 +3,22 @@ beta2 0.99, eps 1e-15). Entries whose gradient is exactly zero this step keep th
 value when `skip_zero` (hash-table entries no sample touched), as in Instant-NGP. The step also
 zeroes the gradient, ready for the next backward pass (one pass over memory instead of two).
 
-Hash tables (L, T, F) run a kernel of their own: a level-and-entry loop with the F features
-unrolled and no branch, 1.6x faster on 2 x64 cores than the generic n-dimensional loop, which
-the small MLP weights use.
+Hash tables (L, T, F), given with `rows`, run a kernel of their own: a level-and-entry loop
+with the F features unrolled and no branch, 1.6x faster on 2 x64 cores than the generic
+n-dimensional loop, which the small MLP weights and the environment map use. `rows` (L,) says
+how many entries of each level are in use (a coarse level indexed densely needs fewer than T);
+the rest are never read and are skipped.
 """
 
 import taichi as ti
 
 
 def adam_step(param, grad, m, v, lr: float, beta1: float, beta2: float, eps: float, step: int, l2: float,
-              skip_zero: bool) -> None:
+              skip_zero: bool, rows=None) -> None:
     c1 = 1.0 - beta1 ** step
     c2 = 1.0 - beta2 ** step
-    if len(param.shape) == 3:
-        _adam_table(param, grad, m, v, lr, beta1, beta2, eps, c1, c2, l2, int(skip_zero), param.shape[2])
+    if rows is not None:
+        _adam_table(param, grad, m, v, rows, lr, beta1, beta2, eps, c1, c2, l2, int(skip_zero), param.shape[2])
     else:
         _adam_any(param, grad, m, v, lr, beta1, beta2, eps, c1, c2, l2, int(skip_zero))
 
@@ -42,9 +44,11 @@ def _adam_any(param: ti.types.ndarray(), grad: ti.types.ndarray(), m: ti.types.n
 
 @ti.kernel
 def _adam_table(param: ti.types.ndarray(), grad: ti.types.ndarray(), m: ti.types.ndarray(), v: ti.types.ndarray(),
-                lr: ti.f32, beta1: ti.f32, beta2: ti.f32, eps: ti.f32, c1: ti.f32, c2: ti.f32, l2: ti.f32,
+                rows: ti.types.ndarray(), lr: ti.f32, beta1: ti.f32, beta2: ti.f32, eps: ti.f32, c1: ti.f32, c2: ti.f32, l2: ti.f32,
                 skip_zero: ti.i32, width: ti.template()):
     for l, t in ti.ndrange(param.shape[0], param.shape[1]):
+        if t >= rows[l]:
+            continue
         for f in ti.static(range(width)):
             g = grad[l, t, f]
             p, mi, vi = _update(param[l, t, f], g, m[l, t, f], v[l, t, f], lr, beta1, beta2, eps, c1, c2, l2)

@@ -76,6 +76,10 @@ class NerfField:
                 self.transposed[name] = self._array(shape[::-1])
         self.resolution = ti.ndarray(ti.i32, shape=(cfg.levels,))
         self.resolution.from_numpy(cfg.resolutions())
+        # Entries in use per level: a level whose (res + 1)^3 vertices fit is indexed densely.
+        self.table_rows = ti.ndarray(ti.i32, shape=(cfg.levels,))
+        self.table_rows.from_numpy(np.minimum((cfg.resolutions().astype(np.int64) + 1) ** 3,
+                                              2 ** cfg.log2_table).astype(np.int32))
         n = max_samples
         self.enc = self._array((n, enc))
         self.d_hidden = self._array((n, h))

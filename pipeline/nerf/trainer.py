@@ -40,7 +40,7 @@ class TrainConfig:
     env_height: int = 16
     env_width: int = 32
     t_stop: float = 1e-4
-    shuffle: bool = False
+    shuffle: bool = True
     """Draw pixels without replacement, epoch by epoch, instead of independently each step."""
     density_clamp: float = 15.0
     l2: float = 1e-6
@@ -164,7 +164,8 @@ class Trainer:
         for name, p in self.params.items():
             m, v = self.moments[name]
             adam.adam_step(p, self.grads[name], m, v, lr, 0.9, 0.99, 1e-15, it,
-                           0.0 if name in ("table", "env") else cfg.l2, name == "table")
+                           0.0 if name in ("table", "env") else cfg.l2, name == "table",
+                           self.field.table_rows if name == "table" else None)
         if it % cfg.occupancy_every == 0:
             self.update_occupancy(warm=it < cfg.occupancy_warmup)
         # Keep about target_samples samples per step.
