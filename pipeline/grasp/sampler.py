@@ -1,0 +1,208 @@
+"""Dex-Net's antipodal grasp sampler on a depth image (gqcnn's AntipodalDepthImageGraspSampler,
+with Dex-Net 4.0's parallel-jaw settings as defaults), and the contacts of an image grasp.
+
+An image grasp is a centre (u, v) in pixels (u right, v down; pixel centres at +0.5), an angle
+theta of the closing axis from the u axis towards v, and a depth: the z-depth along the optical
+axis that the fingertips reach. The gripper approaches along the camera's optical axis.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from pipeline.cameras import Camera
+
+
+@dataclass
+class SamplerConfig:
+    friction: float = 1.0
+    """Friction coefficient of the 2D friction-cone test (Dex-Net 4.0 PJ: 1.0)."""
+    depth_grad_thresh: float = 0.0025
+    """Depth step between neighbouring pixels of the downsampled image that makes an edge, metres."""
+    depth_grad_sigma: float = 1.0
+    """Gaussian smoothing of the depth before edges and normals, pixels."""
+    downsample: int = 4
+    """Edges are found on the depth image shrunk by this factor."""
+    max_rejection_samples: int = 4000
+    """Antipodal pairs drawn at most."""
+    min_dist_from_boundary: int = 45
+    """Grasp centres at least this far from the image border, pixels."""
+    min_depth_offset: float = 0.015
+    """The fingertips go at least this far past the shallowest depth at the centre, metres."""
+    max_depth_offset: float = 0.05
+    """... and at most this far."""
+    depth_samples_per_grasp: int = 3
+    """Grasp depths drawn per antipodal pair."""
+    gripper_width: float = 0.05
+    """Largest opening of the jaws, metres (YuMi: 50 mm)."""
+    max_edge_pixels: int = 3000
+    """Edge pixels kept (at random) before pairing, to bound the pairwise test."""
+
+
+@dataclass
+class ImageGrasps:
+    """n image grasps: centre (n, 2) (u, v) pixels, angle (n,) radians, depth (n,) metres, and the
+    edge pixels they came from, p1 and p2 (n, 2) (u, v)."""
+
+    centre: np.ndarray
+    angle: np.ndarray
+    depth: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.angle)
+
+    def axis(self) -> np.ndarray:
+        """(n, 2) unit closing axes in the image, (du, dv)."""
+        return np.stack([np.cos(self.angle), np.sin(self.angle)], 1)
+
+
+def smoothed(depth: np.ndarray, sigma: float) -> np.ndarray:
+    return ndimage.gaussian_filter(depth.astype(np.float64), sigma) if sigma > 0 else depth.astype(np.float64)
+
+
+def edge_pixels(depth: np.ndarray, cfg: SamplerConfig, mask: np.ndarray | None = None) -> np.ndarray:
+    """(k, 2) (row, col) pixels where the depth jumps: the gradient of the smoothed depth, shrunk
+    by `downsample`, above the threshold; scaled back to full size, inside `mask` if given."""
+    h, w = depth.shape
+    small = cv2.resize(smoothed(depth, cfg.depth_grad_sigma).astype(np.float32),
+                       (max(1, w // cfg.downsample), max(1, h // cfg.downsample)), interpolation=cv2.INTER_LINEAR)
+    gy, gx = np.gradient(small)
+    rows, cols = np.nonzero(np.hypot(gx, gy) > cfg.depth_grad_thresh)
+    px = np.stack([rows, cols], 1) * cfg.downsample
+    px = px[(px[:, 0] < h) & (px[:, 1] < w)]
+    if mask is not None:
+        px = px[mask[px[:, 0], px[:, 1]]]
+    return px
+
+
+def edge_normals(depth_smooth: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """(k, 2) unit (row, col) directions of increasing depth at pixels px: out of the object,
+    towards what lies behind it. (1, 0) where the gradient vanishes, as Dex-Net."""
+    gy, gx = np.gradient(depth_smooth)
+    n = np.stack([gy[px[:, 0], px[:, 1]], gx[px[:, 0], px[:, 1]]], 1)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(norm > 0, n / np.maximum(norm, 1e-12), np.array([1.0, 0.0]))
+
+
+def antipodal_pairs(px: np.ndarray, normals: np.ndarray, friction: float, max_width_px: float) -> np.ndarray:
+    """(m, 2) index pairs (i, j), i < j, of edge pixels whose normals face each other within the
+    friction cone and that lie less than max_width_px apart."""
+    cone = math.atan(friction)
+    d = (px[None, :, :] - px[:, None, :]).astype(np.float64)
+    dist = np.linalg.norm(d, axis=2)
+    line = d / np.maximum(dist, 1e-12)[..., None]
+    opposed = normals @ normals.T < -math.cos(cone)
+    # Each normal within the cone about the contact line (either sense: Dex-Net takes |cos|).
+    in_cone_i = np.abs(np.einsum("ik,ijk->ij", normals, line)) > math.cos(cone)
+    in_cone_j = np.abs(np.einsum("jk,ijk->ij", normals, line)) > math.cos(cone)
+    ok = opposed & in_cone_i & in_cone_j & (dist > 0) & (dist < max_width_px)
+    i, j = np.nonzero(np.triu(ok, 1))
+    return np.stack([i, j], 1)
+
+
+def deproject(camera: Camera, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(n, 3) world points of pixels uv (n, 2) (continuous, pixel centres at +0.5) at z-depths z (n,)."""
+    cam = np.stack([(uv[:, 0] - camera.cx) / camera.fx * z, -(uv[:, 1] - camera.cy) / camera.fy * z, -z], 1)
+    return cam @ camera.c2w[:3, :3].T + camera.c2w[:3, 3]
+
+
+def sample_antipodal(depth: np.ndarray, camera: Camera, cfg: SamplerConfig, n: int, rng: np.random.Generator,
+                     mask: np.ndarray | None = None) -> ImageGrasps:
+    """Up to n image grasps from antipodal edge pairs of an inpainted depth image (h, w)."""
+    h, w = depth.shape
+    ds = smoothed(depth, cfg.depth_grad_sigma)
+    px = edge_pixels(depth, cfg, mask)
+    if len(px) > cfg.max_edge_pixels:
+        px = px[rng.choice(len(px), cfg.max_edge_pixels, replace=False)]
+    normals = edge_normals(ds, px)
+    valid = depth[mask] if mask is not None and mask.any() else depth
+    nearest = float(np.nanmin(valid)) + cfg.min_depth_offset
+    max_width_px = cfg.gripper_width * camera.fx / nearest
+    pairs = antipodal_pairs(px, normals, cfg.friction, max_width_px)
+    empty = ImageGrasps(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)))
+    if len(pairs) == 0:
+        return empty
+    order = rng.permutation(len(pairs))[:cfg.max_rejection_samples]
+    out = {"centre": [], "angle": [], "depth": [], "p1": [], "p2": []}
+    margin = cfg.min_dist_from_boundary
+    for k in order:
+        a, b = px[pairs[k, 0]], px[pairs[k, 1]]  # (row, col)
+        centre = (a + b) // 2
+        if not (margin <= centre[0] < h - margin and margin <= centre[1] < w - margin):
+            continue
+        axis = (b - a).astype(np.float64)
+        angle = math.pi / 2 if axis[1] == 0 else math.atan2(axis[0], axis[1])
+        uv = np.array([[a[1] + 0.5, a[0] + 0.5], [b[1] + 0.5, b[0] + 0.5]])
+        ends = deproject(camera, uv, np.array([depth[a[0], a[1]], depth[b[0], b[1]]]))
+        if np.linalg.norm(ends[1] - ends[0]) > cfg.gripper_width:
+            continue
+        window = depth[max(centre[0] - 1, 0):centre[0] + 1, max(centre[1] - 1, 0):centre[1] + 1]
+        top = float(np.min(window))
+        if not np.isfinite(top) or top <= 0:
+            continue
+        for z in rng.uniform(top + cfg.min_depth_offset, top + cfg.max_depth_offset, cfg.depth_samples_per_grasp):
+            out["centre"].append((centre[1] + 0.5, centre[0] + 0.5))
+            out["angle"].append(angle)
+            out["depth"].append(z)
+            out["p1"].append(uv[0])
+            out["p2"].append(uv[1])
+        if len(out["angle"]) >= n:
+            break
+    if not out["angle"]:
+        return empty
+    return ImageGrasps(*(np.asarray(out[k], np.float64)[:n] for k in ("centre", "angle", "depth", "p1", "p2")))
+
+
+@dataclass
+class Contacts:
+    """Where the closing jaws of n image grasps meet the surface at the grasp depth: world points
+    p1, p2 (n, 3), inward unit normals n1, n2 (n, 3), and `found` (n,): both jaws start in free
+    space and meet something."""
+
+    p1: np.ndarray
+    p2: np.ndarray
+    n1: np.ndarray
+    n2: np.ndarray
+    found: np.ndarray
+
+
+def jaw_contacts(depth: np.ndarray, camera: Camera, grasps: ImageGrasps, gripper_width: float,
+                 sigma: float = 1.0, steps: int = 96) -> Contacts:
+    """Close each grasp's jaws from its full opening along the image axis at the grasp depth; a
+    jaw stops at the first pixel whose surface is nearer the camera than the grasp depth. The
+    contact normal is the image gradient of the smoothed depth there, turned into the image plane."""
+    h, w = depth.shape
+    n = len(grasps)
+    ds = smoothed(depth, sigma)
+    gy, gx = np.gradient(ds)
+    half_px = gripper_width / 2 * camera.fx / grasps.depth  # (n,)
+    axis = grasps.axis()
+    t = np.linspace(-1.0, 1.0, steps)[None, :] * half_px[:, None]  # (n, steps), jaw 1 at -1
+    uv = grasps.centre[:, None, :] + t[..., None] * axis[:, None, :]
+    cols = np.clip(np.floor(uv[..., 0]).astype(int), 0, w - 1)
+    rows = np.clip(np.floor(uv[..., 1]).astype(int), 0, h - 1)
+    inside = depth[rows, cols] < grasps.depth[:, None]  # the object is in the way at the grasp depth
+    # A jaw that starts inside a surface (the grasp depth is below the table, or the opening
+    # is too small for what is there) has no contact to close onto.
+    found = inside.any(1) & ~inside[:, 0] & ~inside[:, -1]
+    first = np.argmax(inside, 1)  # jaw 1 comes from t = -1
+    last = steps - 1 - np.argmax(inside[:, ::-1], 1)  # jaw 2 from t = +1
+    idx = np.arange(n)
+    points, normals = [], []
+    for k, sign in ((first, -1.0), (last, 1.0)):
+        p = deproject(camera, uv[idx, k], grasps.depth)
+        g = np.stack([gx[rows[idx, k], cols[idx, k]], -gy[rows[idx, k], cols[idx, k]], np.zeros(n)], 1)
+        # Fall back to the closing axis where the depth is flat (grazing or inside the object).
+        fallback = np.stack([sign * axis[:, 0], -sign * axis[:, 1], np.zeros(n)], 1)
+        norm = np.linalg.norm(g, axis=1, keepdims=True)
+        out_cam = np.where(norm > 1e-9, g / np.maximum(norm, 1e-12), fallback)
+        points.append(p)
+        normals.append(-(out_cam @ camera.c2w[:3, :3].T))  # inward: into the object
+    return Contacts(points[0], points[1], normals[0], normals[1], found)
