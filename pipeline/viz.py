@@ -193,3 +193,14 @@ class StageLog:
                radii: float | np.ndarray | None = None) -> None:
         if self._stream is not None:
             self.log(name, self._rr.Points3D(positions, colors=colors, radii=radii))
+
+    def boxes(self, name: str, centers: np.ndarray, half_sizes: np.ndarray, quaternions: np.ndarray,
+              colors: np.ndarray | None = None, static: bool = False) -> None:
+        """Oriented boxes: centres and half sizes (n, 3) in world units, rotations as (n, 4)
+        quaternions (x, y, z, w), colours (n, 4) RGBA 0-255."""
+        if self._stream is not None:
+            self.log(name, self._rr.Boxes3D(centers=np.asarray(centers, np.float32),
+                                            half_sizes=np.asarray(half_sizes, np.float32),
+                                            quaternions=np.asarray(quaternions, np.float32),
+                                            colors=None if colors is None else np.asarray(colors, np.uint8)),
+                     static=static)

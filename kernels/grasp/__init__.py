@@ -1,0 +1,1 @@
+"""Warp kernels for grasp checks: swept-gripper collisions against point clouds and the table."""

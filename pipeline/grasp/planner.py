@@ -1,0 +1,182 @@
+"""Grasp planning on one depth image: inpaint, sample antipodal candidates, find the jaws'
+contacts, score every candidate by robust force closure, check collisions of all of them in one
+Warp launch, and add Ferrari-Canny and gravity resistance for the best few; ranked output.
+
+World frame: z up, table top at z = 0. The gripper approaches along the camera's optical axis,
+as Dex-Net's image grasps do.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from pipeline.cameras import Camera
+from pipeline.grasp import quality as Q
+from pipeline.grasp.collision import GripperGeometry, check_grasps, depth_to_points
+from pipeline.grasp.inpaint import inpaint_depth
+from pipeline.grasp.sampler import ImageGrasps, SamplerConfig, deproject, jaw_contacts, sample_antipodal
+
+
+@dataclass
+class QualityConfig:
+    friction: float = 1.0
+    """Friction coefficient of the contacts (Dex-Net 4.0: 1.0)."""
+    samples: int = 25
+    """Perturbed copies of each grasp in the robust metrics."""
+    sigma_translation: float = 0.005
+    """Standard deviation of the grasp's position in the robust metrics, metres."""
+    sigma_rotation: float = 0.01
+    """Standard deviation of the grasp's rotation, radians."""
+    sigma_friction: float = 0.1
+    """Standard deviation of the friction coefficient."""
+    top_k: int = 20
+    """Candidates (the best by robust force closure, collision-free first) that also get
+    Ferrari-Canny and gravity resistance."""
+    mass: float = 0.2
+    """Mass assumed for the object in the gravity-resistance metric, kg (the planner does not
+    know it)."""
+    force_limit: float = 20.0
+    """Grip force per finger, N (YuMi: 20 N)."""
+    torque_scaling: float = 1000.0
+    """Torque scaling of Ferrari-Canny's wrench space (Dex-Net's robust Ferrari-Canny)."""
+
+
+@dataclass
+class CollisionConfig:
+    approach_distance: float = 0.10
+    """The gripper is swept from this far back along the approach to the grasp pose, metres."""
+    table_offset: float = 0.005
+    """No part of the gripper may come closer to the table plane than this, metres."""
+    point_stride: int = 2
+    """Every n-th pixel of the depth image (each way) goes into the collision point cloud."""
+    geometry: GripperGeometry = field(default_factory=GripperGeometry)
+
+
+@dataclass
+class PlannedGrasps:
+    """n candidates in rank order. World: centre (n, 3), closing (n, 3), approach (n, 3),
+    width (n,) (contact distance), contacts p1, p2 (n, 3); image: the sampled ImageGrasps; scores:
+    robust force closure (n,), Ferrari-Canny and gravity resistance (n,) (NaN outside the top k),
+    collision flags; com (n, 3), the object's estimated centre of mass."""
+
+    image: ImageGrasps
+    centre: np.ndarray
+    closing: np.ndarray
+    approach: np.ndarray
+    width: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+    com: np.ndarray
+    found: np.ndarray
+    robust_force_closure: np.ndarray
+    ferrari_canny: np.ndarray
+    gravity_resistance: np.ndarray
+    colliding: np.ndarray
+    table_hit: np.ndarray
+    point_hits: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.width)
+
+    def to_json(self) -> list[dict]:
+        out = []
+        for k in range(len(self)):
+            fc, gr = self.ferrari_canny[k], self.gravity_resistance[k]
+            out.append({
+                "rank": k, "quality": float(self.robust_force_closure[k]), "collision_free": not bool(self.colliding[k]),
+                "centre": self.centre[k].tolist(), "closing_axis": self.closing[k].tolist(),
+                "approach": self.approach[k].tolist(), "width": float(self.width[k]),
+                "contacts": [self.p1[k].tolist(), self.p2[k].tolist()], "centre_of_mass": self.com[k].tolist(),
+                "metrics": {"robust_force_closure": float(self.robust_force_closure[k]),
+                            "ferrari_canny": None if np.isnan(fc) else float(fc),
+                            "gravity_resistance": None if np.isnan(gr) else float(gr),
+                            "contacts_found": bool(self.found[k]), "table_hit": bool(self.table_hit[k]),
+                            "points_in_gripper": int(self.point_hits[k])},
+                "image": {"u": float(self.image.centre[k, 0]), "v": float(self.image.centre[k, 1]),
+                          "angle": float(self.image.angle[k]), "depth": float(self.image.depth[k])},
+            })
+        return out
+
+
+def object_centres_of_mass(depth: np.ndarray, camera: Camera, contacts_mid: np.ndarray,
+                           table_clearance: float = 0.005) -> np.ndarray:
+    """(n, 3) centre-of-mass estimates for the objects between n grasps' jaws: the connected region
+    of pixels above the table that holds the point nearest each grasp's contact midpoint, taken as
+    solid columns down to the table (so the centre sits at half the mean height)."""
+    h, w = depth.shape
+    pts = depth_to_points(depth, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w).reshape(h, w, 3)
+    above = pts[..., 2] > table_clearance
+    labels, count = ndimage.label(above)
+    if count == 0:
+        return contacts_mid.copy()
+    idx = np.arange(1, count + 1)
+    means = np.stack([ndimage.mean(pts[..., k], labels, idx) for k in range(3)], 1)
+    means[:, 2] *= 0.5
+    # The region of the pixel nearest each midpoint, among the pixels above the table.
+    rows, cols = np.nonzero(above)
+    flat = pts[rows, cols]
+    nearest = np.argmin(((contacts_mid[:, None, :2] - flat[None, ::7, :2]) ** 2).sum(-1), 1) * 7
+    return means[labels[rows[nearest], cols[nearest]] - 1]
+
+
+def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Generator,
+                sampler: SamplerConfig | None = None, quality: QualityConfig | None = None,
+                collision: CollisionConfig | None = None, mask: np.ndarray | None = None,
+                device: str = "cpu") -> PlannedGrasps:
+    """Plan up to n grasps on an (h, w) z-depth image (metres, NaN holes) seen by `camera`."""
+    sampler = sampler or SamplerConfig()
+    quality = quality or QualityConfig()
+    collision = collision or CollisionConfig()
+    filled = inpaint_depth(depth)
+    image = sample_antipodal(filled, camera, sampler, n, rng, mask)
+    c = jaw_contacts(filled, camera, image, sampler.gripper_width, sampler.depth_grad_sigma)
+    m = len(image)
+    approach = np.broadcast_to(camera.forward / np.linalg.norm(camera.forward), (m, 3)).copy()
+    centre = 0.5 * (c.p1 + c.p2) if m else np.zeros((0, 3))
+    closing = c.p2 - c.p1
+    width = np.linalg.norm(closing, axis=1)
+    closing = np.where(width[:, None] > 1e-9, closing / np.maximum(width, 1e-12)[:, None],
+                       _image_axis_in_world(camera, image))
+    rfc = np.zeros(m)
+    if m:
+        rfc = Q.robust_force_closure(c.p1, c.p2, c.n1, c.n2, quality.friction, rng, samples=quality.samples,
+                                     sigma_rot=quality.sigma_rotation, sigma_friction=quality.sigma_friction)
+        rfc = np.where(c.found, rfc, 0.0)
+    points = depth_to_points(filled, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w,
+                             stride=collision.point_stride)
+    # The jaws open fully on the way in: check the sweep at the gripper's largest opening.
+    coll = check_grasps(centre, closing, approach, np.full(m, sampler.gripper_width), points,
+                        collision.geometry, approach_distance=collision.approach_distance,
+                        table_offset=collision.table_offset, max_hits=1, device=device)
+    # Rank: collision-free first, then robust force closure.
+    order = np.lexsort((-rfc, coll.colliding))
+    com = object_centres_of_mass(filled, camera, centre[order]) if m else np.zeros((0, 3))
+    fc = np.full(m, np.nan)
+    gr = np.full(m, np.nan)
+    model = Q.ContactModel(friction=quality.friction)
+    for rank in range(min(quality.top_k, m)):
+        k = order[rank]
+        if not c.found[k]:
+            continue
+        contacts = np.stack([c.p1[k], c.p2[k]])
+        normals = np.stack([c.n1[k], c.n2[k]])
+        fc[rank] = Q.ferrari_canny(contacts, normals, com[rank], closing[k], model, quality.torque_scaling)
+        gr[rank] = Q.gravity_resistance(contacts, normals, com[rank], closing[k], model, quality.mass,
+                                        quality.force_limit)[0]
+    sel = (lambda a: a[order])
+    return PlannedGrasps(ImageGrasps(*(sel(getattr(image, f)) for f in ("centre", "angle", "depth", "p1", "p2"))),
+                         sel(centre), sel(closing), sel(approach), sel(width), sel(c.p1), sel(c.p2), com,
+                         sel(c.found), sel(rfc), fc, gr, sel(coll.colliding), sel(coll.table_hit),
+                         sel(coll.point_hits))
+
+
+def _image_axis_in_world(camera: Camera, image: ImageGrasps) -> np.ndarray:
+    a = image.axis()
+    cam = np.stack([a[:, 0], -a[:, 1], np.zeros(len(a))], 1)
+    return cam @ camera.c2w[:3, :3].T
+
+
+__all__ = ["CollisionConfig", "PlannedGrasps", "QualityConfig", "plan_grasps", "deproject"]

@@ -1,0 +1,130 @@
+"""Parallel-jaw grasps planned on a depth image, Dex-Net style: antipodal candidates sampled on
+the image, scored by robust analytic metrics, collision-checked in Warp (the YuMi gripper swept
+along its approach against the depth's point cloud and the table).
+
+Reads a depth image (float32 metres, z-depth, NaN for holes) and its camera.json from the input
+stage: by default the scene stage's sensor view, with `depth = "sensor/gt_depth.npy"` (true first
+surface) or `"sensor/depth.npy"` (the structured-light sensor). Writes grasps.json (ranked:
+collision-free first, then quality) and metrics.json.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.errors import UserError
+from pipeline.grasp.planner import CollisionConfig, QualityConfig
+from pipeline.grasp.sampler import SamplerConfig
+
+
+@dataclass
+class Params:
+    depth: str = "sensor/gt_depth.npy"
+    """The depth image in the input stage's folder: (h, w) float32 z-depth in metres, NaN holes."""
+    camera: str = "sensor/camera.json"
+    """Its camera (transforms.json-style intrinsics and camera-to-world) in the input's folder."""
+    mask: str = ""
+    """Optional segmentation image in the input's folder (nonzero = an object); grasps then start
+    on its edges only."""
+    candidates: int = 1000
+    """Grasps sampled and scored."""
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
+    collision: CollisionConfig = field(default_factory=CollisionConfig)
+    log_top: int = 10
+    """Grasps drawn in Rerun (the best ones, as gripper boxes coloured by quality)."""
+    log_rejected: bool = False
+    """Also draw the colliding candidates in Rerun."""
+
+
+def run(ctx, p: Params) -> None:
+    import cv2
+
+    from pipeline.cameras import Camera
+    from pipeline.grasp.collision import depth_to_points
+    from pipeline.grasp.planner import plan_grasps
+
+    if not ctx.input_names:
+        raise UserError("grasp: needs an input stage holding a depth image (the scene or depth stage)")
+    folder = ctx.input(ctx.input_names[0])
+    depth_file, camera_file = folder / p.depth, folder / p.camera
+    for f, what in ((depth_file, "depth"), (camera_file, "camera")):
+        if not f.is_file():
+            raise UserError(f"grasp: {what} file {f} not found (parameter `{what}` = {getattr(p, what)!r})")
+    depth = np.load(depth_file)
+    camera = Camera.from_json(json.loads(camera_file.read_text()))
+    if depth.ndim != 2 or depth.shape != (camera.height, camera.width):
+        raise UserError(f"grasp: depth {depth_file.name} has shape {depth.shape}, but its camera is "
+                        f"{camera.width} x {camera.height}")
+    if not np.isfinite(depth).any():
+        raise UserError(f"grasp: depth {depth_file.name} has no valid pixel")
+    mask = None
+    if p.mask:
+        m = cv2.imread(str(folder / p.mask), cv2.IMREAD_UNCHANGED)
+        if m is None or m.shape[:2] != depth.shape:
+            raise UserError(f"grasp: mask {p.mask!r} is missing or not {camera.width} x {camera.height}")
+        mask = (m if m.ndim == 2 else m[..., 0]) > 0
+
+    device = "cpu" if ctx.device in ("cpu", "auto") else ctx.device
+    t = time.perf_counter()
+    planned = plan_grasps(depth, camera, p.candidates, ctx.rng(), p.sampler, p.quality, p.collision, mask, device)
+    seconds = time.perf_counter() - t
+    grasps = planned.to_json()
+    (ctx.out / "grasps.json").write_text(json.dumps({"camera": camera.to_json(), "depth": p.depth,
+                                                     "grasps": grasps}, indent=1))
+    free = [g for g in grasps if g["collision_free"]]
+    best = grasps[0] if grasps else None
+    ctx.write_metrics({
+        "candidates": len(grasps), "collision_free": len(free),
+        "with_contacts": int(planned.found.sum()), "seconds": seconds,
+        "best_quality": best["quality"] if best else None,
+        "best_collision_free": best["collision_free"] if best else None,
+        "best_ferrari_canny": best["metrics"]["ferrari_canny"] if best else None,
+        "best_gravity_resistance": best["metrics"]["gravity_resistance"] if best else None,
+    })
+    if ctx.log.enabled:
+        points = depth_to_points(depth, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w, stride=2)
+        ctx.log.camera("world/camera", camera, depth=depth, static=True)
+        ctx.log.points("world/points", points, radii=0.001)
+        _log_grasps(ctx, planned, p)
+
+
+def _log_grasps(ctx, planned, p: Params) -> None:
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.grasp.collision import grasp_frames
+
+    n = len(planned)
+    if n == 0:
+        return
+    g = p.collision.geometry
+    show = list(range(min(p.log_top, n)))
+    if p.log_rejected:
+        show += [k for k in range(n) if planned.colliding[k] and k not in show]
+    for name, idx in (("grasps/best", [k for k in show if not planned.colliding[k]]),
+                      ("grasps/rejected", [k for k in show if planned.colliding[k]])):
+        if not idx:
+            continue
+        idx = np.array(idx)
+        x, y, z = grasp_frames(planned.closing[idx], planned.approach[idx])
+        rot = Rotation.from_matrix(np.stack([x, y, z], 2)).as_quat()  # (k, 4) xyzw
+        centres, halves, quats, colors = [], [], [], []
+        q = np.clip(planned.robust_force_closure[idx], 0, 1)
+        for j, k in enumerate(idx):
+            w = p.sampler.gripper_width / 2 + g.clearance
+            boxes = [((w + g.finger_thickness / 2), g.finger_thickness, g.finger_width, g.finger_length, 0.0),
+                     (-(w + g.finger_thickness / 2), g.finger_thickness, g.finger_width, g.finger_length, 0.0),
+                     (0.0, g.palm_x, g.palm_y, g.palm_depth, g.finger_length)]
+            for bx, sx, sy, sz, back in boxes:
+                # Fingers end at the grasp centre's depth; the palm sits behind them.
+                offset = bx * x[j] - (back + sz / 2 - g.fingertip_offset) * z[j]
+                centres.append(planned.centre[k] + offset)
+                halves.append((sx / 2, sy / 2, sz / 2))
+                quats.append(rot[j])
+                red = (220, 60, 60, 255)
+                colors.append(red if planned.colliding[k] else (int(255 * (1 - q[j])), int(200 * q[j]), 60, 255))
+        ctx.log.boxes(name, np.array(centres), np.array(halves), np.array(quats), np.array(colors), static=True)
