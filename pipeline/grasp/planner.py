@@ -60,7 +60,7 @@ class PlannedGrasps:
     """n candidates in rank order. World: centre (n, 3), closing (n, 3), approach (n, 3),
     width (n,) (contact distance), contacts p1, p2 (n, 3); image: the sampled ImageGrasps; scores:
     robust force closure (n,), Ferrari-Canny and gravity resistance (n,) (NaN outside the top k),
-    collision flags; com (n, 3), the object's estimated centre of mass."""
+    collision flags; com (n, 3), the object's estimated centre of mass (NaN outside the top k)."""
 
     image: ImageGrasps
     centre: np.ndarray
@@ -89,7 +89,7 @@ class PlannedGrasps:
                 "rank": k, "quality": float(self.robust_force_closure[k]), "collision_free": not bool(self.colliding[k]),
                 "centre": self.centre[k].tolist(), "closing_axis": self.closing[k].tolist(),
                 "approach": self.approach[k].tolist(), "width": float(self.width[k]),
-                "contacts": [self.p1[k].tolist(), self.p2[k].tolist()], "centre_of_mass": self.com[k].tolist(),
+                "contacts": [self.p1[k].tolist(), self.p2[k].tolist()], "centre_of_mass": None if np.isnan(self.com[k]).any() else self.com[k].tolist(),
                 "metrics": {"robust_force_closure": float(self.robust_force_closure[k]),
                             "ferrari_canny": None if np.isnan(fc) else float(fc),
                             "gravity_resistance": None if np.isnan(gr) else float(gr),
@@ -125,14 +125,19 @@ def object_centres_of_mass(depth: np.ndarray, camera: Camera, contacts_mid: np.n
 def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Generator,
                 sampler: SamplerConfig | None = None, quality: QualityConfig | None = None,
                 collision: CollisionConfig | None = None, mask: np.ndarray | None = None,
-                device: str = "cpu") -> PlannedGrasps:
-    """Plan up to n grasps on an (h, w) z-depth image (metres, NaN holes) seen by `camera`."""
+                device: str = "cpu", timings: dict[str, float] | None = None) -> PlannedGrasps:
+    """Plan up to n grasps on an (h, w) z-depth image (metres, NaN holes) seen by `camera`.
+    `timings`, if given, receives the seconds each part took."""
+    clock = _Clock(timings)
     sampler = sampler or SamplerConfig()
     quality = quality or QualityConfig()
     collision = collision or CollisionConfig()
     filled = inpaint_depth(depth)
+    clock("inpaint")
     image = sample_antipodal(filled, camera, sampler, n, rng, mask)
+    clock("sample")
     c = jaw_contacts(filled, camera, image, sampler.gripper_width, sampler.depth_grad_sigma)
+    clock("contacts")
     m = len(image)
     approach = np.broadcast_to(camera.forward / np.linalg.norm(camera.forward), (m, 3)).copy()
     centre = 0.5 * (c.p1 + c.p2) if m else np.zeros((0, 3))
@@ -145,19 +150,25 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
         rfc = Q.robust_force_closure(c.p1, c.p2, c.n1, c.n2, quality.friction, rng, samples=quality.samples,
                                      sigma_rot=quality.sigma_rotation, sigma_friction=quality.sigma_friction)
         rfc = np.where(c.found, rfc, 0.0)
+    clock("robust_force_closure")
     points = depth_to_points(filled, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w,
                              stride=collision.point_stride)
     # The jaws open fully on the way in: check the sweep at the gripper's largest opening.
     coll = check_grasps(centre, closing, approach, np.full(m, sampler.gripper_width), points,
                         collision.geometry, approach_distance=collision.approach_distance,
                         table_offset=collision.table_offset, max_hits=1, device=device)
+    clock("collision")
     # Rank: collision-free first, then robust force closure.
     order = np.lexsort((-rfc, coll.colliding))
-    com = object_centres_of_mass(filled, camera, centre[order]) if m else np.zeros((0, 3))
+    # The centre of mass only matters to the metrics of the top k.
+    k = min(quality.top_k, m)
+    com = np.full((m, 3), np.nan)
+    if k:
+        com[:k] = object_centres_of_mass(filled, camera, centre[order[:k]])
     fc = np.full(m, np.nan)
     gr = np.full(m, np.nan)
     model = Q.ContactModel(friction=quality.friction)
-    for rank in range(min(quality.top_k, m)):
+    for rank in range(k):
         k = order[rank]
         if not c.found[k]:
             continue
@@ -166,11 +177,32 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
         fc[rank] = Q.ferrari_canny(contacts, normals, com[rank], closing[k], model, quality.torque_scaling)
         gr[rank] = Q.gravity_resistance(contacts, normals, com[rank], closing[k], model, quality.mass,
                                         quality.force_limit)[0]
+    # Within the top k, equal robust force closure (it saturates at 1 for many grasps) is broken
+    # by Ferrari-Canny; collision-free grasps stay ahead of colliding ones.
+    if k:
+        head = np.lexsort((-np.nan_to_num(fc[:k], nan=-1.0), -rfc[order[:k]], coll.colliding[order[:k]]))
+        order[:k], com[:k], fc[:k], gr[:k] = order[:k][head], com[:k][head], fc[:k][head], gr[:k][head]
+    clock("top_k_metrics")
     sel = (lambda a: a[order])
     return PlannedGrasps(ImageGrasps(*(sel(getattr(image, f)) for f in ("centre", "angle", "depth", "p1", "p2"))),
                          sel(centre), sel(closing), sel(approach), sel(width), sel(c.p1), sel(c.p2), com,
                          sel(c.found), sel(rfc), fc, gr, sel(coll.colliding), sel(coll.table_hit),
                          sel(coll.point_hits))
+
+
+class _Clock:
+    def __init__(self, timings: dict[str, float] | None):
+        import time
+
+        self._now = time.perf_counter
+        self.timings = timings
+        self.last = self._now()
+
+    def __call__(self, part: str) -> None:
+        now = self._now()
+        if self.timings is not None:
+            self.timings[part] = self.timings.get(part, 0.0) + now - self.last
+        self.last = now
 
 
 def _image_axis_in_world(camera: Camera, image: ImageGrasps) -> np.ndarray:

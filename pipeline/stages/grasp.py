@@ -5,7 +5,8 @@ along its approach against the depth's point cloud and the table).
 Reads a depth image (float32 metres, z-depth, NaN for holes) and its camera.json from the input
 stage: by default the scene stage's sensor view, with `depth = "sensor/gt_depth.npy"` (true first
 surface) or `"sensor/depth.npy"` (the structured-light sensor). Writes grasps.json (ranked:
-collision-free first, then quality) and metrics.json.
+collision-free first, then quality), metrics.json and grasps.png (the depth with the best grasps
+drawn as jaws: green to red by quality, the best one thick).
 """
 
 from __future__ import annotations
@@ -76,6 +77,7 @@ def run(ctx, p: Params) -> None:
     grasps = planned.to_json()
     (ctx.out / "grasps.json").write_text(json.dumps({"camera": camera.to_json(), "depth": p.depth,
                                                      "grasps": grasps}, indent=1))
+    cv2.imwrite(str(ctx.out / "grasps.png"), _picture(depth, planned, camera, p)[..., ::-1])
     free = [g for g in grasps if g["collision_free"]]
     best = grasps[0] if grasps else None
     ctx.write_metrics({
@@ -91,6 +93,29 @@ def run(ctx, p: Params) -> None:
         ctx.log.camera("world/camera", camera, depth=depth, static=True)
         ctx.log.points("world/points", points, radii=0.001)
         _log_grasps(ctx, planned, p)
+
+
+def _picture(depth: np.ndarray, planned, camera, p: Params) -> np.ndarray:
+    """(h, w, 3) uint8 RGB: the depth in false colour with the best collision-free grasps as
+    jaw lines at their full opening."""
+    import cv2
+
+    from pipeline.scenes.contact_sheet import colorize_depth
+
+    rgb = np.ascontiguousarray(colorize_depth(depth))
+    best = [k for k in range(len(planned)) if not planned.colliding[k]][:p.log_top]
+    for rank, k in reversed(list(enumerate(best))):
+        u, v = planned.image.centre[k]
+        half = p.sampler.gripper_width / 2 * camera.fx / planned.image.depth[k]
+        du, dv = np.cos(planned.image.angle[k]) * half, np.sin(planned.image.angle[k]) * half
+        q = float(np.clip(planned.robust_force_closure[k], 0, 1))
+        color = (int(255 * (1 - q)), int(255 * q), 0) if rank else (255, 255, 255)
+        a, b = (int(u - du), int(v - dv)), (int(u + du), int(v + dv))
+        cv2.line(rgb, a, b, color, 3 if rank == 0 else 1, cv2.LINE_AA)
+        for end in (a, b):  # the jaws, across the closing line
+            cv2.line(rgb, (int(end[0] - dv / 4), int(end[1] + du / 4)), (int(end[0] + dv / 4), int(end[1] - du / 4)),
+                     color, 3 if rank == 0 else 1, cv2.LINE_AA)
+    return rgb
 
 
 def _log_grasps(ctx, planned, p: Params) -> None:

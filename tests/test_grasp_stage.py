@@ -1,0 +1,77 @@
+"""The grasp stage end to end on the ground-truth depth of a singulated glass bottle from the
+scene stage, and its refusals of bad input."""
+
+import json
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+STAGES = """
+[pipeline]
+name = "t"
+device = "cpu"
+seed = 0
+
+[stages.scene]
+kind = "scene"
+layout = "singulated"
+objects = [{ shape = "bottle" }]
+spp = 1
+max_bounces = 6
+
+[stages.scene.cameras]
+width = 64
+height = 48
+elevations = [35]
+per_ring = [2]
+test_every = 0
+
+[stages.grasp]
+kind = "grasp"
+inputs = ["scene"]
+candidates = 400
+"""
+
+
+def _mesh_in_world(scene_dir):
+    obj = json.loads((scene_dir / "gt" / "scene.json").read_text())["objects"][0]
+    mesh = trimesh.load(scene_dir / "gt" / obj["mesh"], force="mesh")
+    mesh.apply_transform(np.array(obj["pose"]))
+    return mesh
+
+
+def test_best_grasp_on_true_depth_holds_the_bottle(project):
+    project.stages(STAGES)
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    out = project.root / "outputs" / "t"
+    doc = json.loads((out / "grasp" / "grasps.json").read_text())
+    grasps = doc["grasps"]
+    assert grasps and grasps[0]["collision_free"]
+    # Ranked: collision-free first, then quality.
+    free = [g["collision_free"] for g in grasps]
+    assert free == sorted(free, reverse=True)
+    best = grasps[0]
+    assert {"centre", "closing_axis", "approach", "width", "quality", "image", "metrics"} <= set(best)
+    assert best["width"] <= 0.05 and best["metrics"]["ferrari_canny"] > 0
+    # Its contacts lie on the bottle (the mesh sampled densely: 0.3 mm spacing).
+    points, _ = trimesh.sample.sample_surface(_mesh_in_world(out / "scene"), 300_000, seed=0)
+    dist, _ = cKDTree(points).query(np.array(best["contacts"]))
+    assert (dist < 0.003).all(), dist
+    metrics = json.loads((out / "grasp" / "metrics.json").read_text())
+    assert metrics["candidates"] == len(grasps) and metrics["collision_free"] >= 1
+
+    # The structured-light sensor sees through the glass to the table: nothing to grasp, and
+    # the stage says so instead of failing.
+    project.stages(STAGES.replace('candidates = 400', 'candidates = 400\ndepth = "sensor/depth.npy"'))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    sensor = json.loads((out / "grasp" / "metrics.json").read_text())
+    assert sensor["collision_free"] < metrics["collision_free"]
+
+
+def test_bad_depth_input_is_refused_with_its_name(project):
+    project.stages(STAGES.replace('candidates = 400', 'depth = "sensor/nothing.npy"'))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code != 0 and "nothing.npy" in err and "not found" in err
