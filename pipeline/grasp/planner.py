@@ -53,6 +53,7 @@ class CollisionConfig:
     point_stride: int = 2
     """Every n-th pixel of the depth image (each way) goes into the collision point cloud."""
     geometry: GripperGeometry = field(default_factory=GripperGeometry)
+    """The gripper's palm and fingers as boxes (the ABB YuMi smart gripper's)."""
 
 
 @dataclass

@@ -34,8 +34,11 @@ class Params:
     candidates: int = 1000
     """Grasps sampled and scored."""
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    """The antipodal sampler on the depth image (Dex-Net 4.0's settings)."""
     quality: QualityConfig = field(default_factory=QualityConfig)
+    """The grasp-quality metrics and their perturbations."""
     collision: CollisionConfig = field(default_factory=CollisionConfig)
+    """The approach sweep of the gripper against the point cloud and the table."""
     log_top: int = 10
     """Grasps drawn in Rerun (the best ones, as gripper boxes coloured by quality)."""
     log_rejected: bool = False
