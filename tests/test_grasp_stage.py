@@ -30,6 +30,7 @@ test_every = 0
 [stages.grasp]
 kind = "grasp"
 inputs = ["scene"]
+policy = "rank"
 candidates = 400
 """
 
@@ -75,3 +76,15 @@ def test_bad_depth_input_is_refused_with_its_name(project):
     project.stages(STAGES.replace('candidates = 400', 'depth = "sensor/nothing.npy"'))
     code, _, err = project.cli("run", "--rerun", "off")
     assert code != 0 and "nothing.npy" in err and "not found" in err
+
+
+def test_cross_entropy_policy_plans_on_the_same_depth(project):
+    project.stages(STAGES.replace('policy = "rank"', 'policy = "cem"'))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    out = project.root / "outputs" / "t"
+    grasps = json.loads((out / "grasp" / "grasps.json").read_text())["grasps"]
+    assert 0 < len(grasps) <= 64 and grasps[0]["collision_free"] and grasps[0]["quality"] > 0.9
+    points, _ = trimesh.sample.sample_surface(_mesh_in_world(out / "scene"), 300_000, seed=0)
+    dist, _ = cKDTree(points).query(np.array(grasps[0]["contacts"]))
+    assert (dist < 0.003).all(), dist

@@ -15,6 +15,7 @@ from scipy import ndimage
 
 from pipeline.cameras import Camera
 from pipeline.grasp import quality as Q
+from pipeline.grasp.cem import CemConfig, cross_entropy
 from pipeline.grasp.collision import GripperGeometry, check_grasps, depth_to_points
 from pipeline.grasp.inpaint import inpaint_depth
 from pipeline.grasp.sampler import ImageGrasps, SamplerConfig, deproject, jaw_contacts, sample_antipodal
@@ -126,39 +127,29 @@ def object_centres_of_mass(depth: np.ndarray, camera: Camera, contacts_mid: np.n
 def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Generator,
                 sampler: SamplerConfig | None = None, quality: QualityConfig | None = None,
                 collision: CollisionConfig | None = None, mask: np.ndarray | None = None,
-                device: str = "cpu", timings: dict[str, float] | None = None) -> PlannedGrasps:
-    """Plan up to n grasps on an (h, w) z-depth image (metres, NaN holes) seen by `camera`.
-    `timings`, if given, receives the seconds each part took."""
+                device: str = "cpu", timings: dict[str, float] | None = None,
+                cem: CemConfig | None = None) -> PlannedGrasps:
+    """Plan grasps on an (h, w) z-depth image (metres, NaN holes) seen by `camera`: n sampled
+    candidates ranked, or with `cem`, the cross-entropy method's last set. `timings`, if given,
+    receives the seconds each part took."""
     clock = _Clock(timings)
     sampler = sampler or SamplerConfig()
     quality = quality or QualityConfig()
     collision = collision or CollisionConfig()
     filled = inpaint_depth(depth)
-    clock("inpaint")
-    image = sample_antipodal(filled, camera, sampler, n, rng, mask)
-    clock("sample")
-    c = jaw_contacts(filled, camera, image, sampler.gripper_width, sampler.depth_grad_sigma)
-    clock("contacts")
-    m = len(image)
-    approach = np.broadcast_to(camera.forward / np.linalg.norm(camera.forward), (m, 3)).copy()
-    centre = 0.5 * (c.p1 + c.p2) if m else np.zeros((0, 3))
-    closing = c.p2 - c.p1
-    width = np.linalg.norm(closing, axis=1)
-    closing = np.where(width[:, None] > 1e-9, closing / np.maximum(width, 1e-12)[:, None],
-                       _image_axis_in_world(camera, image))
-    rfc = np.zeros(m)
-    if m:
-        rfc = Q.robust_force_closure(c.p1, c.p2, c.n1, c.n2, quality.friction, rng, samples=quality.samples,
-                                     sigma_rot=quality.sigma_rotation, sigma_friction=quality.sigma_friction)
-        rfc = np.where(c.found, rfc, 0.0)
-    clock("robust_force_closure")
     points = depth_to_points(filled, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w,
                              stride=collision.point_stride)
-    # The jaws open fully on the way in: check the sweep at the gripper's largest opening.
-    coll = check_grasps(centre, closing, approach, np.full(m, sampler.gripper_width), points,
-                        collision.geometry, approach_distance=collision.approach_distance,
-                        table_offset=collision.table_offset, max_hits=1, device=device)
-    clock("collision")
+    clock("inpaint")
+    evaluate = _Evaluator(filled, camera, points, sampler, quality, collision, rng, device, clock)
+    image = sample_antipodal(filled, camera, sampler, cem.seed_samples if cem else n, rng, mask)
+    clock("sample")
+    if cem is not None:
+        image, _ = cross_entropy(image, lambda g: evaluate(g).score, camera, sampler.gripper_width, cem, rng, mask)
+        clock("cross_entropy")
+    e = evaluate(image)
+    c, rfc, coll = e.contacts, e.rfc, e.collision
+    centre, closing, approach, width = e.centre, e.closing, e.approach, e.width
+    m = len(image)
     # Rank: collision-free first, then robust force closure.
     order = np.lexsort((-rfc, coll.colliding))
     # The centre of mass only matters to the metrics of the top k.
@@ -170,13 +161,13 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
     gr = np.full(m, np.nan)
     model = Q.ContactModel(friction=quality.friction)
     for rank in range(k):
-        k = order[rank]
-        if not c.found[k]:
+        j = order[rank]
+        if not c.found[j]:
             continue
-        contacts = np.stack([c.p1[k], c.p2[k]])
-        normals = np.stack([c.n1[k], c.n2[k]])
-        fc[rank] = Q.ferrari_canny(contacts, normals, com[rank], closing[k], model, quality.torque_scaling)
-        gr[rank] = Q.gravity_resistance(contacts, normals, com[rank], closing[k], model, quality.mass,
+        contacts = np.stack([c.p1[j], c.p2[j]])
+        normals = np.stack([c.n1[j], c.n2[j]])
+        fc[rank] = Q.ferrari_canny(contacts, normals, com[rank], closing[j], model, quality.torque_scaling)
+        gr[rank] = Q.gravity_resistance(contacts, normals, com[rank], closing[j], model, quality.mass,
                                         quality.force_limit)[0]
     # Within the top k, equal robust force closure (it saturates at 1 for many grasps) is broken
     # by Ferrari-Canny; collision-free grasps stay ahead of colliding ones.
@@ -204,6 +195,58 @@ class _Clock:
         if self.timings is not None:
             self.timings[part] = self.timings.get(part, 0.0) + now - self.last
         self.last = now
+
+
+@dataclass
+class _Scored:
+    contacts: object
+    centre: np.ndarray
+    closing: np.ndarray
+    approach: np.ndarray
+    width: np.ndarray
+    rfc: np.ndarray
+    collision: object
+
+    @property
+    def score(self) -> np.ndarray:
+        """What the cross-entropy method maximises: robust force closure of collision-free grasps
+        with contacts, and a little for normals that face each other squarely (it breaks the ties
+        of grasps at 1)."""
+        c = self.contacts
+        facing = -np.sum(c.n1 * c.n2, axis=1) if len(self.rfc) else np.zeros(0)
+        return np.where(c.found & ~self.collision.colliding, self.rfc + 1e-3 * facing, -1.0)
+
+
+class _Evaluator:
+    """Contacts, robust force closure and the collision check of a set of image grasps."""
+
+    def __init__(self, depth, camera, points, sampler, quality, collision, rng, device, clock):
+        self.depth, self.camera, self.points = depth, camera, points
+        self.sampler, self.quality, self.collision = sampler, quality, collision
+        self.rng, self.device, self.clock = rng, device, clock
+
+    def __call__(self, image: ImageGrasps) -> _Scored:
+        camera, q, m = self.camera, self.quality, len(image)
+        c = jaw_contacts(self.depth, camera, image, self.sampler.gripper_width, self.sampler.depth_grad_sigma)
+        self.clock("contacts")
+        approach = np.broadcast_to(camera.forward / np.linalg.norm(camera.forward), (m, 3)).copy()
+        centre = 0.5 * (c.p1 + c.p2) if m else np.zeros((0, 3))
+        closing = c.p2 - c.p1
+        width = np.linalg.norm(closing, axis=1)
+        closing = np.where(width[:, None] > 1e-9, closing / np.maximum(width, 1e-12)[:, None],
+                           _image_axis_in_world(camera, image))
+        rfc = np.zeros(m)
+        if m:
+            rfc = Q.robust_force_closure(c.p1, c.p2, c.n1, c.n2, q.friction, self.rng, samples=q.samples,
+                                         sigma_rot=q.sigma_rotation, sigma_friction=q.sigma_friction)
+            rfc = np.where(c.found, rfc, 0.0)
+        self.clock("robust_force_closure")
+        # The jaws open fully on the way in: check the sweep at the gripper's largest opening.
+        coll = check_grasps(centre, closing, approach, np.full(m, self.sampler.gripper_width), self.points,
+                            self.collision.geometry, approach_distance=self.collision.approach_distance,
+                            table_offset=self.collision.table_offset, max_hits=1, device=self.device)
+        self.clock("collision")
+        return _Scored(c, centre, closing, approach, width, rfc, coll)
 
 
 def _image_axis_in_world(camera: Camera, image: ImageGrasps) -> np.ndarray:

@@ -14,10 +14,12 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
 from pipeline.errors import UserError
+from pipeline.grasp.cem import CemConfig
 from pipeline.grasp.planner import CollisionConfig, QualityConfig
 from pipeline.grasp.sampler import SamplerConfig
 
@@ -31,8 +33,13 @@ class Params:
     mask: str = ""
     """Optional segmentation image in the input's folder (nonzero = an object); grasps then start
     on its edges only."""
+    policy: Literal["cem", "rank"] = "cem"
+    """cem: Dex-Net 4.0's cross-entropy method (`[cem]`), which refines sampled seeds and ranks
+    its last set; rank: sample `candidates` grasps and rank them all."""
     candidates: int = 1000
-    """Grasps sampled and scored."""
+    """Grasps sampled and ranked by the rank policy."""
+    cem: CemConfig = field(default_factory=CemConfig)
+    """The cross-entropy method's seeds, mixture refits and iterations."""
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     """The antipodal sampler on the depth image (Dex-Net 4.0's settings)."""
     quality: QualityConfig = field(default_factory=QualityConfig)
@@ -75,7 +82,8 @@ def run(ctx, p: Params) -> None:
 
     device = "cpu" if ctx.device in ("cpu", "auto") else ctx.device
     t = time.perf_counter()
-    planned = plan_grasps(depth, camera, p.candidates, ctx.rng(), p.sampler, p.quality, p.collision, mask, device)
+    planned = plan_grasps(depth, camera, p.candidates, ctx.rng(), p.sampler, p.quality, p.collision, mask, device,
+                          cem=p.cem if p.policy == "cem" else None)
     seconds = time.perf_counter() - t
     grasps = planned.to_json()
     (ctx.out / "grasps.json").write_text(json.dumps({"camera": camera.to_json(), "depth": p.depth,
@@ -84,7 +92,7 @@ def run(ctx, p: Params) -> None:
     free = [g for g in grasps if g["collision_free"]]
     best = grasps[0] if grasps else None
     ctx.write_metrics({
-        "candidates": len(grasps), "collision_free": len(free),
+        "policy": p.policy, "candidates": len(grasps), "collision_free": len(free),
         "with_contacts": int(planned.found.sum()), "seconds": seconds,
         "best_quality": best["quality"] if best else None,
         "best_collision_free": best["collision_free"] if best else None,

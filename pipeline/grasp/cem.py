@@ -1,0 +1,146 @@
+"""The cross-entropy method over image grasps (gqcnn's CrossEntropyRobustGraspingPolicy, with
+Dex-Net 4.0's settings as defaults): sample seeds, keep the best share, fit a Gaussian mixture to
+their features, draw new grasps from it, repeat.
+
+Features of an image grasp, as Dex-Net's Grasp2D.feature_vec: the jaw endpoints at +-width/2
+along the closing axis (the gripper's full opening projected at the grasp's depth) and the depth,
+[u1, v1, u2, v2, depth], standardised by the elite set's mean and deviation before fitting.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from pipeline.cameras import Camera
+from pipeline.grasp.sampler import ImageGrasps
+
+
+@dataclass
+class CemConfig:
+    seed_samples: int = 128
+    """Grasps sampled by the antipodal sampler to start from."""
+    gmm_samples: int = 64
+    """Grasps drawn from the mixture in each iteration."""
+    iterations: int = 3
+    """Refits of the mixture."""
+    refit_fraction: float = 0.25
+    """Share of the grasps, the best by score, that the mixture is fitted to."""
+    component_fraction: float = 0.4
+    """Mixture components per elite grasp (at least one)."""
+    reg_covar: float = 0.01
+    """Added to the diagonal of each component's covariance (standardised units)."""
+    max_resamples: int = 100
+    """Draws per iteration at most, to get gmm_samples grasps whose centre lies in the image
+    (and in the mask, when there is one)."""
+
+
+def features(grasps: ImageGrasps, camera: Camera, gripper_width: float) -> np.ndarray:
+    """(n, 5) [u1, v1, u2, v2, depth]."""
+    half = gripper_width / 2 * camera.fx / grasps.depth
+    axis = grasps.axis()
+    p1 = grasps.centre - half[:, None] * axis
+    p2 = grasps.centre + half[:, None] * axis
+    return np.concatenate([p1, p2, grasps.depth[:, None]], 1)
+
+
+def from_features(x: np.ndarray) -> ImageGrasps:
+    """Image grasps from (n, 5) features: centre halfway, angle of the endpoint line."""
+    p1, p2, depth = x[:, 0:2], x[:, 2:4], x[:, 4]
+    d = p2 - p1
+    angle = np.where(d[:, 0] == 0, math.pi / 2, np.arctan2(d[:, 1], d[:, 0]))
+    centre = 0.5 * (p1 + p2)
+    return ImageGrasps(centre, angle, depth, p1.copy(), p2.copy())
+
+
+def fit_gmm(x: np.ndarray, components: int, reg_covar: float, rng: np.random.Generator,
+            iterations: int = 100, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A Gaussian mixture (weights (k,), means (k, d), full covariances (k, d, d)) fitted by EM to
+    x (n, d), starting from uniform weights and means at k distinct data points."""
+    n, d = x.shape
+    k = max(1, min(components, n))
+    means = x[rng.choice(n, k, replace=False)].copy()
+    covs = np.repeat((np.cov(x.T).reshape(d, d) + reg_covar * np.eye(d))[None], k, 0)
+    weights = np.full(k, 1.0 / k)
+    previous = -np.inf
+    for _ in range(iterations):
+        log_p = _log_gaussians(x, means, covs) + np.log(weights)[None]  # (n, k)
+        top = log_p.max(1, keepdims=True)
+        log_total = top[:, 0] + np.log(np.exp(log_p - top).sum(1))
+        resp = np.exp(log_p - log_total[:, None])
+        mass = resp.sum(0) + 1e-12
+        weights = mass / n
+        means = resp.T @ x / mass[:, None]
+        for j in range(k):
+            c = x - means[j]
+            covs[j] = (resp[:, j, None] * c).T @ c / mass[j] + reg_covar * np.eye(d)
+        likelihood = float(log_total.mean())
+        if likelihood - previous < tol:
+            break
+        previous = likelihood
+    return weights, means, covs
+
+
+def _log_gaussians(x: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    d = x.shape[1]
+    out = np.empty((len(x), len(means)))
+    for j, (m, c) in enumerate(zip(means, covs)):
+        chol = np.linalg.cholesky(c)
+        z = np.linalg.solve(chol, (x - m).T)
+        out[:, j] = -0.5 * (z * z).sum(0) - np.log(np.diag(chol)).sum() - 0.5 * d * math.log(2 * math.pi)
+    return out
+
+
+def sample_gmm(weights: np.ndarray, means: np.ndarray, covs: np.ndarray, count: int,
+               rng: np.random.Generator) -> np.ndarray:
+    which = rng.choice(len(weights), count, p=weights / weights.sum())
+    chol = np.linalg.cholesky(covs)
+    z = rng.standard_normal((count, means.shape[1]))
+    return means[which] + np.einsum("nij,nj->ni", chol[which], z)
+
+
+def cross_entropy(seeds: ImageGrasps, score: Callable[[ImageGrasps], np.ndarray], camera: Camera,
+                  gripper_width: float, cfg: CemConfig, rng: np.random.Generator,
+                  mask: np.ndarray | None = None) -> tuple[ImageGrasps, np.ndarray]:
+    """Refine seed grasps by the cross-entropy method; returns the last iteration's grasps and
+    their scores (the caller ranks them). `score` maps image grasps to (n,) values, higher better."""
+    grasps, values = seeds, score(seeds)
+    for _ in range(cfg.iterations):
+        if len(grasps) == 0:
+            break
+        elite = np.argsort(-values)[:max(1, math.ceil(cfg.refit_fraction * len(grasps)))]
+        x = features(_take(grasps, elite), camera, gripper_width)
+        mean, std = x.mean(0), x.std(0)
+        std = np.where(std > 0, std, 1e-6)
+        weights, means, covs = fit_gmm((x - mean) / std, math.ceil(cfg.component_fraction * len(elite)),
+                                       cfg.reg_covar, rng)
+        kept: list[np.ndarray] = []
+        for _draw in range(cfg.max_resamples):
+            y = sample_gmm(weights, means, covs, cfg.gmm_samples, rng) * std + mean
+            ok = _inside(y, camera, mask)
+            kept.extend(y[ok])
+            if len(kept) >= cfg.gmm_samples:
+                break
+        if not kept:
+            break
+        grasps = from_features(np.asarray(kept[:cfg.gmm_samples]))
+        values = score(grasps)
+    return grasps, values
+
+
+def _inside(x: np.ndarray, camera: Camera, mask: np.ndarray | None) -> np.ndarray:
+    centre = 0.5 * (x[:, 0:2] + x[:, 2:4])
+    ok = ((centre[:, 0] >= 0) & (centre[:, 0] < camera.width) & (centre[:, 1] >= 0)
+          & (centre[:, 1] < camera.height) & (x[:, 4] > 0))
+    if mask is not None:
+        u = np.clip(centre[:, 0].astype(int), 0, camera.width - 1)
+        v = np.clip(centre[:, 1].astype(int), 0, camera.height - 1)
+        ok &= mask[v, u]
+    return ok
+
+
+def _take(g: ImageGrasps, idx: np.ndarray) -> ImageGrasps:
+    return ImageGrasps(g.centre[idx], g.angle[idx], g.depth[idx], g.p1[idx], g.p2[idx])

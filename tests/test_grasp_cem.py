@@ -1,0 +1,54 @@
+"""The cross-entropy method's parts: grasp features, the Gaussian mixture, and the loop."""
+
+import numpy as np
+
+from pipeline.cameras import Camera
+from pipeline.grasp.cem import CemConfig, cross_entropy, features, fit_gmm, from_features, sample_gmm
+from pipeline.grasp.sampler import ImageGrasps
+
+
+def camera():
+    c2w = np.eye(4)
+    c2w[2, 3] = 0.7
+    return Camera(516, 386, 552.5, 552.5, 258, 193, c2w)
+
+
+def grasps(n, rng):
+    centre = rng.uniform([100, 100], [400, 300], (n, 2))
+    return ImageGrasps(centre, rng.uniform(-np.pi / 2, np.pi / 2, n), rng.uniform(0.66, 0.7, n),
+                       centre.copy(), centre.copy())
+
+
+def test_features_round_trip():
+    rng = np.random.default_rng(0)
+    g = grasps(20, rng)
+    back = from_features(features(g, camera(), 0.05))
+    np.testing.assert_allclose(back.centre, g.centre, atol=1e-9)
+    np.testing.assert_allclose(back.depth, g.depth)
+    np.testing.assert_allclose(np.cos(2 * back.angle), np.cos(2 * g.angle), atol=1e-9)  # an axis: angle mod pi
+
+
+def test_mixture_finds_two_clusters():
+    rng = np.random.default_rng(1)
+    a = rng.normal([0, 0, 0], 0.1, (200, 3))
+    b = rng.normal([3, -2, 1], 0.1, (100, 3))
+    weights, means, covs = fit_gmm(np.concatenate([a, b]), 2, 1e-6, rng)
+    order = np.argsort(means[:, 0])
+    np.testing.assert_allclose(means[order], [[0, 0, 0], [3, -2, 1]], atol=0.05)
+    np.testing.assert_allclose(weights[order], [2 / 3, 1 / 3], atol=0.01)
+    draws = sample_gmm(weights, means, covs, 3000, rng)
+    assert abs((draws[:, 0] > 1.5).mean() - 1 / 3) < 0.03
+
+
+def test_cross_entropy_moves_towards_what_scores_best():
+    rng = np.random.default_rng(2)
+    cam = camera()
+    target = np.array([300.0, 150.0])
+
+    def score(g):
+        return -np.linalg.norm(g.centre - target, axis=1)
+
+    seeds = grasps(128, rng)
+    final, values = cross_entropy(seeds, score, cam, 0.05, CemConfig(), rng)
+    assert len(final) == 64
+    assert np.median(-values) < 0.5 * np.median(-score(seeds))
