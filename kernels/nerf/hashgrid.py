@@ -54,15 +54,21 @@ def encode_backward(points, grad_features, resolution, grad_table, n: int, per_l
     kernel(points, grad_features, resolution, grad_table, n, grad_table.shape[2])
 
 
+@ti.func
+def level_cell(points: ti.template(), i, res):
+    """(cell's lower corner, position within the cell) of sample i at a level of `res` cells."""
+    p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
+    base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
+    return base, p - base
+
+
 @ti.kernel
 def _encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolution: ti.types.ndarray(),
                     features: ti.types.ndarray(), n: ti.i32, width: ti.template()):
     levels, size = table.shape[0], table.shape[1]
     for i, l in ti.ndrange(n, levels):
         res = resolution[l]
-        p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
-        base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
-        frac = p - base
+        base, frac = level_cell(points, i, res)
         acc = ti.Vector.zero(float, width)
         for corner in ti.static(range(8)):
             w = corner_weight(frac, corner)
@@ -73,26 +79,34 @@ def _encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resol
             features[i, l * width + f] = acc[f]
 
 
+@ti.func
+def scatter_sample(points: ti.template(), grad_features: ti.template(), grad_table: ti.template(), i, l, res,
+                   size, width: ti.template(), atomic: ti.template()):
+    """Add sample i's feature gradient at level l to the 8 corners of its cell (skipped when it
+    is zero); `atomic` when other tasks may add to the same level at once."""
+    g = ti.Vector.zero(float, width)
+    nonzero = False
+    for f in ti.static(range(width)):
+        g[f] = grad_features[i, l * width + f]
+        nonzero = nonzero or g[f] != 0.0
+    if nonzero:
+        base, frac = level_cell(points, i, res)
+        for corner in ti.static(range(8)):
+            w = corner_weight(frac, corner)
+            idx = vertex_index(base + corner_offset(corner), res, size)
+            for f in ti.static(range(width)):
+                if ti.static(atomic):
+                    grad_table[l, idx, f] += w * g[f]
+                else:
+                    grad_table[l, idx, f] = grad_table[l, idx, f] + w * g[f]
+
+
 @ti.kernel
 def _encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray(), resolution: ti.types.ndarray(),
                      grad_table: ti.types.ndarray(), n: ti.i32, width: ti.template()):
     levels, size = grad_table.shape[0], grad_table.shape[1]
     for i, l in ti.ndrange(n, levels):
-        g = ti.Vector.zero(float, width)
-        nonzero = False
-        for f in ti.static(range(width)):
-            g[f] = grad_features[i, l * width + f]
-            nonzero = nonzero or g[f] != 0.0
-        if nonzero:
-            res = resolution[l]
-            p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
-            base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
-            frac = p - base
-            for corner in ti.static(range(8)):
-                w = corner_weight(frac, corner)
-                idx = vertex_index(base + corner_offset(corner), res, size)
-                for f in ti.static(range(width)):
-                    grad_table[l, idx, f] += w * g[f]
+        scatter_sample(points, grad_features, grad_table, i, l, resolution[l], size, width, True)
 
 
 @ti.kernel
@@ -103,17 +117,4 @@ def _encode_backward_per_level(points: ti.types.ndarray(), grad_features: ti.typ
     for l in range(levels):  # parallel over levels; the samples of a level run in order
         res = resolution[l]
         for i in range(n):
-            g = ti.Vector.zero(float, width)
-            nonzero = False
-            for f in ti.static(range(width)):
-                g[f] = grad_features[i, l * width + f]
-                nonzero = nonzero or g[f] != 0.0
-            if nonzero:
-                p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
-                base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
-                frac = p - base
-                for corner in ti.static(range(8)):
-                    w = corner_weight(frac, corner)
-                    idx = vertex_index(base + corner_offset(corner), res, size)
-                    for f in ti.static(range(width)):
-                        grad_table[l, idx, f] = grad_table[l, idx, f] + w * g[f]
+            scatter_sample(points, grad_features, grad_table, i, l, res, size, width, False)
