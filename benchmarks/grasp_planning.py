@@ -1,6 +1,6 @@
 """Time of planning 1000 grasps on a 516 x 386 depth image, part by part (inpainting, antipodal
 sampling, jaw contacts, robust force closure of all candidates, the Warp collision check of all
-candidates, Ferrari-Canny and gravity resistance of the best 20).
+candidates, robust Ferrari-Canny and gravity resistance of the best 10).
 
     python benchmarks/grasp_planning.py outputs/dexnerf/scene [--depth sensor/gt_depth.npy] [--runs 5]
 

@@ -55,7 +55,7 @@ def test_best_grasp_on_true_depth_holds_the_bottle(project):
     assert free == sorted(free, reverse=True)
     best = grasps[0]
     assert {"centre", "closing_axis", "approach", "width", "quality", "image", "metrics"} <= set(best)
-    assert best["width"] <= 0.05 and best["metrics"]["ferrari_canny"] > 0
+    assert best["width"] <= 0.05 and best["metrics"]["robust_ferrari_canny"] > 0
     # Its contacts lie on the bottle (the mesh sampled densely: 0.3 mm spacing).
     points, _ = trimesh.sample.sample_surface(_mesh_in_world(out / "scene"), 300_000, seed=0)
     dist, _ = cKDTree(points).query(np.array(best["contacts"]))

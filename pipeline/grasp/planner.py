@@ -1,6 +1,6 @@
 """Grasp planning on one depth image: inpaint, sample antipodal candidates, find the jaws'
 contacts, score every candidate by robust force closure, check collisions of all of them in one
-Warp launch, and add Ferrari-Canny and gravity resistance for the best few; ranked output.
+Warp launch, and add robust Ferrari-Canny and gravity resistance for the best few; ranked output.
 
 World frame: z up, table top at z = 0. The gripper approaches along the camera's optical axis,
 as Dex-Net's image grasps do.
@@ -33,9 +33,9 @@ class QualityConfig:
     """Standard deviation of the grasp's rotation, radians."""
     sigma_friction: float = 0.1
     """Standard deviation of the friction coefficient."""
-    top_k: int = 20
-    """Candidates (the best by robust force closure, collision-free first) that also get
-    Ferrari-Canny and gravity resistance."""
+    top_k: int = 10
+    """Candidates (the best by robust force closure, collision-free first) that also get robust
+    Ferrari-Canny (over the same perturbations, about 30 ms each) and gravity resistance."""
     mass: float = 0.2
     """Mass assumed for the object in the gravity-resistance metric, kg (the planner does not
     know it)."""
@@ -93,7 +93,7 @@ class PlannedGrasps:
                 "approach": self.approach[k].tolist(), "width": float(self.width[k]),
                 "contacts": [self.p1[k].tolist(), self.p2[k].tolist()], "centre_of_mass": None if np.isnan(self.com[k]).any() else self.com[k].tolist(),
                 "metrics": {"robust_force_closure": float(self.robust_force_closure[k]),
-                            "ferrari_canny": None if np.isnan(fc) else float(fc),
+                            "robust_ferrari_canny": None if np.isnan(fc) else float(fc),
                             "gravity_resistance": None if np.isnan(gr) else float(gr),
                             "contacts_found": bool(self.found[k]), "table_hit": bool(self.table_hit[k]),
                             "points_in_gripper": int(self.point_hits[k])},
@@ -166,11 +166,14 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
             continue
         contacts = np.stack([c.p1[j], c.p2[j]])
         normals = np.stack([c.n1[j], c.n2[j]])
-        fc[rank] = Q.ferrari_canny(contacts, normals, com[rank], closing[j], model, quality.torque_scaling)
+        fc[rank] = Q.robust_quality(Q.ferrari_canny, contacts, normals, com[rank], closing[j], model, rng,
+                                    samples=quality.samples, sigma_trans=quality.sigma_translation,
+                                    sigma_rot=quality.sigma_rotation, sigma_friction=quality.sigma_friction,
+                                    torque_scaling=quality.torque_scaling)
         gr[rank] = Q.gravity_resistance(contacts, normals, com[rank], closing[j], model, quality.mass,
                                         quality.force_limit)[0]
     # Within the top k, equal robust force closure (it saturates at 1 for many grasps) is broken
-    # by Ferrari-Canny; collision-free grasps stay ahead of colliding ones.
+    # by robust Ferrari-Canny; collision-free grasps stay ahead of colliding ones.
     if k:
         head = np.lexsort((-np.nan_to_num(fc[:k], nan=-1.0), -rfc[order[:k]], coll.colliding[order[:k]]))
         order[:k], com[:k], fc[:k], gr[:k] = order[:k][head], com[:k][head], fc[:k][head], gr[:k][head]

@@ -96,7 +96,7 @@ def run(ctx, p: Params) -> None:
         "with_contacts": int(planned.found.sum()), "seconds": seconds,
         "best_quality": best["quality"] if best else None,
         "best_collision_free": best["collision_free"] if best else None,
-        "best_ferrari_canny": best["metrics"]["ferrari_canny"] if best else None,
+        "best_robust_ferrari_canny": best["metrics"]["robust_ferrari_canny"] if best else None,
         "best_gravity_resistance": best["metrics"]["gravity_resistance"] if best else None,
     })
     if ctx.log.enabled:
