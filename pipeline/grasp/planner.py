@@ -104,23 +104,27 @@ class PlannedGrasps:
 
 
 def object_centres_of_mass(depth: np.ndarray, camera: Camera, contacts_mid: np.ndarray,
-                           table_clearance: float = 0.005) -> np.ndarray:
-    """(n, 3) centre-of-mass estimates for the objects between n grasps' jaws: the connected region
-    of pixels above the table that holds the point nearest each grasp's contact midpoint, taken as
-    solid columns down to the table (so the centre sits at half the mean height)."""
+                           table_clearance: float = 0.005, depth_step: float = 0.005) -> np.ndarray:
+    """(n, 3) centre-of-mass estimates for the objects between n grasps' jaws: the segment that
+    holds the point nearest each grasp's contact midpoint, taken as solid columns down to the
+    table (so the centre sits at half the mean height). Segments: pixels above the table,
+    connected without a depth step of more than `depth_step` between neighbours, so objects that
+    touch in the image but lie at different heights come apart."""
     h, w = depth.shape
     pts = depth_to_points(depth, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w).reshape(h, w, 3)
-    above = pts[..., 2] > table_clearance
+    gy, gx = np.gradient(depth.astype(np.float64))
+    above = (pts[..., 2] > table_clearance) & (np.hypot(gx, gy) < depth_step)
     labels, count = ndimage.label(above)
     if count == 0:
         return contacts_mid.copy()
     idx = np.arange(1, count + 1)
     means = np.stack([ndimage.mean(pts[..., k], labels, idx) for k in range(3)], 1)
     means[:, 2] *= 0.5
-    # The region of the pixel nearest each midpoint, among the pixels above the table.
+    # The segment of the point nearest each midpoint (in 3D: looking down a bottle's neck, the
+    # nearest pixel in the image plane may be its inside bottom).
     rows, cols = np.nonzero(above)
     flat = pts[rows, cols]
-    nearest = np.argmin(((contacts_mid[:, None, :2] - flat[None, ::7, :2]) ** 2).sum(-1), 1) * 7
+    nearest = np.argmin(((contacts_mid[:, None, :] - flat[None, ::7, :]) ** 2).sum(-1), 1) * 7
     return means[labels[rows[nearest], cols[nearest]] - 1]
 
 
