@@ -88,3 +88,29 @@ def test_cross_entropy_policy_plans_on_the_same_depth(project):
     points, _ = trimesh.sample.sample_surface(_mesh_in_world(out / "scene"), 300_000, seed=0)
     dist, _ = cKDTree(points).query(np.array(grasps[0]["contacts"]))
     assert (dist < 0.003).all(), dist
+
+
+def test_a_mask_keeps_grasps_on_its_object(project):
+    import cv2
+
+    project.stages(STAGES)
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    out = project.root / "outputs" / "t"
+
+    def centres():
+        grasps = json.loads((out / "grasp" / "grasps.json").read_text())["grasps"]
+        assert grasps
+        return np.array([[g["image"]["u"], g["image"]["v"]] for g in grasps])
+
+    camera = json.loads((out / "scene" / "sensor" / "camera.json").read_text())
+    split = camera["cx"]
+    assert (centres()[:, 0] > split + 5).any()  # unmasked, grasps on both halves of the bottle
+    # The object's mask cut to the half of the image left of the bottle's axis.
+    mask = cv2.imread(str(out / "scene" / "sensor" / "mask.png"), cv2.IMREAD_UNCHANGED) > 0
+    mask[:, int(split):] = False
+    cv2.imwrite(str(project.root / "half.png"), mask.astype(np.uint8) * 255)
+    project.stages(STAGES.replace('candidates = 400', f'candidates = 400\nmask = "{project.root / "half.png"}"'))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    assert (centres()[:, 0] < split + 5).all()

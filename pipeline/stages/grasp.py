@@ -31,8 +31,8 @@ class Params:
     camera: str = "sensor/camera.json"
     """Its camera (transforms.json-style intrinsics and camera-to-world) in the input's folder."""
     mask: str = ""
-    """Optional segmentation image in the input's folder (nonzero = an object); grasps then start
-    on its edges only."""
+    """Optional segmentation image in the input's folder, or an absolute path (nonzero = an
+    object); grasps then start on its edges only."""
     policy: Literal["cem", "rank"] = "cem"
     """cem: Dex-Net 4.0's cross-entropy method (`[cem]`), which refines sampled seeds and ranks
     its last set; rank: sample `candidates` grasps and rank them all."""
