@@ -6,7 +6,12 @@ import pytest
 
 from pipeline.cameras import Camera
 from pipeline.grasp.inpaint import inpaint_depth
-from pipeline.grasp.sampler import SamplerConfig, deproject, jaw_contacts, sample_antipodal
+from pipeline.grasp.sampler import (
+    SamplerConfig,
+    deproject,
+    jaw_contacts,
+    sample_antipodal,
+)
 
 W, H, F = 516, 386, 552.5
 TABLE = 0.7
@@ -68,7 +73,7 @@ def test_box_contacts_lie_on_opposite_faces():
 def test_cylinder_contacts_are_diametrically_opposite():
     cam = top_camera()
     r = 0.02
-    g, c = sample(cylinder_depth(cam, r), cam)
+    _, c = sample(cylinder_depth(cam, r), cam)
     assert c.found.mean() > 0.5
     for p1, p2 in zip(c.p1[c.found], c.p2[c.found]):
         assert abs(np.hypot(*p1[:2]) - r) < 0.003 and abs(np.hypot(*p2[:2]) - r) < 0.003

@@ -65,7 +65,7 @@ def point_hits_per_grasp(centres: wp.array(dtype=wp.vec3), xs: wp.array(dtype=wp
     by = wp.max(half_fw, half_py) + margin
     z_hi = tip + margin
     z_lo = tip - length - depth - reach - margin
-    hits = int(0)
+    hits = 0
     for j in range(points.shape[0]):
         r = points[j] - c
         qz = wp.dot(r, z)

@@ -10,8 +10,8 @@ along the closing axis (the gripper's full opening projected at the grasp's dept
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -16,9 +16,20 @@ from scipy import ndimage
 from pipeline.cameras import Camera
 from pipeline.grasp import quality as Q
 from pipeline.grasp.cem import CemConfig, cross_entropy
-from pipeline.grasp.collision import GripperGeometry, check_grasps, depth_to_points
+from pipeline.grasp.collision import (
+    CollisionResult,
+    GripperGeometry,
+    check_grasps,
+    depth_to_points,
+)
 from pipeline.grasp.inpaint import inpaint_depth
-from pipeline.grasp.sampler import ImageGrasps, SamplerConfig, deproject, jaw_contacts, sample_antipodal
+from pipeline.grasp.sampler import (
+    Contacts,
+    ImageGrasps,
+    SamplerConfig,
+    jaw_contacts,
+    sample_antipodal,
+)
 
 
 @dataclass
@@ -206,13 +217,13 @@ class _Clock:
 
 @dataclass
 class _Scored:
-    contacts: object
+    contacts: Contacts
     centre: np.ndarray
     closing: np.ndarray
     approach: np.ndarray
     width: np.ndarray
     rfc: np.ndarray
-    collision: object
+    collision: CollisionResult
 
     @property
     def score(self) -> np.ndarray:
@@ -261,5 +272,3 @@ def _image_axis_in_world(camera: Camera, image: ImageGrasps) -> np.ndarray:
     cam = np.stack([a[:, 0], -a[:, 1], np.zeros(len(a))], 1)
     return cam @ camera.c2w[:3, :3].T
 
-
-__all__ = ["CollisionConfig", "PlannedGrasps", "QualityConfig", "plan_grasps", "deproject"]
