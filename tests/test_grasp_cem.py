@@ -3,14 +3,7 @@
 import numpy as np
 
 from pipeline.cameras import Camera
-from pipeline.grasp.cem import (
-    CemConfig,
-    cross_entropy,
-    features,
-    fit_gmm,
-    from_features,
-    sample_gmm,
-)
+from pipeline.grasp.cem import CemConfig, cross_entropy, features, fit_gmm, from_features, sample_gmm
 from pipeline.grasp.sampler import ImageGrasps
 
 

@@ -7,12 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.grasp.collision import (
-    GripperGeometry,
-    check_grasps,
-    depth_to_points,
-    grasp_frames,
-)
+from pipeline.grasp.collision import GripperGeometry, check_grasps, depth_to_points, grasp_frames
 
 G = GripperGeometry()
 W = 0.04

@@ -6,12 +6,7 @@ import pytest
 
 from pipeline.cameras import Camera
 from pipeline.grasp.inpaint import inpaint_depth
-from pipeline.grasp.sampler import (
-    SamplerConfig,
-    deproject,
-    jaw_contacts,
-    sample_antipodal,
-)
+from pipeline.grasp.sampler import SamplerConfig, deproject, jaw_contacts, sample_antipodal
 
 W, H, F = 516, 386, 552.5
 TABLE = 0.7

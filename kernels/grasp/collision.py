@@ -65,7 +65,7 @@ def point_hits_per_grasp(centres: wp.array(dtype=wp.vec3), xs: wp.array(dtype=wp
     by = wp.max(half_fw, half_py) + margin
     z_hi = tip + margin
     z_lo = tip - length - depth - reach - margin
-    hits = 0
+    hits = int(0)  # a dynamic variable: Warp refuses to mutate a bare constant in a loop
     for j in range(points.shape[0]):
         r = points[j] - c
         qz = wp.dot(r, z)

@@ -81,11 +81,7 @@ def check_grasps(centres: np.ndarray, closing: np.ndarray, approach: np.ndarray,
     """
     import warp as wp
 
-    from kernels.grasp.collision import (
-        point_hits_pairs,
-        point_hits_per_grasp,
-        table_hits,
-    )
+    from kernels.grasp.collision import point_hits_pairs, point_hits_per_grasp, table_hits
 
     g = geometry or GripperGeometry()
     centres = np.asarray(centres, np.float64).reshape(-1, 3)

@@ -16,20 +16,9 @@ from scipy import ndimage
 from pipeline.cameras import Camera
 from pipeline.grasp import quality as Q
 from pipeline.grasp.cem import CemConfig, cross_entropy
-from pipeline.grasp.collision import (
-    CollisionResult,
-    GripperGeometry,
-    check_grasps,
-    depth_to_points,
-)
+from pipeline.grasp.collision import CollisionResult, GripperGeometry, check_grasps, depth_to_points
 from pipeline.grasp.inpaint import inpaint_depth
-from pipeline.grasp.sampler import (
-    Contacts,
-    ImageGrasps,
-    SamplerConfig,
-    jaw_contacts,
-    sample_antipodal,
-)
+from pipeline.grasp.sampler import Contacts, ImageGrasps, SamplerConfig, jaw_contacts, sample_antipodal
 
 
 @dataclass
