@@ -37,7 +37,8 @@ def main() -> None:
     ap.add_argument("--occupancy-cell", type=float, default=0.006, help="metres")
     ap.add_argument("--warmup", type=int, default=256)
     ap.add_argument("--occupancy-threshold", type=float, default=5.0, help="per metre")
-    ap.add_argument("--shuffle", action="store_true", help="pixels without replacement")
+    ap.add_argument("--no-shuffle", action="store_true",
+                    help="pixels drawn with replacement (default: one random order per epoch)")
     ap.add_argument("--train-views", type=int, default=3, help="training views scored at the end (fit against generalisation)")
     ap.add_argument("--save", help="write the final test renders (rgb, depth, opacity) to this .npz")
     args = ap.parse_args()
@@ -59,8 +60,8 @@ def main() -> None:
     tcfg = TrainConfig(iterations=args.iterations, target_samples=args.samples, max_rays=args.max_rays,
                        occupancy_cell=args.occupancy_cell, occupancy_warmup=args.warmup,
                        occupancy_threshold=args.occupancy_threshold,
-                       step_size=args.step, shuffle=args.shuffle, env_height=args.env[0], env_width=args.env[1],
-                       env_levels=args.env_levels)
+                       step_size=args.step, shuffle=not args.no_shuffle, env_height=args.env[0],
+                       env_width=args.env[1], env_levels=args.env_levels)
     t = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, d["aabb"])
     ti.sync()
