@@ -32,7 +32,6 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=20000, help="for the learning-rate schedule")
     ap.add_argument("--max-rays", type=int, default=1 << 16)
     ap.add_argument("--env", type=int, nargs=2, default=[16, 32], metavar=("H", "W"), help="environment texels")
-    ap.add_argument("--env-levels", type=int, default=1, help="environment textures, each twice as fine")
     ap.add_argument("--step", type=float, default=0.0015, help="marching step while training, metres")
     ap.add_argument("--occupancy-cell", type=float, default=0.006, help="metres")
     ap.add_argument("--warmup", type=int, default=256)
@@ -61,7 +60,7 @@ def main() -> None:
                        occupancy_cell=args.occupancy_cell, occupancy_warmup=args.warmup,
                        occupancy_threshold=args.occupancy_threshold,
                        step_size=args.step, shuffle=not args.no_shuffle, env_height=args.env[0],
-                       env_width=args.env[1], env_levels=args.env_levels)
+                       env_width=args.env[1])
     t = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, d["aabb"])
     ti.sync()

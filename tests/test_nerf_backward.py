@@ -243,15 +243,10 @@ def test_environment_map_backward():
     weights = rng.normal(size=(n, 3))
     out = zeros((n, 3))
 
-    fine = rng.normal(size=(2 * h, 2 * w, 3))
-
-    def loss(t, f):  # a coarse and a finer texture, summed
-        envmap.env_forward(dirs, nd(t), out, n, 0)
-        envmap.env_forward(dirs, nd(f), out, n, 1)
+    def loss(t):
+        envmap.env_forward(dirs, nd(t), out, n)
         return float((out.to_numpy() * weights).sum())
 
-    grad, grad_fine = zeros((h, w, 3)), zeros((2 * h, 2 * w, 3))
+    grad = zeros((h, w, 3))
     envmap.env_backward(dirs, nd(weights), grad, n)
-    envmap.env_backward(dirs, nd(weights), grad_fine, n)
-    assert rel_error(grad.to_numpy(), finite_difference(lambda t: loss(t, fine), tex.copy())) < TOL
-    assert rel_error(grad_fine.to_numpy(), finite_difference(lambda f: loss(tex, f), fine.copy())) < TOL
+    assert rel_error(grad.to_numpy(), finite_difference(loss, tex.copy())) < TOL

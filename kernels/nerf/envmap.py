@@ -1,8 +1,6 @@
 """A learned environment: linear RGB on an equirectangular texture (h, w, 3), looked up
 bilinearly by ray direction for rays that leave the scene box; forward and backward.
-u = atan2(y, x) / (2 pi) + 0.5 wraps around; v = acos(z) / pi is clamped at the poles.
-Several textures of growing resolution can be summed (`accumulate`): coarse ones fill the
-directions few rays saw, fine ones hold sharp edges."""
+u = atan2(y, x) / (2 pi) + 0.5 wraps around; v = acos(z) / pi is clamped at the poles."""
 
 import math
 
@@ -22,17 +20,14 @@ def texel_coords(dx: ti.f32, dy: ti.f32, dz: ti.f32, h: ti.i32, w: ti.i32):
 
 
 @ti.kernel
-def env_forward(dirs: ti.types.ndarray(), tex: ti.types.ndarray(), out: ti.types.ndarray(), n: ti.i32,
-                accumulate: ti.i32):
-    """out = (out if accumulate else 0) + the texture's colour in each ray's direction."""
+def env_forward(dirs: ti.types.ndarray(), tex: ti.types.ndarray(), out: ti.types.ndarray(), n: ti.i32):
     h, w = tex.shape[0], tex.shape[1]
     for r in range(n):
         a, b, i0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
         for ch in ti.static(range(3)):
             top = (1.0 - fu) * tex[i0, a, ch] + fu * tex[i0, b, ch]
             bot = (1.0 - fu) * tex[i0 + 1, a, ch] + fu * tex[i0 + 1, b, ch]
-            value = (1.0 - fv) * top + fv * bot
-            out[r, ch] = value + out[r, ch] if accumulate != 0 else value
+            out[r, ch] = (1.0 - fv) * top + fv * bot
 
 
 @ti.kernel

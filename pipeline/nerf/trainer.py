@@ -39,9 +39,6 @@ class TrainConfig:
     """A cell is occupied when its density exceeds this (per world unit); keep it below m."""
     env_height: int = 16
     env_width: int = 32
-    env_levels: int = 1
-    """Environment textures summed, each twice the last's resolution (the first env_height x
-    env_width starts grey, finer ones at zero)."""
     t_stop: float = 1e-4
     shuffle: bool = True
     """Draw pixels without replacement, epoch by epoch, instead of independently each step."""
@@ -76,14 +73,10 @@ class Trainer:
         self.box_max = ti.math.vec3(*self.box[1])
         self.capacity = cfg.target_samples * 2
         self.field = NerfField(field_cfg, self.capacity, ti.f32, cfg.seed)
-        sizes = [(cfg.env_height << k, cfg.env_width << k) for k in range(max(cfg.env_levels, 1))]
-        self.envs = {("env" if k == 0 else f"env_{k}"): _nd(np.full((h, w, 3), 0.5 if k == 0 else 0.0, np.float32))
-                     for k, (h, w) in enumerate(sizes)}
-        self.env = self.envs["env"]
-        self.env_grads = {name: _nd(np.zeros(t.shape, np.float32)) for name, t in self.envs.items()}
-        self.params = dict(self.field.params, **self.envs) if train.alpha is None else dict(self.field.params)
-        self.grads = {name: self.env_grads[name] if name in self.envs else self.field.grads[name]
-                      for name in self.params}
+        self.env = _nd(np.full((cfg.env_height, cfg.env_width, 3), 0.5, np.float32))
+        self.env_grad = _nd(np.zeros((cfg.env_height, cfg.env_width, 3), np.float32))
+        self.params = dict(self.field.params, env=self.env) if train.alpha is None else dict(self.field.params)
+        self.grads = {name: self.env_grad if name == "env" else self.field.grads[name] for name in self.params}
         self.moments = {k: (_nd(np.zeros(p.shape, np.float32)), _nd(np.zeros(p.shape, np.float32)))
                         for k, p in self.params.items()}
         self.train = train
@@ -152,7 +145,7 @@ class Trainer:
         f = self.field
         sigma, rgb = f.forward(self.points, self.sdirs, n_samples)
         if self.alpha is None:
-            self._environment(n_rays)
+            envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
         else:
             self.bg.from_numpy(self.rng.random((cfg.max_rays, 3), np.float32))
             rays.composite_target(self.alpha, self.pixels, self.bg, self.target, n_rays)
@@ -166,13 +159,12 @@ class Trainer:
         # The gradients are zero here: they start so, and each Adam step zeroes them.
         f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp)
         if self.alpha is None:
-            for grad in self.env_grads.values():
-                envmap.env_backward(self.dirs, self.g_bg, grad, n_rays)
+            envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
         for name, p in self.params.items():
             m, v = self.moments[name]
             adam.adam_step(p, self.grads[name], m, v, lr, 0.9, 0.99, 1e-15, it,
-                           0.0 if name == "table" or name in self.envs else cfg.l2, name == "table",
+                           0.0 if name in ("table", "env") else cfg.l2, name == "table",
                            self.field.table_rows if name == "table" else None)
         if it % cfg.occupancy_every == 0:
             self.update_occupancy(warm=it < cfg.occupancy_warmup)
@@ -181,11 +173,6 @@ class Trainer:
             scale = cfg.target_samples / n_samples
             self.n_rays = int(np.clip(n_rays * min(max(scale, 0.5), 2.0), 256, cfg.max_rays))
         return loss, n_samples
-
-    def _environment(self, n_rays: int) -> None:
-        """bg = the environment's colour in each ray's direction (the sum of its textures)."""
-        for k, tex in enumerate(self.envs.values()):
-            envmap.env_forward(self.dirs, tex, self.bg, n_rays, int(k > 0))
 
     def _next_pixels(self, n: int) -> np.ndarray:
         """(n, 2) (image, pixel) pairs: every training pixel once per epoch, in a fresh random
@@ -277,7 +264,7 @@ class Trainer:
                 ns = self._march(m)
                 sigma, rgb = self.field.forward(self.points, self.sdirs, ns)
                 if self.alpha is None:
-                    self._environment(m)
+                    envmap.env_forward(self.dirs, self.env, self.bg, m)
                 else:
                     self.bg.fill(1.0)  # cut-outs render onto white, as their references are scored
                 render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg,
@@ -290,8 +277,7 @@ class Trainer:
 
     def state(self) -> dict[str, np.ndarray]:
         s = {f"field/{k}": v for k, v in self.field.state().items()}
-        for name, tex in self.envs.items():
-            s[name] = tex.to_numpy()
+        s["env"] = self.env.to_numpy()
         s["occupancy"] = self.occupancy.to_numpy()
         s["density_grid"] = self.density_grid.to_numpy()
         s["box"] = self.box
