@@ -129,3 +129,23 @@ def test_depth_to_points():
     # row 0 is the top of the image: +y with OpenGL axes and an identity rotation
     assert full[0, 1] > 0 and full[-1, 1] < 0
     assert depth_to_points(depth, f, f, w / 2, h / 2, c2w, stride=4).shape == (h // 4 * (w // 4), 3)
+
+
+def test_gripper_boxes_are_the_boxes_the_kernel_checks():
+    """The boxes drawn in Rerun (gripper_boxes) against the kernel: each box's centre collides;
+    a point just past a finger's outer face, at the finger's own height, does not."""
+    from pipeline.grasp.collision import gripper_boxes
+
+    rng = np.random.default_rng(3)
+    n = 6
+    centres = rng.uniform(-0.1, 0.1, (n, 3)) + [0, 0, 0.5]
+    approach = rng.normal(size=(n, 3)) * 0.3 + [0, 0, -1]
+    closing = np.cross(approach, rng.normal(size=(n, 3)))
+    boxes, halves = gripper_boxes(centres, closing, approach, W, G)
+    x, _, _ = grasp_frames(closing, approach)
+    for k in range(n):
+        for b in range(3):
+            hit = check_grasps(centres[k], closing[k], approach[k], W, boxes[k, b][None], G, table_height=-1)
+            assert hit.colliding[0], (k, b)
+        outside = boxes[k, 0] + (halves[0, 0] + 0.001) * x[k]
+        assert not check_grasps(centres[k], closing[k], approach[k], W, outside[None], G, table_height=-1).colliding[0]

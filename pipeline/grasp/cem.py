@@ -112,7 +112,7 @@ def cross_entropy(seeds: ImageGrasps, score: Callable[[ImageGrasps], np.ndarray]
         if len(grasps) == 0:
             break
         elite = np.argsort(-values)[:max(1, math.ceil(cfg.refit_fraction * len(grasps)))]
-        x = features(_take(grasps, elite), camera, gripper_width)
+        x = features(grasps.take(elite), camera, gripper_width)
         mean, std = x.mean(0), x.std(0)
         std = np.where(std > 0, std, 1e-6)
         weights, means, covs = fit_gmm((x - mean) / std, math.ceil(cfg.component_fraction * len(elite)),
@@ -141,6 +141,3 @@ def _inside(x: np.ndarray, camera: Camera, mask: np.ndarray | None) -> np.ndarra
         ok &= mask[v, u]
     return ok
 
-
-def _take(g: ImageGrasps, idx: np.ndarray) -> ImageGrasps:
-    return ImageGrasps(g.centre[idx], g.angle[idx], g.depth[idx], g.p1[idx], g.p2[idx])

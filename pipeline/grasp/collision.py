@@ -66,6 +66,25 @@ def grasp_frames(closing: np.ndarray, approach: np.ndarray) -> tuple[np.ndarray,
     return x, np.cross(z, x), z
 
 
+def gripper_boxes(centres: np.ndarray, closing: np.ndarray, approach: np.ndarray, width: float,
+                  geometry: GripperGeometry | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The gripper at n grasp poses, open to `width`, as the boxes the kernel checks: centres
+    (n, 3, 3) (fingers 1 and 2, then the palm) and half sizes (3, 3) in the grasp frame (x
+    closing, y = z cross x, z approach; see grasp_frames). The fingertips reach the grasp centre
+    plus fingertip_offset along the approach; the palm sits behind the fingers."""
+    g = geometry or GripperGeometry()
+    x, _, z = grasp_frames(closing, approach)
+    centres = np.asarray(centres, np.float64).reshape(-1, 3)
+    side = width / 2 + g.clearance + g.finger_thickness / 2
+    finger_back = g.finger_length / 2 - g.fingertip_offset  # finger centre behind the centre
+    palm_back = g.finger_length + g.palm_depth / 2 - g.fingertip_offset
+    boxes = np.stack([centres + side * x - finger_back * z, centres - side * x - finger_back * z,
+                      centres - palm_back * z], 1)
+    halves = 0.5 * np.array([[g.finger_thickness, g.finger_width, g.finger_length]] * 2
+                            + [[g.palm_x, g.palm_y, g.palm_depth]])
+    return boxes, halves
+
+
 def check_grasps(centres: np.ndarray, closing: np.ndarray, approach: np.ndarray, widths: np.ndarray,
                  points: np.ndarray, geometry: GripperGeometry | None = None, *,
                  approach_distance: float = 0.10, margin: float = 0.0, table_height: float = 0.0,

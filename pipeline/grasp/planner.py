@@ -8,6 +8,7 @@ as Dex-Net's image grasps do.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,7 +19,8 @@ from pipeline.grasp import quality as Q
 from pipeline.grasp.cem import CemConfig, cross_entropy
 from pipeline.grasp.collision import CollisionResult, GripperGeometry, check_grasps, depth_to_points
 from pipeline.grasp.inpaint import inpaint_depth
-from pipeline.grasp.sampler import Contacts, ImageGrasps, SamplerConfig, jaw_contacts, sample_antipodal
+from pipeline.grasp.sampler import (Contacts, ImageGrasps, SamplerConfig, depth_gradient, jaw_contacts,
+                                    sample_antipodal)
 
 
 @dataclass
@@ -65,6 +67,8 @@ class PlannedGrasps:
     collision flags; com (n, 3), the object's estimated centre of mass (NaN outside the top k)."""
 
     image: ImageGrasps
+    points: np.ndarray
+    """(m, 3) the point cloud the grasps were collision-checked against."""
     centre: np.ndarray
     closing: np.ndarray
     approach: np.ndarray
@@ -183,7 +187,7 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
         order[:k], com[:k], fc[:k], gr[:k] = order[:k][head], com[:k][head], fc[:k][head], gr[:k][head]
     clock("top_k_metrics")
     sel = (lambda a: a[order])
-    return PlannedGrasps(ImageGrasps(*(sel(getattr(image, f)) for f in ("centre", "angle", "depth", "p1", "p2"))),
+    return PlannedGrasps(image.take(order), points,
                          sel(centre), sel(closing), sel(approach), sel(width), sel(c.p1), sel(c.p2), com,
                          sel(c.found), sel(rfc), fc, gr, sel(coll.colliding), sel(coll.table_hit),
                          sel(coll.point_hits))
@@ -191,14 +195,11 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
 
 class _Clock:
     def __init__(self, timings: dict[str, float] | None):
-        import time
-
-        self._now = time.perf_counter
         self.timings = timings
-        self.last = self._now()
+        self.last = time.perf_counter()
 
     def __call__(self, part: str) -> None:
-        now = self._now()
+        now = time.perf_counter()
         if self.timings is not None:
             self.timings[part] = self.timings.get(part, 0.0) + now - self.last
         self.last = now
@@ -231,10 +232,12 @@ class _Evaluator:
         self.depth, self.camera, self.points = depth, camera, points
         self.sampler, self.quality, self.collision = sampler, quality, collision
         self.rng, self.device, self.clock = rng, device, clock
+        # The contact normals' gradient, once for every set of grasps the cross-entropy method scores.
+        self.gradient = depth_gradient(depth, sampler.depth_grad_sigma)
 
     def __call__(self, image: ImageGrasps) -> _Scored:
         camera, q, m = self.camera, self.quality, len(image)
-        c = jaw_contacts(self.depth, camera, image, self.sampler.gripper_width, self.sampler.depth_grad_sigma)
+        c = jaw_contacts(self.depth, camera, image, self.sampler.gripper_width, gradient=self.gradient)
         self.clock("contacts")
         approach = np.broadcast_to(camera.forward / np.linalg.norm(camera.forward), (m, 3)).copy()
         centre = 0.5 * (c.p1 + c.p2) if m else np.zeros((0, 3))

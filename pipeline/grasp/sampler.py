@@ -62,16 +62,26 @@ class ImageGrasps:
         """(n, 2) unit closing axes in the image, (du, dv)."""
         return np.stack([np.cos(self.angle), np.sin(self.angle)], 1)
 
+    def take(self, idx: np.ndarray) -> "ImageGrasps":
+        """The grasps at indices idx, in that order."""
+        return ImageGrasps(self.centre[idx], self.angle[idx], self.depth[idx], self.p1[idx], self.p2[idx])
+
 
 def smoothed(depth: np.ndarray, sigma: float) -> np.ndarray:
     return ndimage.gaussian_filter(depth.astype(np.float64), sigma) if sigma > 0 else depth.astype(np.float64)
 
 
-def edge_pixels(depth: np.ndarray, cfg: SamplerConfig, mask: np.ndarray | None = None) -> np.ndarray:
-    """(k, 2) (row, col) pixels where the depth jumps: the gradient of the smoothed depth, shrunk
-    by `downsample`, above the threshold; scaled back to full size, inside `mask` if given."""
-    h, w = depth.shape
-    small = cv2.resize(smoothed(depth, cfg.depth_grad_sigma).astype(np.float32),
+def depth_gradient(depth: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """(d/drow, d/dcol) of the depth smoothed by a Gaussian of `sigma` pixels: what edge normals
+    and contact normals are taken from."""
+    return tuple(np.gradient(smoothed(depth, sigma)))
+
+
+def edge_pixels(depth_smooth: np.ndarray, cfg: SamplerConfig, mask: np.ndarray | None = None) -> np.ndarray:
+    """(k, 2) (row, col) pixels where the smoothed depth jumps: its gradient, shrunk by
+    `downsample`, above the threshold; scaled back to full size, inside `mask` if given."""
+    h, w = depth_smooth.shape
+    small = cv2.resize(depth_smooth.astype(np.float32),
                        (max(1, w // cfg.downsample), max(1, h // cfg.downsample)), interpolation=cv2.INTER_LINEAR)
     gy, gx = np.gradient(small)
     rows, cols = np.nonzero(np.hypot(gx, gy) > cfg.depth_grad_thresh)
@@ -82,10 +92,11 @@ def edge_pixels(depth: np.ndarray, cfg: SamplerConfig, mask: np.ndarray | None =
     return px
 
 
-def edge_normals(depth_smooth: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """(k, 2) unit (row, col) directions of increasing depth at pixels px: out of the object,
-    towards what lies behind it. (1, 0) where the gradient vanishes, as Dex-Net."""
-    gy, gx = np.gradient(depth_smooth)
+def edge_normals(gradient: tuple[np.ndarray, np.ndarray], px: np.ndarray) -> np.ndarray:
+    """(k, 2) unit (row, col) directions of increasing depth at pixels px, from the smoothed
+    depth's gradient: out of the object, towards what lies behind it. (1, 0) where the gradient
+    vanishes, as Dex-Net."""
+    gy, gx = gradient
     n = np.stack([gy[px[:, 0], px[:, 1]], gx[px[:, 0], px[:, 1]]], 1)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return np.where(norm > 0, n / np.maximum(norm, 1e-12), np.array([1.0, 0.0]))
@@ -118,10 +129,10 @@ def sample_antipodal(depth: np.ndarray, camera: Camera, cfg: SamplerConfig, n: i
     """Up to n image grasps from antipodal edge pairs of an inpainted depth image (h, w)."""
     h, w = depth.shape
     ds = smoothed(depth, cfg.depth_grad_sigma)
-    px = edge_pixels(depth, cfg, mask)
+    px = edge_pixels(ds, cfg, mask)
     if len(px) > cfg.max_edge_pixels:
         px = px[rng.choice(len(px), cfg.max_edge_pixels, replace=False)]
-    normals = edge_normals(ds, px)
+    normals = edge_normals(np.gradient(ds), px)
     valid = depth[mask] if mask is not None and mask.any() else depth
     nearest = float(np.nanmin(valid)) + cfg.min_depth_offset
     max_width_px = cfg.gripper_width * camera.fx / nearest
@@ -174,14 +185,15 @@ class Contacts:
 
 
 def jaw_contacts(depth: np.ndarray, camera: Camera, grasps: ImageGrasps, gripper_width: float,
-                 sigma: float = 1.0, steps: int = 96) -> Contacts:
+                 sigma: float = 1.0, steps: int = 96,
+                 gradient: tuple[np.ndarray, np.ndarray] | None = None) -> Contacts:
     """Close each grasp's jaws from its full opening along the image axis at the grasp depth; a
     jaw stops at the first pixel whose surface is nearer the camera than the grasp depth. The
-    contact normal is the image gradient of the smoothed depth there, turned into the image plane."""
+    contact normal is the image gradient of the depth smoothed by `sigma` there, turned into the
+    image plane (`gradient`: that gradient, from depth_gradient, when the caller already has it)."""
     h, w = depth.shape
     n = len(grasps)
-    ds = smoothed(depth, sigma)
-    gy, gx = np.gradient(ds)
+    gy, gx = gradient if gradient is not None else depth_gradient(depth, sigma)
     half_px = gripper_width / 2 * camera.fx / grasps.depth  # (n,)
     axis = grasps.axis()
     t = np.linspace(-1.0, 1.0, steps)[None, :] * half_px[:, None]  # (n, steps), jaw 1 at -1

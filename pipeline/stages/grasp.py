@@ -56,7 +56,6 @@ def run(ctx, p: Params) -> None:
     import cv2
 
     from pipeline.cameras import Camera
-    from pipeline.grasp.collision import depth_to_points
     from pipeline.grasp.planner import plan_grasps
 
     if not ctx.input_names:
@@ -100,9 +99,8 @@ def run(ctx, p: Params) -> None:
         "best_gravity_resistance": best["metrics"]["gravity_resistance"] if best else None,
     })
     if ctx.log.enabled:
-        points = depth_to_points(depth, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w, stride=2)
         ctx.log.camera("world/camera", camera, depth=depth, static=True)
-        ctx.log.points("world/points", points, radii=0.001)
+        ctx.log.points("world/points", planned.points, radii=0.001)  # the cloud the grasps were checked against
         _log_grasps(ctx, planned, p)
 
 
@@ -132,12 +130,9 @@ def _picture(depth: np.ndarray, planned, camera, p: Params) -> np.ndarray:
 def _log_grasps(ctx, planned, p: Params) -> None:
     from scipy.spatial.transform import Rotation
 
-    from pipeline.grasp.collision import grasp_frames
+    from pipeline.grasp.collision import grasp_frames, gripper_boxes
 
     n = len(planned)
-    if n == 0:
-        return
-    g = p.collision.geometry
     show = list(range(min(p.log_top, n)))
     if p.log_rejected:
         show += [k for k in range(n) if planned.colliding[k] and k not in show]
@@ -148,19 +143,11 @@ def _log_grasps(ctx, planned, p: Params) -> None:
         idx = np.array(idx)
         x, y, z = grasp_frames(planned.closing[idx], planned.approach[idx])
         rot = Rotation.from_matrix(np.stack([x, y, z], 2)).as_quat()  # (k, 4) xyzw
-        centres, halves, quats, colors = [], [], [], []
+        boxes, halves = gripper_boxes(planned.centre[idx], planned.closing[idx], planned.approach[idx],
+                                      p.sampler.gripper_width, p.collision.geometry)
         q = np.clip(planned.robust_force_closure[idx], 0, 1)
-        for j, k in enumerate(idx):
-            w = p.sampler.gripper_width / 2 + g.clearance
-            boxes = [((w + g.finger_thickness / 2), g.finger_thickness, g.finger_width, g.finger_length, 0.0),
-                     (-(w + g.finger_thickness / 2), g.finger_thickness, g.finger_width, g.finger_length, 0.0),
-                     (0.0, g.palm_x, g.palm_y, g.palm_depth, g.finger_length)]
-            for bx, sx, sy, sz, back in boxes:
-                # Fingers end at the grasp centre's depth; the palm sits behind them.
-                offset = bx * x[j] - (back + sz / 2 - g.fingertip_offset) * z[j]
-                centres.append(planned.centre[k] + offset)
-                halves.append((sx / 2, sy / 2, sz / 2))
-                quats.append(rot[j])
-                red = (220, 60, 60, 255)
-                colors.append(red if planned.colliding[k] else (int(255 * (1 - q[j])), int(200 * q[j]), 60, 255))
-        ctx.log.boxes(name, np.array(centres), np.array(halves), np.array(quats), np.array(colors), static=True)
+        colors = np.where(planned.colliding[idx][:, None], [[220, 60, 60, 255]],
+                          np.stack([255 * (1 - q), 200 * q, np.full_like(q, 60), np.full_like(q, 255)], 1))
+        k = len(idx)
+        ctx.log.boxes(name, boxes.reshape(-1, 3), np.tile(halves, (k, 1)), np.repeat(rot, 3, 0),
+                      np.repeat(colors.astype(np.uint8), 3, 0), static=True)
