@@ -19,8 +19,8 @@ from pipeline.grasp import quality as Q
 from pipeline.grasp.cem import CemConfig, cross_entropy
 from pipeline.grasp.collision import CollisionResult, GripperGeometry, check_grasps, depth_to_points
 from pipeline.grasp.inpaint import inpaint_depth
-from pipeline.grasp.sampler import (Contacts, ImageGrasps, SamplerConfig, depth_gradient, jaw_contacts,
-                                    sample_antipodal)
+from pipeline.grasp.sampler import (Contacts, ImageGrasps, SamplerConfig, depth_gradient,
+                                    image_directions_to_world, jaw_contacts, sample_antipodal)
 
 
 @dataclass
@@ -244,7 +244,7 @@ class _Evaluator:
         closing = c.p2 - c.p1
         width = np.linalg.norm(closing, axis=1)
         closing = np.where(width[:, None] > 1e-9, closing / np.maximum(width, 1e-12)[:, None],
-                           _image_axis_in_world(camera, image))
+                           image_directions_to_world(camera, image.axis()))
         rfc = np.zeros(m)
         if m:
             rfc = Q.robust_force_closure(c.p1, c.p2, c.n1, c.n2, q.friction, self.rng, samples=q.samples,
@@ -257,10 +257,3 @@ class _Evaluator:
                             table_offset=self.collision.table_offset, max_hits=1, device=self.device)
         self.clock("collision")
         return _Scored(c, centre, closing, approach, width, rfc, coll)
-
-
-def _image_axis_in_world(camera: Camera, image: ImageGrasps) -> np.ndarray:
-    a = image.axis()
-    cam = np.stack([a[:, 0], -a[:, 1], np.zeros(len(a))], 1)
-    return cam @ camera.c2w[:3, :3].T
-

@@ -124,6 +124,11 @@ def deproject(camera: Camera, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
     return cam @ camera.c2w[:3, :3].T + camera.c2w[:3, 3]
 
 
+def image_directions_to_world(camera: Camera, d: np.ndarray) -> np.ndarray:
+    """(n, 3) world directions in the image plane of image directions d (n, 2) (du, dv; v down)."""
+    return np.stack([d[:, 0], -d[:, 1], np.zeros(len(d))], 1) @ camera.c2w[:3, :3].T
+
+
 def sample_antipodal(depth: np.ndarray, camera: Camera, cfg: SamplerConfig, n: int, rng: np.random.Generator,
                      mask: np.ndarray | None = None) -> ImageGrasps:
     """Up to n image grasps from antipodal edge pairs of an inpainted depth image (h, w)."""
@@ -210,11 +215,10 @@ def jaw_contacts(depth: np.ndarray, camera: Camera, grasps: ImageGrasps, gripper
     points, normals = [], []
     for k, sign in ((first, -1.0), (last, 1.0)):
         p = deproject(camera, uv[idx, k], grasps.depth)
-        g = np.stack([gx[rows[idx, k], cols[idx, k]], -gy[rows[idx, k], cols[idx, k]], np.zeros(n)], 1)
-        # Fall back to the closing axis where the depth is flat (grazing or inside the object).
-        fallback = np.stack([sign * axis[:, 0], -sign * axis[:, 1], np.zeros(n)], 1)
+        g = np.stack([gx[rows[idx, k], cols[idx, k]], gy[rows[idx, k], cols[idx, k]]], 1)  # (du, dv)
         norm = np.linalg.norm(g, axis=1, keepdims=True)
-        out_cam = np.where(norm > 1e-9, g / np.maximum(norm, 1e-12), fallback)
+        # Fall back to the closing axis where the depth is flat (grazing or inside the object).
+        outward = np.where(norm > 1e-9, g / np.maximum(norm, 1e-12), sign * axis)
         points.append(p)
-        normals.append(-(out_cam @ camera.c2w[:3, :3].T))  # inward: into the object
+        normals.append(-image_directions_to_world(camera, outward))  # inward: into the object
     return Contacts(points[0], points[1], normals[0], normals[1], found)
