@@ -76,6 +76,13 @@ def test_bad_depth_input_is_refused_with_its_name(project):
     project.stages(STAGES.replace('candidates = 400', 'depth = "sensor/nothing.npy"'))
     code, _, err = project.cli("run", "--rerun", "off")
     assert code != 0 and "nothing.npy" in err and "not found" in err
+    # A file that is not a depth array, and a camera file that is not a camera: named, no traceback.
+    for key, value, words in (("depth", "sensor/camera.json", "is not a .npy array"),
+                              ("depth", "sensor/mask.png", "is not a .npy array"),
+                              ("camera", "sensor/depth.npy", "is not a camera.json")):
+        project.stages(STAGES.replace('candidates = 400', f'{key} = "{value}"'))
+        code, _, err = project.cli("run", "--rerun", "off")
+        assert code != 0 and value.split("/")[-1] in err and words in err and "Traceback" not in err, err
 
 
 def test_cross_entropy_policy_plans_on_the_same_depth(project):

@@ -65,8 +65,16 @@ def run(ctx, p: Params) -> None:
     for f, what in ((depth_file, "depth"), (camera_file, "camera")):
         if not f.is_file():
             raise UserError(f"grasp: {what} file {f} not found (parameter `{what}` = {getattr(p, what)!r})")
-    depth = np.load(depth_file)
-    camera = Camera.from_json(json.loads(camera_file.read_text()))
+    try:
+        depth = np.load(depth_file)
+    except (ValueError, OSError) as e:
+        raise UserError(f"grasp: depth {depth_file} is not a .npy array ({e.__class__.__name__}: {e})") from None
+    if depth.dtype.kind != "f":
+        raise UserError(f"grasp: depth {depth_file.name} holds {depth.dtype} values; expected float metres")
+    try:
+        camera = Camera.from_json(json.loads(camera_file.read_text()))
+    except (ValueError, KeyError, TypeError) as e:
+        raise UserError(f"grasp: camera {camera_file} is not a camera.json ({e.__class__.__name__}: {e})") from None
     if depth.ndim != 2 or depth.shape != (camera.height, camera.width):
         raise UserError(f"grasp: depth {depth_file.name} has shape {depth.shape}, but its camera is "
                         f"{camera.width} x {camera.height}")
