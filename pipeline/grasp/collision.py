@@ -6,7 +6,7 @@ direction d (the way the gripper moves; (0, 0, -1) for top-down) and an opening 
 Grasp frame: x = a, z = d, y = z cross x. The gripper approaches from `approach_distance` back
 along -d to the grasp pose. Dex-Net steps that sweep (every 5 mm); the union of box positions
 stepped that finely is the continuously swept box whenever the step is no longer than the boxes
-along z (52.2 mm here), which is what the kernel tests exactly, with no loop over steps.
+along z (42.8 mm here), which is what the kernel tests exactly, with no loop over steps.
 """
 
 from __future__ import annotations
@@ -26,17 +26,21 @@ class GripperGeometry:
     """Each finger's size along the closing axis (outward from its inner face)."""
     finger_width: float = 0.0212
     """Each finger's size along y (perpendicular to closing and approach axes)."""
-    finger_length: float = 0.0522
-    """Each finger's size along the approach axis, from its tip back to the palm."""
+    finger_length: float = 0.0428
+    """Each finger's size along the approach axis, from its tip back to the palm: the YuMi's
+    finger is 52.2 mm long, but its last 9.4 mm sit inside the gripper base (finger joints at
+    83.7 mm, base 93.1 mm deep), which the palm box covers."""
     palm_x: float = 0.083
     """Palm size along the closing axis."""
     palm_y: float = 0.069
     """Palm size along y."""
     palm_depth: float = 0.093
     """Palm size along the approach axis, from the finger roots further back."""
-    clearance: float = 0.005
+    clearance: float = 0.0
     """Gap between the object-facing (inner) face of each finger and the nominal jaw opening:
-    inner faces sit at +-(width / 2 + clearance) along the closing axis."""
+    inner faces sit at +-(width / 2 + clearance) along the closing axis. The YuMi opens to
+    exactly its 50 mm width, so 0 checks the fingers where they are (the execute stage's
+    simulated gripper); a positive value checks them further out than they are."""
     fingertip_offset: float = 0.0
     """Fingertip depth past the grasp centre along the approach direction (0: tips at the centre)."""
 

@@ -30,6 +30,9 @@ class Material:
     """Size in metres of a checker texture on a diffuse material (0: plain)."""
     density: float = 1000.0
     """kg/m^3, for the object's mass."""
+    friction: float = 0.6
+    """Coulomb friction coefficient of its surface (pybullet multiplies the coefficients of the
+    two bodies in contact: the table's and the gripper fingers' are their own)."""
 
 
 GLASS = Material("dielectric", ior=1.45, density=2500.0)

@@ -14,6 +14,7 @@ import numpy as np
 import trimesh
 
 TIME_STEP = 1.0 / 240.0
+TABLE_FRICTION = 0.6
 
 
 def _quat_to_matrix(q) -> np.ndarray:
@@ -31,14 +32,16 @@ def _random_quat(rng: np.random.Generator) -> np.ndarray:
 
 def drop(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Generator, layout: str = "singulated",
          upright: list[bool] | None = None, spacing: float = 0.14, clutter_radius: float = 0.08,
-         keep_within: float = 0.2, attempts: int = 10, **kw) -> list[np.ndarray]:
+         keep_within: float = 0.2, attempts: int = 10, frictions: list[float] | None = None,
+         **kw) -> list[np.ndarray]:
     """Poses of the objects at rest; a clutter is dropped again (up to `attempts` times) until
     every object stays within `keep_within` of the centre (the board's work area), else the
-    tightest attempt is kept."""
+    tightest attempt is kept. `frictions`: each object's coefficient (default 0.6)."""
+    frictions = frictions or [0.6] * len(meshes)
     best: list[np.ndarray] = []
     best_reach = math.inf
     for _ in range(attempts if layout == "clutter" else 1):
-        poses = _drop_once(meshes, masses, rng, layout, upright, spacing, clutter_radius, **kw)
+        poses = _drop_once(meshes, masses, rng, layout, upright, spacing, clutter_radius, frictions, **kw)
         reach = max(_reach(m, p) for m, p in zip(meshes, poses))
         if reach < best_reach:
             best, best_reach = poses, reach
@@ -54,8 +57,8 @@ def _reach(mesh: trimesh.Trimesh, pose: np.ndarray) -> float:
 
 
 def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Generator, layout: str,
-               upright: list[bool] | None, spacing: float, clutter_radius: float,
-               friction: float = 0.6, settle_seconds: float = 4.0) -> list[np.ndarray]:
+               upright: list[bool] | None, spacing: float, clutter_radius: float, frictions: list[float],
+               settle_seconds: float = 4.0) -> list[np.ndarray]:
     """Object-to-world poses (4x4) where the objects come to rest on the table z = 0.
 
     layout 'singulated': objects on a ring `spacing` apart (one object: at the centre), each
@@ -73,7 +76,7 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
         pb.setPhysicsEngineParameter(numSolverIterations=100, deterministicOverlappingPairs=1, physicsClientId=cid)
         plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
         table = pb.createMultiBody(0, plane, physicsClientId=cid)
-        pb.changeDynamics(table, -1, lateralFriction=friction, physicsClientId=cid)
+        pb.changeDynamics(table, -1, lateralFriction=TABLE_FRICTION, physicsClientId=cid)
         n = len(meshes)
         bodies, coms = [], []
         for k, (mesh, mass) in enumerate(zip(meshes, masses)):
@@ -112,7 +115,7 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
             body = pb.createMultiBody(mass, shape, basePosition=pos.tolist(), baseOrientation=quat.tolist(),
                                       physicsClientId=cid)
             # Rolling friction stops bottles on their side from rolling off the board.
-            pb.changeDynamics(body, -1, lateralFriction=friction, rollingFriction=0.003, spinningFriction=0.003,
+            pb.changeDynamics(body, -1, lateralFriction=frictions[k], rollingFriction=0.003, spinningFriction=0.003,
                               linearDamping=0.1, angularDamping=0.1, physicsClientId=cid)
             bodies.append(body)
             coms.append(com)

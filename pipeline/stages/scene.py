@@ -283,7 +283,8 @@ def _build_objects(p: Params, rng):
         materials.append(material)
         names.append(f"{i:02d}_{name}")
     masses = [spec.mass or float(abs(m.volume)) * mat.density for spec, m, mat in zip(p.objects, meshes, materials)]
-    poses = placement.drop(meshes, masses, rng, p.layout, [s.upright for s in p.objects])
+    poses = placement.drop(meshes, masses, rng, p.layout, [s.upright for s in p.objects],
+                           frictions=[m.friction for m in materials])
     return [PlacedObject(n, m, pose, mat, mass) for n, m, pose, mat, mass in zip(names, meshes, poses, materials, masses)]
 
 
@@ -317,12 +318,19 @@ def _scene_aabb(objects, table_half: float) -> list[list[float]]:
 
 
 def _write_scene(ctx, objects, panels, board) -> None:
+    """gt/scene.json, each object's mesh and its convex decomposition (for the execute stage's
+    physics: computed once here, with the scene, rather than in every trial)."""
+    from pipeline.scenes.placement import TABLE_FRICTION
+    from pipeline.sim.hulls import convex_hulls, write_hulls
+
     out = ctx.out / "gt"
     records = []
-    for k, o in enumerate(objects):
-        mesh_file = f"meshes/{o.name}.obj"
+    for k, o in ctx.track(list(enumerate(objects)), "convex decomposition", total=len(objects)):
+        mesh_file, hull_file = f"meshes/{o.name}.obj", f"collision/{o.name}.obj"
         o.mesh.export(out / mesh_file)
-        records.append({"id": k + 1, "name": o.name, "mesh": mesh_file, "pose": o.pose.tolist(), "mass": o.mass,
+        write_hulls(out / hull_file, convex_hulls(o.mesh))
+        records.append({"id": k + 1, "name": o.name, "mesh": mesh_file, "collision": hull_file, "pose": o.pose.tolist(),
+                        "mass": o.mass, "friction": o.material.friction,
                         "material": {"kind": o.material.kind, "ior": o.material.ior, "color": list(o.material.color),
                                      "checker": o.material.checker}})
         wm = o.world_mesh()
@@ -330,7 +338,7 @@ def _write_scene(ctx, objects, panels, board) -> None:
         color = (170, 210, 255, 90) if glass else tuple(int(255 * c) for c in o.material.color) + (255,)
         ctx.log.mesh(f"world/objects/{o.name}", wm.vertices, wm.faces, color)
     doc = {"objects": records, "mask_ids": "0 = table and background, id = objects[k].id",
-           "table": {"plane": "z = 0", "board": "board.json"},
+           "table": {"plane": "z = 0", "board": "board.json", "friction": TABLE_FRICTION},
            "lights": [{"center": l.center.tolist(), "u": l.u.tolist(), "v": l.v.tolist(),
                        "radiance": l.radiance.tolist()} for l in panels]}
     (out / "scene.json").write_text(json.dumps(doc, indent=1))

@@ -1,0 +1,1 @@
+"""Grasp execution in pybullet: the world from a scene's ground truth, the YuMi in it, and trials."""
