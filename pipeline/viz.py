@@ -204,3 +204,34 @@ class StageLog:
                                             quaternions=np.asarray(quaternions, np.float32),
                                             colors=None if colors is None else np.asarray(colors, np.uint8)),
                      static=static)
+
+    def cylinders(self, name: str, centers: np.ndarray, lengths: np.ndarray, radii: np.ndarray,
+                  quaternions: np.ndarray, colors: np.ndarray | None = None, static: bool = False) -> None:
+        """Cylinders along their local z: centres (n, 3), lengths and radii (n,), rotations (n, 4)
+        quaternions (x, y, z, w), colours (n, 4) RGBA 0-255."""
+        if self._stream is not None:
+            self.log(name, self._rr.Cylinders3D(centers=np.asarray(centers, np.float32), lengths=np.asarray(lengths, np.float32),
+                                                radii=np.asarray(radii, np.float32),
+                                                quaternions=np.asarray(quaternions, np.float32),
+                                                colors=None if colors is None else np.asarray(colors, np.uint8)),
+                     static=static)
+
+    def pose(self, name: str, translation: np.ndarray, quaternion: np.ndarray, static: bool = False) -> None:
+        """Place the entity `name` (and what is logged under it, in its own frame) at a pose:
+        translation (3,), rotation as a quaternion (x, y, z, w)."""
+        if self._stream is not None:
+            self.log(name, self._rr.Transform3D(translation=np.asarray(translation, np.float32),
+                                                quaternion=np.asarray(quaternion, np.float32)), static=static)
+
+    def poses_over_time(self, name: str, timeline: str, seconds: np.ndarray, translations: np.ndarray,
+                        quaternions: np.ndarray, sequences: dict[str, np.ndarray] | None = None) -> None:
+        """A whole trajectory of the entity's pose in one batch: seconds (k,) on `timeline`,
+        translations (k, 3), quaternions (k, 4) (x, y, z, w); `sequences` adds sequence
+        timelines ({'trial': (k,) ints})."""
+        if self._stream is None:
+            return
+        rr = self._rr
+        indexes = [rr.TimeColumn(timeline, duration=np.asarray(seconds, np.float64))]
+        indexes += [rr.TimeColumn(t, sequence=np.asarray(v, np.int64)) for t, v in (sequences or {}).items()]
+        self._stream.send_columns(self.path(name), indexes=indexes, columns=rr.Transform3D.columns(
+            translation=np.asarray(translations, np.float32), quaternion=np.asarray(quaternions, np.float32)))

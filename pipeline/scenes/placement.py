@@ -1,7 +1,8 @@
 """Objects dropped onto the table in pybullet, to stable resting poses.
 
-A body resting on a plane touches it only on its convex hull, so each object collides as its
-convex hull here (the execute stage uses a convex decomposition for grasping). Singulated
+Each object collides as its convex decomposition when one is given (the pieces the execute
+stage's physics uses, so that a clutter resting on itself stays at rest there), else as its
+convex hull. Singulated
 objects fall apart from each other; a clutter falls together into a small area. Everything is
 seeded, and pybullet in DIRECT mode is deterministic, so the same seed gives the same poses.
 """
@@ -15,6 +16,11 @@ import trimesh
 
 TIME_STEP = 1.0 / 240.0
 TABLE_FRICTION = 0.6
+MAX_PENETRATION = 0.002
+"""Objects that end a drop overlapping deeper than this (metres) are dropped again."""
+ROLLING_FRICTION = 0.003
+"""Stops bottles on their side from rolling off the board (here and in the execute stage)."""
+SPINNING_FRICTION = 0.003
 
 
 def _quat_to_matrix(q) -> np.ndarray:
@@ -33,21 +39,34 @@ def _random_quat(rng: np.random.Generator) -> np.ndarray:
 def drop(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Generator, layout: str = "singulated",
          upright: list[bool] | None = None, spacing: float = 0.14, clutter_radius: float = 0.08,
          keep_within: float = 0.2, attempts: int = 10, frictions: list[float] | None = None,
-         **kw) -> list[np.ndarray]:
+         collision_files: list | None = None, **kw) -> list[np.ndarray]:
     """Poses of the objects at rest; a clutter is dropped again (up to `attempts` times) until
     every object stays within `keep_within` of the centre (the board's work area), else the
-    tightest attempt is kept. `frictions`: each object's coefficient (default 0.6)."""
+    tightest attempt is kept. `frictions`: each object's coefficient (default 0.6);
+    `collision_files`: each object's convex pieces (OBJ, one group per piece, object frame)."""
     frictions = frictions or [0.6] * len(meshes)
     best: list[np.ndarray] = []
-    best_reach = math.inf
+    best_score = (math.inf, math.inf)
     for _ in range(attempts if layout == "clutter" else 1):
-        poses = _drop_once(meshes, masses, rng, layout, upright, spacing, clutter_radius, frictions, **kw)
+        poses, penetration = _drop_once(meshes, masses, rng, layout, upright, spacing, clutter_radius, frictions,
+                                        collision_files, **kw)
         reach = max(_reach(m, p) for m, p in zip(meshes, poses))
-        if reach < best_reach:
-            best, best_reach = poses, reach
-        if reach <= keep_within:
+        stuck = penetration > MAX_PENETRATION  # objects caught inside each other: not at rest
+        if (stuck, reach) < best_score:
+            best, best_score = poses, (stuck, reach)
+        if not stuck and reach <= keep_within:
             break
     return best
+
+
+def _deepest_penetration(pb, cid: int, bodies: list[int]) -> float:
+    """How far (metres) the deepest pair of objects overlaps."""
+    deepest = 0.0
+    for i, a in enumerate(bodies):
+        for b in bodies[i + 1:]:
+            for c in pb.getClosestPoints(a, b, 0.0, physicsClientId=cid):
+                deepest = max(deepest, -c[8])
+    return deepest
 
 
 def _reach(mesh: trimesh.Trimesh, pose: np.ndarray) -> float:
@@ -58,7 +77,7 @@ def _reach(mesh: trimesh.Trimesh, pose: np.ndarray) -> float:
 
 def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Generator, layout: str,
                upright: list[bool] | None, spacing: float, clutter_radius: float, frictions: list[float],
-               settle_seconds: float = 4.0) -> list[np.ndarray]:
+               collision_files: list | None, settle_seconds: float = 4.0) -> list[np.ndarray]:
     """Object-to-world poses (4x4) where the objects come to rest on the table z = 0.
 
     layout 'singulated': objects on a ring `spacing` apart (one object: at the centre), each
@@ -78,22 +97,32 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
         table = pb.createMultiBody(0, plane, physicsClientId=cid)
         pb.changeDynamics(table, -1, lateralFriction=TABLE_FRICTION, physicsClientId=cid)
         n = len(meshes)
-        bodies, coms = [], []
+        bodies, coms, spawned = [], [], []
         for k, (mesh, mass) in enumerate(zip(meshes, masses)):
             hull = mesh.convex_hull
             com = np.asarray(mesh.center_mass if mesh.is_volume else hull.centroid)
-            shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=(hull.vertices - com).tolist(),
-                                            physicsClientId=cid)
+            if collision_files:
+                shape = pb.createCollisionShape(pb.GEOM_MESH, fileName=str(collision_files[k]),
+                                                collisionFramePosition=(-com).tolist(), physicsClientId=cid)
+            else:
+                shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=(hull.vertices - com).tolist(),
+                                                physicsClientId=cid)
             if layout == "clutter":
                 r = clutter_radius * math.sqrt(rng.random())
                 a = 2 * math.pi * rng.random()
                 xy = np.array([r * math.cos(a), r * math.sin(a)])
-                height = 0.005 + 0.03 * k
                 if upright[k] and rng.random() < 0.6:  # a clutter mixes standing and toppled objects
                     yaw = 2 * math.pi * rng.random()
                     quat = np.array([0, 0, math.sin(yaw / 2), math.cos(yaw / 2)])
                 else:
                     quat = _random_quat(rng)
+                # Start above every object already dropped whose footprint it overlaps: an object
+                # spawned inside another's thin convex pieces stays stuck in them.
+                v = (hull.vertices - com) @ _quat_to_matrix(quat).T
+                lo, hi = xy + v[:, :2].min(0), xy + v[:, :2].max(0)
+                height = max([0.005] + [top + 0.005 for (olo, ohi, top) in spawned
+                                        if np.all(lo < ohi) and np.all(olo < hi)])
+                spawned.append((lo, hi, height + float(np.ptp(v[:, 2]))))
             else:
                 if n == 1:
                     xy = np.zeros(2)
@@ -114,8 +143,8 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
             pos = np.array([xy[0], xy[1], height - low])
             body = pb.createMultiBody(mass, shape, basePosition=pos.tolist(), baseOrientation=quat.tolist(),
                                       physicsClientId=cid)
-            # Rolling friction stops bottles on their side from rolling off the board.
-            pb.changeDynamics(body, -1, lateralFriction=frictions[k], rollingFriction=0.003, spinningFriction=0.003,
+            pb.changeDynamics(body, -1, lateralFriction=frictions[k], rollingFriction=ROLLING_FRICTION,
+                              spinningFriction=SPINNING_FRICTION,
                               linearDamping=0.1, angularDamping=0.1, physicsClientId=cid)
             bodies.append(body)
             coms.append(com)
@@ -126,6 +155,7 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
                 speeds = [np.linalg.norm(pb.getBaseVelocity(b, physicsClientId=cid)[0]) for b in bodies]
                 if max(speeds) < 1e-3:
                     break
+        penetration = _deepest_penetration(pb, cid, bodies)
         poses = []
         for body, com in zip(bodies, coms):
             pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=cid)
@@ -137,6 +167,6 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
             if 0.0 < lowest < 0.005:
                 pose[2, 3] -= lowest
             poses.append(pose)
-        return poses
+        return poses, penetration
     finally:
         pb.disconnect(physicsClientId=cid)

@@ -55,6 +55,8 @@ class SceneObject:
     """(4, 4) object-to-world."""
     mass: float
     friction: float
+    transparent: bool = True
+    """Glass or clear plastic (scene.json's material kind 'dielectric')."""
 
     def world_mesh(self) -> trimesh.Trimesh:
         return self.mesh.copy().apply_transform(self.pose)
@@ -95,7 +97,8 @@ def load_scene(gt: Path, decompose_into: Path) -> tuple[list[SceneObject], float
         hulls = Path(gt) / r["collision"] if r.get("collision") else None
         if hulls is None or not hulls.is_file():
             hulls = write_hulls(Path(decompose_into) / f"{r['name']}.obj", convex_hulls(mesh))
-        objects.append(SceneObject(r["name"], mesh, hulls, pose, mass, float(r.get("friction", 0.6))))
+        objects.append(SceneObject(r["name"], mesh, hulls, pose, mass, float(r.get("friction", 0.6)),
+                                   r.get("material", {}).get("kind", "dielectric") == "dielectric"))
     return objects, float(doc.get("table", {}).get("friction", 0.6))
 
 
@@ -105,6 +108,7 @@ class World:
     def __init__(self, objects: list[SceneObject], table_friction: float, urdf: Path, config: SimConfig):
         import pybullet as pb
 
+        from pipeline.scenes.placement import ROLLING_FRICTION, SPINNING_FRICTION
         from pipeline.sim.ik import matrix_to_quat
 
         self.pb = pb
@@ -128,8 +132,8 @@ class World:
             pos = o.pose[:3, :3] @ com + o.pose[:3, 3]
             body = pb.createMultiBody(o.mass, shape, basePosition=pos.tolist(),
                                       baseOrientation=matrix_to_quat(o.pose[:3, :3]), physicsClientId=cid)
-            pb.changeDynamics(body, -1, lateralFriction=o.friction, rollingFriction=0.001, spinningFriction=0.001,
-                              physicsClientId=cid)
+            pb.changeDynamics(body, -1, lateralFriction=o.friction, rollingFriction=ROLLING_FRICTION,
+                              spinningFriction=SPINNING_FRICTION, physicsClientId=cid)
             self.bodies.append(body)
             self.coms.append(com)
         base = robot_base_pose(config)
@@ -173,3 +177,24 @@ class World:
 
     def touching(self, link: int, body: int) -> bool:
         return bool(self.pb.getContactPoints(bodyA=self.robot, bodyB=body, linkIndexA=link, physicsClientId=self.cid))
+
+
+def write_scene(gt: Path, objects: list[tuple[str, trimesh.Trimesh, np.ndarray, float]], friction: float = 0.6,
+                table_friction: float = 0.6) -> Path:
+    """A ground-truth folder (scene.json, meshes/, collision/) in the scene stage's format, for
+    objects given as (name, mesh in its own frame, pose (4, 4) object-to-world, mass in kg):
+    a world for trials without rendering a scene (tests, benchmarks, a user's own objects)."""
+    from pipeline.sim.hulls import convex_hulls, write_hulls
+
+    gt = Path(gt)
+    (gt / "meshes").mkdir(parents=True, exist_ok=True)
+    records = []
+    for k, (name, mesh, pose, mass) in enumerate(objects):
+        mesh.export(gt / "meshes" / f"{name}.obj")
+        write_hulls(gt / "collision" / f"{name}.obj", convex_hulls(mesh))
+        records.append({"id": k + 1, "name": name, "mesh": f"meshes/{name}.obj", "collision": f"collision/{name}.obj",
+                        "pose": np.asarray(pose, np.float64).tolist(), "mass": float(mass), "friction": friction,
+                        "material": {"kind": "dielectric", "ior": 1.45}})
+    doc = {"objects": records, "table": {"plane": "z = 0", "friction": table_friction}}
+    (gt / "scene.json").write_text(json.dumps(doc, indent=1))
+    return gt / "scene.json"

@@ -1,8 +1,9 @@
 """Synthetic transparent-object scenes, ray traced in Warp, with ground truth and a depth-sensor baseline.
 
 Writes a NeRF dataset (images/NNNN.png, transforms.json = the train split, transforms_train.json,
-transforms_test.json), ground truth under gt/ (scene.json, meshes/, depth/, depth_opaque/,
-mask/, transforms.json with every view, board.json), the structured-light sensor's view under
+transforms_test.json), ground truth under gt/ (scene.json, meshes/, collision/ (each object's
+convex decomposition, for physics), depth/, depth_opaque/, mask/, transforms.json with every
+view, board.json), the structured-light sensor's view under
 sensor/ (depth.npy, camera.json, image.png and its ground truth) and contact_sheet.png.
 """
 
@@ -152,7 +153,7 @@ def run(ctx, p: Params) -> None:
 
     _check(p)
     rng = ctx.rng()
-    objects = _build_objects(p, rng)
+    objects = _build_objects(ctx, p, rng)
     board = B.make_board(half=p.board_half, marker=p.board_marker)
     panels = (L.single(p.light_height, radiance=p.light_radiance) if p.lights == "single"
               else L.array(p.light_grid, p.light_height, radiance=p.light_radiance))
@@ -260,9 +261,14 @@ def _check(p: Params) -> None:
         raise UserError("scene: cameras.width and cameras.height must be at least 8")
 
 
-def _build_objects(p: Params, rng):
+def _build_objects(ctx, p: Params, rng):
+    """The objects at rest on the table; each one's convex decomposition (the execute stage's
+    collision shapes, also those of the drop) is written to gt/collision/."""
     from pipeline.scenes import objects as O, placement
     from pipeline.scenes.renderer import PlacedObject
+    from pipeline.sim.hulls import convex_hulls, write_hulls
+
+    hull_dir = ctx.out / "gt" / "collision"
 
     meshes, materials, names = [], [], []
     for i, spec in enumerate(p.objects):
@@ -283,8 +289,11 @@ def _build_objects(p: Params, rng):
         materials.append(material)
         names.append(f"{i:02d}_{name}")
     masses = [spec.mass or float(abs(m.volume)) * mat.density for spec, m, mat in zip(p.objects, meshes, materials)]
+    hull_files = [hull_dir / f"{n}.obj" for n in names]
+    for mesh, f in ctx.track(list(zip(meshes, hull_files)), "convex decomposition", total=len(meshes)):
+        write_hulls(f, convex_hulls(mesh))
     poses = placement.drop(meshes, masses, rng, p.layout, [s.upright for s in p.objects],
-                           frictions=[m.friction for m in materials])
+                           frictions=[m.friction for m in materials], collision_files=hull_files)
     return [PlacedObject(n, m, pose, mat, mass) for n, m, pose, mat, mass in zip(names, meshes, poses, materials, masses)]
 
 
@@ -318,17 +327,14 @@ def _scene_aabb(objects, table_half: float) -> list[list[float]]:
 
 
 def _write_scene(ctx, objects, panels, board) -> None:
-    """gt/scene.json, each object's mesh and its convex decomposition (for the execute stage's
-    physics: computed once here, with the scene, rather than in every trial)."""
+    """gt/scene.json and each object's mesh (its convex pieces are in gt/collision/ already)."""
     from pipeline.scenes.placement import TABLE_FRICTION
-    from pipeline.sim.hulls import convex_hulls, write_hulls
 
     out = ctx.out / "gt"
     records = []
-    for k, o in ctx.track(list(enumerate(objects)), "convex decomposition", total=len(objects)):
+    for k, o in enumerate(objects):
         mesh_file, hull_file = f"meshes/{o.name}.obj", f"collision/{o.name}.obj"
         o.mesh.export(out / mesh_file)
-        write_hulls(out / hull_file, convex_hulls(o.mesh))
         records.append({"id": k + 1, "name": o.name, "mesh": mesh_file, "collision": hull_file, "pose": o.pose.tolist(),
                         "mass": o.mass, "friction": o.material.friction,
                         "material": {"kind": o.material.kind, "ior": o.material.ior, "color": list(o.material.color),

@@ -1,0 +1,235 @@
+"""The YuMi executes planned grasps in pybullet, each from a freshly built world of the scene's true
+geometry, and every trial ends lifted, slipped, missed, collided or unreachable (see
+pipeline/sim/trial.py for the sequence and the criteria).
+
+Inputs: the scene stage (for gt/scene.json: meshes, poses, masses, friction, convex hulls) and one
+or more grasp stages, each a method judged by what the robot does with its grasps. Writes
+trials.json (one record per trial), summary.json (success rate per method and per object),
+metrics.json and robot/yumi.urdf (the robot the trials ran with). In Rerun: the robot, the
+objects and the gripper over simulated time, the trials one after another on the `sim_time`
+timeline (`trial` numbers them).
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.errors import UserError
+from pipeline.sim.ik import IkConfig
+from pipeline.sim.trial import OUTCOMES, TrialConfig
+from pipeline.sim.world import SimConfig
+
+
+@dataclass
+class Params:
+    grasps: str = "grasps.json"
+    """The grasp file in each grasp input's folder."""
+    top: int = 10
+    """Grasps executed per method: its best `top` in rank order (0: all)."""
+    collision_free_only: bool = True
+    """Execute only the grasps the planner found collision-free (a robot would not try the rest)."""
+    repeats: int = 1
+    """Trials per grasp, each with its own seed (its own execution error)."""
+    trial: TrialConfig = field(default_factory=TrialConfig)
+    """The pre-grasp, approach, close, lift and hold, the success criterion and the execution error."""
+    sim: SimConfig = field(default_factory=SimConfig)
+    """The physics settings and where the robot stands."""
+    ik: IkConfig = field(default_factory=IkConfig)
+    """Inverse-kinematics tolerances and restarts."""
+    log_every: int = 8
+    """Physics steps between the frames sent to Rerun (8 at 240 Hz: 30 frames a second)."""
+
+
+def run(ctx, p: Params) -> None:
+    from pipeline.robots.yumi.urdf import write_urdf
+    from pipeline.sim.ik import IkSolver
+    from pipeline.sim.world import load_scene, robot_base_pose
+
+    scene, methods = _inputs(ctx, p)
+    if p.top < 0 or p.repeats < 1:
+        raise UserError(f"execute: top must be >= 0 and repeats >= 1 (got top = {p.top}, repeats = {p.repeats})")
+    objects, table_friction = load_scene(scene / "gt", ctx.out / "collision")
+    urdf = write_urdf(ctx.out / "robot" / "yumi.urdf")
+    jobs = []
+    for method, grasps in methods:
+        chosen = [g for g in grasps if g.get("collision_free", True) or not p.collision_free_only]
+        for g in chosen[:p.top or None]:
+            for r in range(p.repeats):
+                jobs.append((method, g, r))
+    viewer = _Viewer(ctx, objects, robot_base_pose(p.sim), p.log_every) if ctx.log.enabled else None
+    ik = IkSolver(urdf, robot_base_pose(p.sim), p.ik)
+    records = []
+    try:
+        for n, (method, g, r) in enumerate(ctx.track(jobs, "grasp trials", total=len(jobs))):
+            records.append(_trial(ctx, p, objects, table_friction, urdf, ik, method, g, r, n, viewer))
+    finally:
+        ik.close()
+    (ctx.out / "trials.json").write_text(json.dumps({"trials": records}, indent=1))
+    summary = summarize(records, {m: len(g) for m, g in methods})
+    (ctx.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    ctx.write_metrics({"trials": len(records),
+                       "success_rate": {m: s["success_rate"] for m, s in summary["methods"].items()},
+                       "outcomes": {m: s["outcomes"] for m, s in summary["methods"].items()}})
+
+
+def _inputs(ctx, p: Params):
+    """The scene's folder and [(method name, its grasps)] from the inputs."""
+    if not ctx.input_names:
+        raise UserError("execute: needs inputs: the scene stage and at least one grasp stage")
+    scene, methods = None, []
+    for ref in ctx.input_names:
+        for art in ctx.inputs(ref):
+            if (art.path / "gt" / "scene.json").is_file():
+                scene = art.path
+            elif (art.path / p.grasps).is_file():
+                try:
+                    grasps = json.loads((art.path / p.grasps).read_text())["grasps"]
+                except (ValueError, KeyError, TypeError) as e:
+                    raise UserError(f"execute: {art.path / p.grasps} is not a grasps.json "
+                                    f"({e.__class__.__name__}: {e})") from None
+                methods.append((art.name, grasps))
+            else:
+                raise UserError(f"execute: input {art.name} holds neither gt/scene.json (a scene) nor "
+                                f"{p.grasps} (grasps)")
+    if scene is None:
+        raise UserError("execute: no input holds gt/scene.json; list the scene stage in `inputs`")
+    if not methods:
+        raise UserError(f"execute: no input holds {p.grasps}; list a grasp stage in `inputs`")
+    return scene, methods
+
+
+def _trial(ctx, p: Params, objects, table_friction, urdf, ik, method: str, g: dict, repeat: int, n: int,
+           viewer) -> dict:
+    from pipeline.sim.trial import Grasp, nearest_object, run_trial
+
+    grasp = Grasp(np.asarray(g["centre"], np.float64), np.asarray(g["closing_axis"], np.float64),
+                  np.asarray(g["approach"], np.float64))
+    contacts = np.asarray(g.get("contacts") or [g["centre"]], np.float64)
+    target = nearest_object(objects, contacts)
+    seed = zlib.crc32(f"{ctx.seed}/{method}/{g.get('rank', 0)}/{repeat}".encode())
+    recorder = viewer.start(n, grasp) if viewer else None
+    result = run_trial(objects, table_friction, urdf, p.sim, ik, grasp, target, seed, p.trial, recorder, p.log_every)
+    if viewer:
+        viewer.finish(n, method, g, result)
+    record = result.to_json()
+    # Wall time goes to the manifest's timings, not the artifact: the same trial gives the same bytes.
+    seconds = record.pop("wall_seconds")
+    ctx.timings["trials"] = ctx.timings.get("trials", 0.0) + seconds
+    ctx.timings["slowest trial"] = max(ctx.timings.get("slowest trial", 0.0), seconds)
+    return {"trial": n, "method": method, "rank": g.get("rank"), "repeat": repeat, "quality": g.get("quality"),
+            "grasp": {"centre": g["centre"], "closing_axis": g["closing_axis"], "approach": g["approach"]},
+            **record}
+
+
+def summarize(records: list[dict], planned: dict[str, int]) -> dict:
+    """Success rate per method, and per method and object; counts of every outcome."""
+    def block(rows: list[dict]) -> dict:
+        counts = {o: sum(r["outcome"] == o for r in rows) for o in OUTCOMES}
+        return {"trials": len(rows), "lifted": counts["lifted"],
+                "success_rate": counts["lifted"] / len(rows) if rows else None, "outcomes": counts}
+
+    methods = {}
+    for m, count in planned.items():
+        rows = [r for r in records if r["method"] == m]
+        per_object = {}
+        for name in sorted({r["target"] or "(no object)" for r in rows}):
+            per_object[name] = block([r for r in rows if (r["target"] or "(no object)") == name])
+        methods[m] = {"grasps_planned": count, **block(rows), "per_object": per_object}
+    return {"methods": methods, "success": "the held object rose at least success_height and both fingers touch it"}
+
+
+class _Viewer:
+    """The trials in Rerun: the robot's links and the objects as shapes whose poses change over
+    simulated time; trial n starts where trial n - 1 ended on the `sim_time` timeline."""
+
+    def __init__(self, ctx, objects, base: np.ndarray, log_every: int):
+        from pipeline.robots.yumi.description import yumi
+        from pipeline.sim.ik import matrix_to_quat
+
+        self.log = ctx.log
+        self.offset = 0.0
+        self.objects = objects
+        self.robot = yumi()
+        log = self.log
+        for o in objects:
+            log.mesh(f"world/objects/{o.name}", o.mesh.vertices, o.mesh.faces,
+                     (170, 210, 255, 120) if o.transparent else (200, 120, 90, 255))
+            log.pose(f"world/objects/{o.name}", o.pose[:3, 3], matrix_to_quat(o.pose[:3, :3]), static=False)
+        log.boxes("world/table", np.array([[0.0, 0.0, -0.01]]), np.array([[0.4, 0.4, 0.01]]),
+                  np.array([[0.0, 0.0, 0.0, 1.0]]), np.array([[150, 130, 110, 255]]), static=True)
+        log.pose("world/robot", base[:3, 3], matrix_to_quat(base[:3, :3]), static=True)
+        self.base_inv = np.linalg.inv(base)
+        for link in self.robot.links:
+            self._shapes(f"world/robot/links/{link.name}", link.shapes)
+
+    def _shapes(self, path: str, shapes) -> None:
+        from scipy.spatial.transform import Rotation
+
+        boxes = [s for s in shapes if s.kind == "box"]
+        cyls = [s for s in shapes if s.kind == "cylinder"]
+        quat = lambda s: Rotation.from_euler("xyz", s.rpy).as_quat()  # noqa: E731  URDF rpy = extrinsic xyz
+        if boxes:
+            self.log.boxes(f"{path}/boxes", np.array([s.xyz for s in boxes]), np.array([s.size for s in boxes]) / 2,
+                           np.array([quat(s) for s in boxes]), np.array([s.color for s in boxes]), static=True)
+        if cyls:
+            self.log.cylinders(f"{path}/cylinders", np.array([s.xyz for s in cyls]), np.array([s.size[1] for s in cyls]),
+                               np.array([s.size[0] for s in cyls]), np.array([quat(s) for s in cyls]),
+                               np.array([s.color for s in cyls]), static=True)
+
+    def start(self, n: int, grasp):
+        """The recorder for trial n, called with (world, robot, seconds into the trial); the frames
+        it keeps are sent at `finish`, one batch per entity."""
+        from pipeline.grasp.collision import gripper_boxes
+        from pipeline.sim.ik import matrix_to_quat
+
+        log = self.log
+        log.set_time("trial", n)
+        log.set_time("sim_time", self.offset)
+        boxes, halves = gripper_boxes(grasp.centre[None], grasp.closing[None], grasp.approach[None], 0.05)
+        rot = matrix_to_quat(grasp.tool_pose()[:3, :3])
+        log.boxes("world/planned_grasp", boxes.reshape(-1, 3), halves, np.tile(rot, (3, 1)),
+                  np.tile([[90, 220, 90, 110]], (3, 1)))
+        names = [link.name for link in self.robot.links[1:]]
+        self.times = []
+        self.frames = {f"world/robot/links/{nm}": [] for nm in names}
+        self.frames.update({f"world/objects/{o.name}": [] for o in self.objects})
+
+        def record(world, robot, seconds: float) -> None:
+            pb = world.pb
+            states = pb.getLinkStates(world.robot, [world.link[nm] for nm in names], computeForwardKinematics=True,
+                                      physicsClientId=world.cid)
+            for nm, s in zip(names, states):  # under world/robot, which holds the base pose
+                self.frames[f"world/robot/links/{nm}"].append(self.base_inv @ _pose(s[4], s[5]))
+            for k, o in enumerate(self.objects):
+                self.frames[f"world/objects/{o.name}"].append(world.object_pose(k))
+            self.times.append(seconds)
+
+        return record
+
+    def finish(self, n: int, method: str, g: dict, result) -> None:
+        from scipy.spatial.transform import Rotation
+
+        if self.times:
+            seconds = self.offset + np.asarray(self.times)
+            trial = np.full(len(seconds), n)
+            for path, poses in self.frames.items():
+                poses = np.asarray(poses)
+                self.log.poses_over_time(path, "sim_time", seconds, poses[:, :3, 3],
+                                         Rotation.from_matrix(poses[:, :3, :3]).as_quat(), {"trial": trial})
+        self.log.text("trials", f"trial {n} ({method}, grasp {g.get('rank')}): {result.outcome}"
+                      f"{' - ' + result.detail if result.detail else ''}; lift {result.lift_height * 100:.1f} cm",
+                      level="INFO" if result.outcome == "lifted" else "WARN")
+        self.offset += (self.times[-1] if self.times else 0.0) + 0.5
+
+
+def _pose(position, quaternion) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_quat(quaternion).as_matrix()
+    t[:3, 3] = position
+    return t

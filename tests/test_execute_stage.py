@@ -1,0 +1,78 @@
+"""The execute stage end to end: a singulated glass bottle from the scene stage, grasps planned
+on its true depth and on the structured-light sensor's, executed by the YuMi; and its refusals
+of bad input."""
+
+import json
+
+STAGES = """
+[pipeline]
+name = "t"
+device = "cpu"
+seed = 0
+
+[stages.scene]
+kind = "scene"
+layout = "singulated"
+objects = [{ shape = "bottle" }]
+spp = 1
+max_bounces = 6
+
+[stages.scene.cameras]
+width = 64
+height = 48
+elevations = [35]
+per_ring = [2]
+test_every = 0
+
+[stages.truth]
+kind = "grasp"
+inputs = ["scene"]
+policy = "rank"
+candidates = 300
+
+[stages.sensor]
+kind = "grasp"
+inputs = ["scene"]
+policy = "rank"
+candidates = 300
+depth = "sensor/depth.npy"
+
+[stages.execute]
+kind = "execute"
+inputs = ["scene", "truth", "sensor"]
+top = 3
+"""
+
+
+def test_planned_grasps_on_true_depth_lift_the_bottle(project):
+    project.stages(STAGES)
+    code, _, err = project.cli("run")  # with the Rerun recording, as a user runs it
+    assert code == 0, err
+    out = project.root / "outputs" / "t" / "execute"
+    trials = json.loads((out / "trials.json").read_text())["trials"]
+    summary = json.loads((out / "summary.json").read_text())["methods"]
+    truth = [t for t in trials if t["method"] == "truth"]
+    assert len(truth) == 3 and [t["rank"] for t in truth] == [0, 1, 2]
+    assert all(t["outcome"] in ("lifted", "slipped", "missed", "collided", "unreachable") for t in trials)
+    assert sum(t["outcome"] == "lifted" for t in truth) >= 2, [(t["outcome"], t["detail"]) for t in truth]
+    lifted = [t for t in truth if t["outcome"] == "lifted"]
+    assert all(t["target"] == t["held"] == "00_bottle" and t["lift_height"] >= 0.08 for t in lifted)
+    assert summary["truth"]["trials"] == 3
+    assert summary["truth"]["success_rate"] == summary["truth"]["per_object"]["00_bottle"]["success_rate"]
+    # The sensor sees through the glass: fewer grasps, none better than the truth's.
+    assert summary["sensor"]["trials"] <= 3
+    assert (summary["sensor"]["success_rate"] or 0.0) <= summary["truth"]["success_rate"]
+    assert (out / "robot" / "yumi.urdf").is_file()
+    assert (project.root / "outputs" / "t.rrd").stat().st_size > 0
+
+
+def test_inputs_without_a_scene_or_grasps_are_refused(project):
+    project.stages(STAGES.replace('inputs = ["scene", "truth", "sensor"]', 'inputs = ["truth"]'))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code != 0 and "gt/scene.json" in err and "Traceback" not in err
+    project.stages(STAGES.replace('inputs = ["scene", "truth", "sensor"]', 'inputs = ["scene"]'))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code != 0 and "grasp stage" in err and "Traceback" not in err
+    project.stages(STAGES.replace("top = 3", "top = 3\nrepeats = 0"))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code != 0 and "repeats" in err and "Traceback" not in err
