@@ -51,8 +51,8 @@ class TrialConfig:
     success_height: float = 0.08
     """The held object must rise this far (80 % of the lift), metres."""
     settle_seconds: float = 0.25
-    """The objects settle on the table before the robot moves (their collision hulls are not the
-    shapes they came to rest with)."""
+    """The objects settle before the robot moves (a scene.json from elsewhere, or one dropped
+    with other shapes, is not exactly at rest in this world)."""
     position_noise: float = 0.002
     """Standard deviation of the execution error of the grasp centre, per axis, metres."""
     angle_noise_deg: float = 1.0

@@ -25,7 +25,8 @@ class SimConfig:
     time_step: float = 1.0 / 240.0
     """Seconds per physics step."""
     solver_iterations: int = 150
-    """Constraint-solver iterations per step (pybullet's default 50 lets grasped objects creep)."""
+    """Constraint-solver iterations per step (VGN's 150; with pybullet's default, 50, 8 of the
+    default clutter's best 10 grasps held against 9 of 10 at 150)."""
     finger_friction: float = 1.0
     """Lateral friction of the finger pads (pybullet multiplies it by the object's)."""
     finger_spinning_friction: float = 0.1
