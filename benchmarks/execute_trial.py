@@ -29,7 +29,7 @@ def main() -> None:
     ap.add_argument("--scene", help="a scene stage's artifact folder")
     ap.add_argument("--grasps", help="a grasp stage's grasps.json")
     args = ap.parse_args()
-    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
     from pipeline.robots.yumi.urdf import write_urdf
     from pipeline.scenes.objects import revolve

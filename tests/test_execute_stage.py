@@ -43,6 +43,19 @@ inputs = ["scene", "truth", "sensor"]
 top = 3
 """
 
+BROKEN_GRASPS = '''
+from dataclasses import dataclass
+
+
+@dataclass
+class Params:
+    pass
+
+
+def run(ctx, p):
+    (ctx.out / "grasps.json").write_text('{"grasps": [{"centre": [0, 0, 0.05], "closing_axis": [0, 1, 0]}]}')
+'''
+
 
 def test_planned_grasps_on_true_depth_lift_the_bottle(project):
     project.stages(STAGES)
@@ -76,3 +89,9 @@ def test_inputs_without_a_scene_or_grasps_are_refused(project):
     project.stages(STAGES.replace("top = 3", "top = 3\nrepeats = 0"))
     code, _, err = project.cli("run", "--rerun", "off")
     assert code != 0 and "repeats" in err and "Traceback" not in err
+    # A grasps file from elsewhere with a grasp that lacks its approach.
+    project.write("kinds/broken_grasps.py", BROKEN_GRASPS)
+    project.stages(STAGES.replace('inputs = ["scene", "truth", "sensor"]', 'inputs = ["scene", "mine"]')
+                   + '\n[stages.mine]\nkind = "kinds.broken_grasps"\n')
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code != 0 and "grasp 0 needs" in err and "Traceback" not in err

@@ -4,7 +4,8 @@ states, the generated URDF as pybullet reads it, and inverse kinematics checked 
 import numpy as np
 import pytest
 
-from pipeline.robots.yumi import arm, tables as T
+from pipeline.robots.yumi import arm
+from pipeline.robots.yumi import tables as T
 from pipeline.robots.yumi.urdf import write_urdf
 
 

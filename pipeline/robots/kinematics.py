@@ -38,3 +38,20 @@ def chain_fk(origins: list[np.ndarray], q) -> list[np.ndarray]:
         t = t @ origin @ rot_z(angle)
         frames.append(t)
     return frames
+
+
+def matrix_to_quat(r: np.ndarray) -> list[float]:
+    """(x, y, z, w), pybullet's and Rerun's order, of a rotation matrix (3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(r)[:3, :3]).as_quat().tolist()
+
+
+def pose_from(position, quaternion) -> np.ndarray:
+    """(4, 4) from a position and an (x, y, z, w) quaternion, as pybullet reports them."""
+    from scipy.spatial.transform import Rotation
+
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat(quaternion).as_matrix()
+    pose[:3, 3] = position
+    return pose

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.robots.kinematics import matrix_to_quat
 from pipeline.robots.yumi import arm as yumi_arm
 from pipeline.robots.yumi import tables as T
 from pipeline.robots.yumi.description import tcp_link
@@ -57,13 +58,6 @@ def _wrap_into(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
                 q[k] += turn
                 break
     return q
-
-
-def matrix_to_quat(r: np.ndarray) -> list[float]:
-    """(x, y, z, w) of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(r).as_quat().tolist()
 
 
 class IkSolver:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.robots.kinematics import pose_from
 from pipeline.robots.yumi import tables as T
 from pipeline.robots.yumi.description import arm_links, finger_link, tcp_link
 from pipeline.sim.world import World
@@ -75,11 +76,6 @@ class YumiInWorld:
         return float(sum(s[0] for s in pb.getJointStates(w.robot, self.fingers[arm], physicsClientId=w.cid)))
 
     def tool_pose(self, arm: str) -> np.ndarray:
-        from scipy.spatial.transform import Rotation
-
         pb, w = self.world.pb, self.world
         s = pb.getLinkState(w.robot, self.tcp[arm], computeForwardKinematics=True, physicsClientId=w.cid)
-        pose = np.eye(4)
-        pose[:3, :3] = Rotation.from_quat(s[5]).as_matrix()
-        pose[:3, 3] = s[4]
-        return pose
+        return pose_from(s[4], s[5])

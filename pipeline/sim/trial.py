@@ -22,8 +22,8 @@ and pybullet's DIRECT mode is deterministic, so the same seed gives the same tri
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -187,7 +187,7 @@ def _follow(world: World, robot, arm: str, states: list[np.ndarray], seconds: fl
             each_step: Callable[[], bool] | None, recorder, log_every: int) -> bool:
     """Drive the arm through joint states, evenly in time, over `seconds`; each_step returning
     False stops it. Returns whether it went the whole way."""
-    steps = max(1, int(round(seconds / world.config.time_step)))
+    steps = max(1, round(seconds / world.config.time_step))
     states = np.asarray(states)
     u = np.linspace(0.0, len(states) - 1, steps + 1)
     rate = (len(states) - 1) / seconds
@@ -205,7 +205,7 @@ def _follow(world: World, robot, arm: str, states: list[np.ndarray], seconds: fl
 
 
 def _wait(world: World, robot, seconds: float, recorder, log_every: int) -> None:
-    for k in range(int(round(seconds / world.config.time_step))):
+    for k in range(round(seconds / world.config.time_step)):
         world.step()
         if recorder and k % log_every == 0:
             recorder(world, robot, world.time)

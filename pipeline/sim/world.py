@@ -110,7 +110,7 @@ class World:
         import pybullet as pb
 
         from pipeline.scenes.placement import ROLLING_FRICTION, SPINNING_FRICTION
-        from pipeline.sim.ik import matrix_to_quat
+        from pipeline.robots.kinematics import matrix_to_quat
 
         self.pb = pb
         self.config = config
@@ -148,7 +148,7 @@ class World:
             self.pb.disconnect(physicsClientId=self.cid)
             self.cid = None
 
-    def __enter__(self) -> "World":
+    def __enter__(self) -> World:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -161,12 +161,10 @@ class World:
 
     def object_pose(self, k: int) -> np.ndarray:
         """(4, 4) object-to-world of object k now."""
-        from scipy.spatial.transform import Rotation
+        from pipeline.robots.kinematics import pose_from
 
-        pos, quat = self.pb.getBasePositionAndOrientation(self.bodies[k], physicsClientId=self.cid)
-        pose = np.eye(4)
-        pose[:3, :3] = Rotation.from_quat(quat).as_matrix()
-        pose[:3, 3] = np.asarray(pos) - pose[:3, :3] @ self.coms[k]
+        pose = pose_from(*self.pb.getBasePositionAndOrientation(self.bodies[k], physicsClientId=self.cid))
+        pose[:3, 3] -= pose[:3, :3] @ self.coms[k]
         return pose
 
     def com_height(self, k: int) -> float:

@@ -91,6 +91,10 @@ def _inputs(ctx, p: Params):
                 except (ValueError, KeyError, TypeError) as e:
                     raise UserError(f"execute: {art.path / p.grasps} is not a grasps.json "
                                     f"({e.__class__.__name__}: {e})") from None
+                for k, g in enumerate(grasps):
+                    if not all(len(np.ravel(g.get(key, []))) == 3 for key in ("centre", "closing_axis", "approach")):
+                        raise UserError(f"execute: {art.path / p.grasps}: grasp {k} needs `centre`, `closing_axis` "
+                                        "and `approach`, three numbers each")
                 methods.append((art.name, grasps))
             else:
                 raise UserError(f"execute: input {art.name} holds neither gt/scene.json (a scene) nor "
@@ -148,7 +152,7 @@ class _Viewer:
 
     def __init__(self, ctx, objects, base: np.ndarray, log_every: int):
         from pipeline.robots.yumi.description import yumi
-        from pipeline.sim.ik import matrix_to_quat
+        from pipeline.robots.kinematics import matrix_to_quat
 
         self.log = ctx.log
         self.offset = 0.0
@@ -171,7 +175,7 @@ class _Viewer:
 
         boxes = [s for s in shapes if s.kind == "box"]
         cyls = [s for s in shapes if s.kind == "cylinder"]
-        quat = lambda s: Rotation.from_euler("xyz", s.rpy).as_quat()  # noqa: E731  URDF rpy = extrinsic xyz
+        quat = lambda s: Rotation.from_euler("xyz", s.rpy).as_quat()
         if boxes:
             self.log.boxes(f"{path}/boxes", np.array([s.xyz for s in boxes]), np.array([s.size for s in boxes]) / 2,
                            np.array([quat(s) for s in boxes]), np.array([s.color for s in boxes]), static=True)
@@ -184,7 +188,7 @@ class _Viewer:
         """The recorder for trial n, called with (world, robot, seconds into the trial); the frames
         it keeps are sent at `finish`, one batch per entity."""
         from pipeline.grasp.collision import gripper_boxes
-        from pipeline.sim.ik import matrix_to_quat
+        from pipeline.robots.kinematics import matrix_to_quat, pose_from
 
         log = self.log
         log.set_time("trial", n)
@@ -203,7 +207,7 @@ class _Viewer:
             states = pb.getLinkStates(world.robot, [world.link[nm] for nm in names], computeForwardKinematics=True,
                                       physicsClientId=world.cid)
             for nm, s in zip(names, states):  # under world/robot, which holds the base pose
-                self.frames[f"world/robot/links/{nm}"].append(self.base_inv @ _pose(s[4], s[5]))
+                self.frames[f"world/robot/links/{nm}"].append(self.base_inv @ pose_from(s[4], s[5]))
             for k, o in enumerate(self.objects):
                 self.frames[f"world/objects/{o.name}"].append(world.object_pose(k))
             self.times.append(seconds)
@@ -224,12 +228,3 @@ class _Viewer:
                       f"{' - ' + result.detail if result.detail else ''}; lift {result.lift_height * 100:.1f} cm",
                       level="INFO" if result.outcome == "lifted" else "WARN")
         self.offset += (self.times[-1] if self.times else 0.0) + 0.5
-
-
-def _pose(position, quaternion) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    t = np.eye(4)
-    t[:3, :3] = Rotation.from_quat(quaternion).as_matrix()
-    t[:3, 3] = position
-    return t
