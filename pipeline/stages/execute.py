@@ -151,8 +151,8 @@ class _Viewer:
     simulated time; trial n starts where trial n - 1 ended on the `sim_time` timeline."""
 
     def __init__(self, ctx, objects, base: np.ndarray, log_every: int):
-        from pipeline.robots.yumi.description import yumi
         from pipeline.robots.kinematics import matrix_to_quat
+        from pipeline.robots.yumi.description import yumi
 
         self.log = ctx.log
         self.offset = 0.0
