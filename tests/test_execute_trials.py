@@ -88,3 +88,13 @@ def test_a_seed_fixes_the_trial(world):
         r.pop("wall_seconds")
     assert a == b
     assert a != c  # another seed, another execution error
+
+
+def test_the_target_is_found_on_large_faces_too(world):
+    # The block is 12 triangles: a point on a face's middle lies 3 cm from every vertex.
+    objs = world[0]
+    block = objs[1]
+    face_middle = block.pose[:3, 3] + [0.03, 0.0, 0.06]  # its +x face, halfway up
+    assert block.surface_distance(face_middle)[0] < 0.002
+    assert nearest_object(objs, np.array([face_middle, face_middle + [0.0, 0.005, 0.0]])) == 1
+    assert nearest_object(objs, np.array([[0.6, 0.6, 0.05]])) is None

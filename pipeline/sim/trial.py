@@ -212,15 +212,10 @@ def _wait(world: World, robot, seconds: float, recorder, log_every: int) -> None
 
 
 def nearest_object(objects: list[SceneObject], points: np.ndarray, within: float = 0.02) -> int | None:
-    """Index of the object whose surface is nearest the points (mean distance to its vertices and
-    face centres, which lie a few millimetres apart), if within `within`."""
-    from scipy.spatial import cKDTree
-
+    """Index of the object whose surface is nearest the points (mean distance), if within `within`."""
     best, best_d = None, within
     for k, o in enumerate(objects):
-        local = (np.asarray(points, np.float64).reshape(-1, 3) - o.pose[:3, 3]) @ o.pose[:3, :3]
-        surface = np.concatenate([o.mesh.vertices, o.mesh.triangles_center])
-        d = float(np.mean(cKDTree(surface).query(local)[0]))
+        d = float(np.mean(o.surface_distance(points)))
         if d < best_d:
             best, best_d = k, d
     return best

@@ -58,9 +58,21 @@ class SceneObject:
     friction: float
     transparent: bool = True
     """Glass or clear plastic (scene.json's material kind 'dielectric')."""
+    _tree: object = field(default=None, repr=False, compare=False)
 
     def world_mesh(self) -> trimesh.Trimesh:
         return self.mesh.copy().apply_transform(self.pose)
+
+    def surface_distance(self, points: np.ndarray) -> np.ndarray:
+        """(n,) distance of world points to the object's surface at its pose, to about a
+        millimetre (its vertices and 20 000 seeded surface samples, in a k-d tree made once)."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            samples, _ = trimesh.sample.sample_surface(self.mesh, 20000, seed=0)
+            self._tree = cKDTree(np.concatenate([self.mesh.vertices, samples]))
+        local = (np.asarray(points, np.float64).reshape(-1, 3) - self.pose[:3, 3]) @ self.pose[:3, :3]
+        return self._tree.query(local)[0]
 
 
 def robot_base_pose(config: SimConfig) -> np.ndarray:
