@@ -121,8 +121,8 @@ class World:
     def __init__(self, objects: list[SceneObject], table_friction: float, urdf: Path, config: SimConfig):
         import pybullet as pb
 
-        from pipeline.scenes.placement import ROLLING_FRICTION, SPINNING_FRICTION
         from pipeline.robots.kinematics import matrix_to_quat
+        from pipeline.scenes.placement import ROLLING_FRICTION, SPINNING_FRICTION
 
         self.pb = pb
         self.config = config
