@@ -98,3 +98,12 @@ def test_the_target_is_found_on_large_faces_too(world):
     assert block.surface_distance(face_middle)[0] < 0.002
     assert nearest_object(objs, np.array([face_middle, face_middle + [0.0, 0.005, 0.0]])) == 1
     assert nearest_object(objs, np.array([[0.6, 0.6, 0.05]])) is None
+
+
+def test_an_object_too_heavy_for_the_grip_slips(world):
+    import dataclasses
+
+    # 20 N per finger at friction 0.6 holds about 24 N: a 5 kg cylinder (49 N) stays down.
+    heavy = [dataclasses.replace(world[0][0], mass=5.0), world[0][1]]
+    r = _trial(world, [*CYLINDER, 0.05], objects=heavy)
+    assert r.outcome == "slipped" and r.held == "cylinder" and r.lift_height < 0.08, (r.outcome, r.lift_height)
