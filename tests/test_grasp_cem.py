@@ -52,3 +52,19 @@ def test_cross_entropy_moves_towards_what_scores_best():
     final, values = cross_entropy(seeds, score, cam, 0.05, CemConfig(), rng)
     assert len(final) == 64
     assert np.median(-values) < 0.5 * np.median(-score(seeds))
+
+
+def test_grasps_that_do_not_score_never_become_elites():
+    # As on an upright flask: most seeds collide (score -1), a few near one spot score 0..1.
+    rng = np.random.default_rng(3)
+    cam = camera()
+    good = np.array([250.0, 200.0])
+
+    def score(g):
+        d = np.linalg.norm(g.centre - good, axis=1)
+        return np.where(d < 15, 1 - d / 15, -1.0)
+
+    seeds = grasps(128, rng)
+    assert 0 < (score(seeds) > -1).sum() <= 4
+    final, values = cross_entropy(seeds, score, cam, 0.05, CemConfig(), rng)
+    assert (values > -1).mean() > 0.5  # the refits stay on the few grasps that work

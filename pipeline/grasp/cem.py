@@ -63,7 +63,8 @@ def fit_gmm(x: np.ndarray, components: int, reg_covar: float, rng: np.random.Gen
     n, d = x.shape
     k = max(1, min(components, n))
     means = x[rng.choice(n, k, replace=False)].copy()
-    covs = np.repeat((np.cov(x.T).reshape(d, d) + reg_covar * np.eye(d))[None], k, 0)
+    spread = np.cov(x.T).reshape(d, d) if n > 1 else np.zeros((d, d))  # one point has no covariance
+    covs = np.repeat((spread + reg_covar * np.eye(d))[None], k, 0)
     weights = np.full(k, 1.0 / k)
     previous = -np.inf
     for _ in range(iterations):
@@ -111,7 +112,12 @@ def cross_entropy(seeds: ImageGrasps, score: Callable[[ImageGrasps], np.ndarray]
     for _ in range(cfg.iterations):
         if len(grasps) == 0:
             break
-        elite = np.argsort(-values)[:max(1, math.ceil(cfg.refit_fraction * len(grasps)))]
+        # Elites are the best of the grasps that score at all: a grasp that collides or finds no
+        # contact scores -1, and a refit to such grasps drifts away from the few good ones (on an
+        # upright flask 59 of 1000 samples are collision-free, and the refits lost all of them).
+        order = np.argsort(-values)
+        usable = order[values[order] > -1.0]
+        elite = (usable if len(usable) else order)[:max(1, math.ceil(cfg.refit_fraction * len(grasps)))]
         x = features(grasps.take(elite), camera, gripper_width)
         mean, std = x.mean(0), x.std(0)
         std = np.where(std > 0, std, 1e-6)

@@ -53,6 +53,10 @@ class CollisionConfig:
     """The gripper is swept from this far back along the approach to the grasp pose, metres."""
     table_offset: float = 0.005
     """No part of the gripper may come closer to the table plane than this, metres."""
+    margin: float = 0.003
+    """Every box of the gripper is grown by this much for the point test, metres: room for the
+    robot's execution error (the execute stage's default is 1 mm per axis; with no margin and
+    2 mm, 2 of the 10 best grasps on a singulated tape dispenser brought the palm down on it)."""
     point_stride: int = 2
     """Every n-th pixel of the depth image (each way) goes into the collision point cloud."""
     geometry: GripperGeometry = field(default_factory=GripperGeometry)
@@ -254,6 +258,7 @@ class _Evaluator:
         # The jaws open fully on the way in: check the sweep at the gripper's largest opening.
         coll = check_grasps(centre, closing, approach, np.full(m, self.sampler.gripper_width), self.points,
                             self.collision.geometry, approach_distance=self.collision.approach_distance,
-                            table_offset=self.collision.table_offset, max_hits=1, device=self.device)
+                            table_offset=self.collision.table_offset, margin=self.collision.margin, max_hits=1,
+                            device=self.device)
         self.clock("collision")
         return _Scored(c, centre, closing, approach, width, rfc, coll)

@@ -15,7 +15,7 @@ straight up; hold 2 s. Outcomes:
   lifted       the held object rose at least `success_height` and both fingers touch it.
 
 Execution error: the executed grasp is the planned one moved by a seeded random offset
-(`position_noise`, `angle_noise_deg`), the calibration error of a real robot; the seed fixes it,
+(`position_noise`, `angle_noise_deg`), a real robot's calibration error; the seed fixes it,
 and pybullet's DIRECT mode is deterministic, so the same seed gives the same trial.
 """
 
@@ -53,9 +53,10 @@ class TrialConfig:
     settle_seconds: float = 0.25
     """The objects settle before the robot moves (a scene.json from elsewhere, or one dropped
     with other shapes, is not exactly at rest in this world)."""
-    position_noise: float = 0.002
-    """Standard deviation of the execution error of the grasp centre, per axis, metres."""
-    angle_noise_deg: float = 1.0
+    position_noise: float = 0.001
+    """Standard deviation of the execution error of the grasp centre, per axis, metres (a
+    well-calibrated camera-to-robot transform; the YuMi's own repeatability is 0.02 mm)."""
+    angle_noise_deg: float = 0.5
     """Standard deviation of the execution error of the gripper's orientation, degrees."""
     waypoint_spacing: float = 0.01
     """IK waypoints along the approach and the lift, metres apart."""
@@ -256,14 +257,16 @@ def run_trial(objects: list[SceneObject], table_friction: float, urdf, sim: SimC
                 if body == world.robot or (is_target and link in allowed):
                     continue
                 result.collided_with = name(body)
+                result.detail = f"its {link_names[link]} touched {result.collided_with}"
                 return False
             return True
 
+        link_names = {v: k for k, v in world.link.items()}
         if not clear():
-            result.outcome, result.detail = "collided", "at the pre-grasp"
+            result.outcome, result.detail = "collided", f"at the pre-grasp: {result.detail}"
         elif not _follow(world, robot, arm, path.approach, config.pregrasp_distance / config.approach_speed, clear,
                          recorder, log_every):
-            result.outcome, result.detail = "collided", "on the approach"
+            result.outcome, result.detail = "collided", f"on the approach: {result.detail}"
         elif np.linalg.norm(robot.tool_pose(arm)[:3, 3] - executed.centre) > config.track_tolerance:
             result.outcome, result.detail = "collided", "the approach was stopped short"
         else:
