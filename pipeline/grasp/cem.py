@@ -21,8 +21,11 @@ from pipeline.grasp.sampler import ImageGrasps
 
 @dataclass
 class CemConfig:
-    seed_samples: int = 128
-    """Grasps sampled by the antipodal sampler to start from."""
+    seed_samples: int = 512
+    """Grasps sampled by the antipodal sampler to start from. Dex-Net 4.0 starts from 128, but
+    its GQ-CNN scores a colliding grasp low rather than out: with our analytic score, 128 seeds on
+    an upright wineglass held no collision-free grasp to refit to (its rim grasps are about 1 in
+    200 samples); 512 find them (10 of 10 lifted), for about 0.2 s more."""
     gmm_samples: int = 64
     """Grasps drawn from the mixture in each iteration."""
     iterations: int = 3
