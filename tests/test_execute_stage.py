@@ -4,26 +4,9 @@ of bad input."""
 
 import json
 
-STAGES = """
-[pipeline]
-name = "t"
-device = "cpu"
-seed = 0
+from bottle_scene import BOTTLE_SCENE
 
-[stages.scene]
-kind = "scene"
-layout = "singulated"
-objects = [{ shape = "bottle" }]
-spp = 1
-max_bounces = 6
-
-[stages.scene.cameras]
-width = 64
-height = 48
-elevations = [35]
-per_ring = [2]
-test_every = 0
-
+STAGES = BOTTLE_SCENE + """
 [stages.truth]
 kind = "grasp"
 inputs = ["scene"]

@@ -5,28 +5,10 @@ import json
 
 import numpy as np
 import trimesh
+from bottle_scene import BOTTLE_SCENE
 from scipy.spatial import cKDTree
 
-STAGES = """
-[pipeline]
-name = "t"
-device = "cpu"
-seed = 0
-
-[stages.scene]
-kind = "scene"
-layout = "singulated"
-objects = [{ shape = "bottle" }]
-spp = 1
-max_bounces = 6
-
-[stages.scene.cameras]
-width = 64
-height = 48
-elevations = [35]
-per_ring = [2]
-test_every = 0
-
+STAGES = BOTTLE_SCENE + """
 [stages.grasp]
 kind = "grasp"
 inputs = ["scene"]
