@@ -30,6 +30,12 @@ def _quat_to_matrix(q) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+def centre_of_mass(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(3,) in the mesh's frame: of the solid when it is closed, else of its convex hull (here
+    and in the execute stage's world, so that both simulate the same body)."""
+    return np.asarray(mesh.center_mass if mesh.is_volume else mesh.convex_hull.centroid, np.float64)
+
+
 def _random_quat(rng: np.random.Generator) -> np.ndarray:
     u1, u2, u3 = rng.random(3)
     return np.array([math.sqrt(1 - u1) * math.sin(2 * math.pi * u2), math.sqrt(1 - u1) * math.cos(2 * math.pi * u2),
@@ -77,8 +83,9 @@ def _reach(mesh: trimesh.Trimesh, pose: np.ndarray) -> float:
 
 def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Generator, layout: str,
                upright: list[bool] | None, spacing: float, clutter_radius: float, frictions: list[float],
-               collision_files: list | None, settle_seconds: float = 4.0) -> list[np.ndarray]:
-    """Object-to-world poses (4x4) where the objects come to rest on the table z = 0.
+               collision_files: list | None, settle_seconds: float = 4.0) -> tuple[list[np.ndarray], float]:
+    """Object-to-world poses (4x4) where the objects come to rest on the table z = 0, and how
+    deep (metres) the deepest pair of them overlaps there.
 
     layout 'singulated': objects on a ring `spacing` apart (one object: at the centre), each
     dropped from just above the table with a random yaw, upright or in a random orientation.
@@ -100,7 +107,7 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
         bodies, coms, spawned = [], [], []
         for k, (mesh, mass) in enumerate(zip(meshes, masses)):
             hull = mesh.convex_hull
-            com = np.asarray(mesh.center_mass if mesh.is_volume else hull.centroid)
+            com = centre_of_mass(mesh)
             if collision_files:
                 shape = pb.createCollisionShape(pb.GEOM_MESH, fileName=str(collision_files[k]),
                                                 collisionFramePosition=(-com).tolist(), physicsClientId=cid)

@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.robots.kinematics import matrix_to_quat
 from pipeline.robots.yumi import arm as yumi_arm
 from pipeline.robots.yumi import tables as T
-from pipeline.robots.yumi.description import tcp_link
+from pipeline.robots.yumi.description import arm_links, tcp_link
 
 
 @dataclass
@@ -69,7 +69,6 @@ class IkSolver:
         self.pb = pb
         self.config = config or IkConfig()
         self.base = np.asarray(base, np.float64)
-        self.base_inv = np.linalg.inv(self.base)
         self.cid = pb.connect(pb.DIRECT)
         self.body = pb.loadURDF(str(urdf), self.base[:3, 3].tolist(), matrix_to_quat(self.base[:3, :3]),
                                 useFixedBase=True, physicsClientId=self.cid)
@@ -80,8 +79,11 @@ class IkSolver:
         info = [pb.getJointInfo(self.body, j, physicsClientId=self.cid) for j in self.movable]
         self.lower = np.array([i[8] for i in info])
         self.upper = np.array([i[9] for i in info])
-        self.joints = {a: [names[f"yumi_link_{k + 1}_{a}"] for k in range(7)] for a in yumi_arm.ARMS}
+        self.joints = {a: [names[n] for n in arm_links(a)] for a in yumi_arm.ARMS}
         self.tcp = {a: names[tcp_link(a)] for a in yumi_arm.ARMS}
+        # Each arm's joints among pybullet's movable ones, and their limits.
+        self.index = {a: [self.movable.index(j) for j in self.joints[a]] for a in yumi_arm.ARMS}
+        self.limits = {a: (self.lower[self.index[a]], self.upper[self.index[a]]) for a in yumi_arm.ARMS}
 
     def close(self) -> None:
         if self.cid is not None:
@@ -96,8 +98,7 @@ class IkSolver:
         pose = self.tool_pose(arm, q)
         pos = float(np.linalg.norm(pose[:3, 3] - target[:3, 3]))
         ang = _angle_deg(pose[:3, :3], target[:3, :3])
-        lo = self.lower[[self.movable.index(j) for j in self.joints[arm]]]
-        hi = self.upper[[self.movable.index(j) for j in self.joints[arm]]]
+        lo, hi = self.limits[arm]
         within = bool(np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9))
         c = self.config
         return IkSolution(np.asarray(q, np.float64), pos, ang,
@@ -107,8 +108,8 @@ class IkSolver:
         """Joint angles putting `arm`'s tool frame at `target` (4, 4, world); starts from seed_q
         (default: home), then from random states within the limits."""
         pb, cid = self.pb, self.cid
-        idx = [self.movable.index(j) for j in self.joints[arm]]
-        lo, hi = self.lower[idx], self.upper[idx]
+        idx = self.index[arm]
+        lo, hi = self.limits[arm]
         starts = [np.asarray(seed_q if seed_q is not None else T.home_chain(arm), np.float64)]
         rng = rng or np.random.default_rng(0)
         starts += [lo + (hi - lo) * rng.random(7) for _ in range(self.config.restarts)]

@@ -51,10 +51,6 @@ class YumiInWorld:
                                      targetVelocities=list(map(float, velocity)), forces=[T.ARM_EFFORT] * 7,
                                      positionGains=[0.3] * 7, velocityGains=[1.0] * 7, physicsClientId=w.cid)
 
-    def arm_state(self, arm: str) -> np.ndarray:
-        pb, w = self.world.pb, self.world
-        return np.array([s[0] for s in pb.getJointStates(w.robot, self.joints[arm], physicsClientId=w.cid)])
-
     def set_fingers(self, arm: str, q: float) -> None:
         """Put both fingers at q (0 closed .. 0.025 open) kinematically and hold them there."""
         pb, w = self.world.pb, self.world

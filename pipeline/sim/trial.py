@@ -247,6 +247,7 @@ def run_trial(objects: list[SceneObject], table_friction: float, urdf, sim: SimC
         robot.set_arm(arm, path.approach[0])
         world.pb.performCollisionDetection(physicsClientId=world.cid)
         allowed = robot.finger_links
+        link_names = {v: k for k, v in world.link.items()}
 
         def name(body: int) -> str:
             return "table" if body == world.table else objects[world.bodies.index(body)].name
@@ -261,7 +262,6 @@ def run_trial(objects: list[SceneObject], table_friction: float, urdf, sim: SimC
                 return False
             return True
 
-        link_names = {v: k for k, v in world.link.items()}
         if not clear():
             result.outcome, result.detail = "collided", f"at the pre-grasp: {result.detail}"
         elif not _follow(world, robot, arm, path.approach, config.pregrasp_distance / config.approach_speed, clear,
@@ -274,7 +274,7 @@ def run_trial(objects: list[SceneObject], table_friction: float, urdf, sim: SimC
             _wait(world, robot, config.close_seconds, recorder, log_every)
             result.opening_after_close = robot.opening(arm)
             fr, fl = robot.fingers[arm]
-            held = [k for k, b in enumerate(world.bodies) if world.touching(fr, b) and world.touching(fl, b)]
+            held = [k for k, b in enumerate(world.bodies) if world.contact_count(fr, b) and world.contact_count(fl, b)]
             if not held:
                 result.outcome = "missed"
                 result.detail = "nothing between the fingers once closed"
@@ -283,11 +283,7 @@ def run_trial(objects: list[SceneObject], table_friction: float, urdf, sim: SimC
                 result.held = objects[k].name
                 _follow(world, robot, arm, path.lift, config.lift_height / config.lift_speed, None, recorder, log_every)
                 _wait(world, robot, config.hold_seconds, recorder, log_every)
-                pb = world.pb
-                result.finger_contacts = {
-                    side: len(pb.getContactPoints(bodyA=world.robot, bodyB=world.bodies[k], linkIndexA=f,
-                                                  physicsClientId=world.cid))
-                    for side, f in (("r", fr), ("l", fl))}
+                result.finger_contacts = {side: world.contact_count(f, world.bodies[k]) for side, f in (("r", fr), ("l", fl))}
                 result.lift_height = world.com_height(k) - start_height[k]
                 both = all(result.finger_contacts.values())
                 result.outcome = "lifted" if both and result.lift_height >= config.success_height else "slipped"

@@ -18,6 +18,7 @@ import numpy as np
 import trimesh
 
 from pipeline.errors import UserError
+from pipeline.scenes.placement import TABLE_FRICTION
 
 
 @dataclass
@@ -58,7 +59,15 @@ class SceneObject:
     friction: float
     transparent: bool = True
     """Glass or clear plastic (scene.json's material kind 'dielectric')."""
+    com: np.ndarray | None = None
+    """(3,) centre of mass in the object's frame; derived from the mesh when not given."""
     _tree: object = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.com is None:
+            from pipeline.scenes.placement import centre_of_mass
+
+            self.com = centre_of_mass(self.mesh)
 
     def world_mesh(self) -> trimesh.Trimesh:
         return self.mesh.copy().apply_transform(self.pose)
@@ -112,7 +121,7 @@ def load_scene(gt: Path, decompose_into: Path) -> tuple[list[SceneObject], float
             hulls = write_hulls(Path(decompose_into) / f"{r['name']}.obj", convex_hulls(mesh))
         objects.append(SceneObject(r["name"], mesh, hulls, pose, mass, float(r.get("friction", 0.6)),
                                    r.get("material", {}).get("kind", "dielectric") == "dielectric"))
-    return objects, float(doc.get("table", {}).get("friction", 0.6))
+    return objects, float(doc.get("table", {}).get("friction", TABLE_FRICTION))
 
 
 class World:
@@ -136,19 +145,16 @@ class World:
         pb.changeDynamics(self.table, -1, lateralFriction=table_friction, physicsClientId=cid)
         self.objects = objects
         self.bodies = []
-        self.coms = []
         for o in objects:
             # The body frame sits at the centre of mass, so that pybullet's base pose is the COM's.
-            com = np.asarray(o.mesh.center_mass if o.mesh.is_volume else o.mesh.bounding_box.centroid, np.float64)
-            shape = pb.createCollisionShape(pb.GEOM_MESH, fileName=str(o.hulls), collisionFramePosition=(-com).tolist(),
+            shape = pb.createCollisionShape(pb.GEOM_MESH, fileName=str(o.hulls), collisionFramePosition=(-o.com).tolist(),
                                             physicsClientId=cid)
-            pos = o.pose[:3, :3] @ com + o.pose[:3, 3]
+            pos = o.pose[:3, :3] @ o.com + o.pose[:3, 3]
             body = pb.createMultiBody(o.mass, shape, basePosition=pos.tolist(),
                                       baseOrientation=matrix_to_quat(o.pose[:3, :3]), physicsClientId=cid)
             pb.changeDynamics(body, -1, lateralFriction=o.friction, rollingFriction=ROLLING_FRICTION,
                               spinningFriction=SPINNING_FRICTION, physicsClientId=cid)
             self.bodies.append(body)
-            self.coms.append(com)
         base = robot_base_pose(config)
         self.robot = pb.loadURDF(str(urdf), base[:3, 3].tolist(), matrix_to_quat(base[:3, :3]), useFixedBase=True,
                                  physicsClientId=cid)
@@ -176,7 +182,7 @@ class World:
         from pipeline.robots.kinematics import pose_from
 
         pose = pose_from(*self.pb.getBasePositionAndOrientation(self.bodies[k], physicsClientId=self.cid))
-        pose[:3, 3] -= pose[:3, :3] @ self.coms[k]
+        pose[:3, 3] -= pose[:3, :3] @ self.objects[k].com
         return pose
 
     def com_height(self, k: int) -> float:
@@ -186,12 +192,13 @@ class World:
         """(robot link, other body) of every contact of the robot now (after a step)."""
         return [(c[3], c[2]) for c in self.pb.getContactPoints(bodyA=self.robot, physicsClientId=self.cid)]
 
-    def touching(self, link: int, body: int) -> bool:
-        return bool(self.pb.getContactPoints(bodyA=self.robot, bodyB=body, linkIndexA=link, physicsClientId=self.cid))
+    def contact_count(self, link: int, body: int) -> int:
+        """Contact points between one robot link and a body now."""
+        return len(self.pb.getContactPoints(bodyA=self.robot, bodyB=body, linkIndexA=link, physicsClientId=self.cid))
 
 
 def write_scene(gt: Path, objects: list[tuple[str, trimesh.Trimesh, np.ndarray, float]], friction: float = 0.6,
-                table_friction: float = 0.6) -> Path:
+                table_friction: float = TABLE_FRICTION) -> Path:
     """A ground-truth folder (scene.json, meshes/, collision/) in the scene stage's format, for
     objects given as (name, mesh in its own frame, pose (4, 4) object-to-world, mass in kg):
     a world for trials without rendering a scene (tests, benchmarks, a user's own objects)."""

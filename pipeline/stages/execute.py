@@ -189,11 +189,13 @@ class _Viewer:
         it keeps are sent at `finish`, one batch per entity."""
         from pipeline.grasp.collision import gripper_boxes
         from pipeline.robots.kinematics import matrix_to_quat, pose_from
+        from pipeline.robots.yumi import tables as T
 
         log = self.log
         log.set_time("trial", n)
         log.set_time("sim_time", self.offset)
-        boxes, halves = gripper_boxes(grasp.centre[None], grasp.closing[None], grasp.approach[None], 0.05)
+        boxes, halves = gripper_boxes(grasp.centre[None], grasp.closing[None], grasp.approach[None],
+                                      2 * T.FINGER_TRAVEL)  # open fully, as on the approach
         rot = matrix_to_quat(grasp.tool_pose()[:3, :3])
         log.boxes("world/planned_grasp", boxes.reshape(-1, 3), halves, np.tile(rot, (3, 1)),
                   np.tile([[90, 220, 90, 110]], (3, 1)))
