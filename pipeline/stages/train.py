@@ -81,6 +81,12 @@ def run(ctx, p: Params) -> None:
     arch = init_taichi(ctx.device, ctx.seed, "train")
     train, doc, _ = _load_views(data / "transforms_train.json")
     box = np.asarray(doc.get("aabb") or [], dtype=np.float64)
+    # World units: metres unless the dataset says otherwise; the depth stage states its density
+    # threshold per metre and converts with this.
+    metres_per_unit = doc.get("metres_per_unit", 1.0)
+    if not isinstance(metres_per_unit, (int, float)) or not metres_per_unit > 0:
+        raise UserError(f"train: {data / 'transforms_train.json'}: metres_per_unit = {metres_per_unit!r}; "
+                        "expected a positive number")
     if box.shape != (2, 3) or np.any(box[1] <= box[0]):
         raise UserError(f"train: {data / 'transforms_train.json'} has no usable 'aabb' (the scene box)")
     test, _, test_cams = _load_views(data / "transforms_test.json") if (data / "transforms_test.json").exists() \
@@ -115,7 +121,8 @@ def run(ctx, p: Params) -> None:
             if it % 100 == 0:
                 _check_finite(trainer, it)
             if it in p.checkpoints:
-                np.savez(ctx.out / "checkpoints" / f"model_{it:05d}.npz", **_model(trainer, fcfg, tcfg, it))
+                np.savez(ctx.out / "checkpoints" / f"model_{it:05d}.npz",
+                         **_model(trainer, fcfg, tcfg, it, metres_per_unit))
             if p.preview_every and it % p.preview_every == 0 and test is not None and ctx.log.enabled:
                 _preview(ctx, trainer, test, test_cams, it)
             if p.occupancy_log_every and (it % p.occupancy_log_every == 0 or it == p.iterations) and ctx.log.enabled:
@@ -123,7 +130,7 @@ def run(ctx, p: Params) -> None:
                                radii=0.4 * tcfg.occupancy_cell)
             bar.advance()
     train_seconds = time.perf_counter() - t0
-    np.savez(ctx.out / "model.npz", **_model(trainer, fcfg, tcfg, p.iterations))
+    np.savez(ctx.out / "model.npz", **_model(trainer, fcfg, tcfg, p.iterations, metres_per_unit))
     ctx.timings.update({"setup and compile": setup, "training": train_seconds})
 
     metrics = {"iterations": p.iterations, "loss_curve": curve, "final_loss": curve[-1][1],
@@ -171,10 +178,11 @@ def _load_views(path: Path):
     return views, doc, cams
 
 
-def _model(trainer, fcfg, tcfg, it: int) -> dict:
+def _model(trainer, fcfg, tcfg, it: int, metres_per_unit: float) -> dict:
     state = trainer.state()
     state["config"] = np.array(json.dumps({"field": asdict(fcfg), "train": asdict(tcfg), "iteration": it,
-                                           "density": "sigma = exp(raw), per world unit (metres)"}))
+                                           "density": "sigma = exp(raw), per world unit",
+                                           "metres_per_unit": float(metres_per_unit)}))
     return state
 
 

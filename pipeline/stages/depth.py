@@ -1,0 +1,208 @@
+"""Depth maps of the trained NeRF for a depth camera, by Taichi ray marching: NeRF's expected
+depth (`vanilla`), Dex-NeRF's transparency-aware `threshold` depth (the first point where the
+raw density exceeds m, the paper's m = 15 per metre) and the `median` depth.
+
+Inputs: a train stage (its model.npz or a checkpoint) and, optionally, the scene stage: when the
+render camera is the scene's depth sensor, the sensor's own depth is copied as the `sensor`
+method and every method is scored against the scene's ground truth. Writes, per method,
+METHOD.npy (float32 z-depth in metres, NaN holes), METHOD_mm.png (16-bit millimetres, 0 = hole),
+METHOD_color.png and METHOD.ply (the world-frame point cloud); camera.json, comparison.png
+(the methods and the truth side by side) and metrics.json.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import UserError
+
+METHODS = ("vanilla", "threshold", "median")
+
+
+@dataclass
+class RenderCamera:
+    width: int = 516
+    """Image width, pixels (Dex-Net 4.0's PhoXi S: 516 x 386)."""
+    height: int = 386
+    fx: float = 552.5
+    """Focal length, pixels."""
+    fy: float = 552.5
+    cx: float = 256.0
+    """Principal point, pixels, with pixel centres at +0.5 (the PhoXi S's)."""
+    cy: float = 192.25
+    eye: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.7])
+    """Camera position, metres (the PhoXi S 0.7 m above the table)."""
+    target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """The point it looks at."""
+
+
+@dataclass
+class Params:
+    model: str = "model.npz"
+    """The model in the train stage's folder (or e.g. checkpoints/model_01000.npz)."""
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    """Depths to render: vanilla, threshold, median."""
+    threshold: float = 15.0
+    """m, per metre of world space: the threshold depth is where sigma first exceeds it (the
+    paper's sweep: 1, 5, 15, 150, 500)."""
+    step: float = 0.001
+    """Marching step, metres (at most 0.002)."""
+    refine: int = 6
+    """Bisections that place the threshold crossing between two samples."""
+    min_opacity: float = 0.5
+    """Vanilla depth only where the accumulated opacity reaches this (NaN elsewhere)."""
+    camera: RenderCamera = field(default_factory=RenderCamera)
+    """The render camera (default: the PhoXi S looking down from 0.7 m)."""
+
+
+def run(ctx, p: Params) -> None:
+    from pipeline.cameras import Camera, look_at
+    from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer, ModelError
+    from pipeline.nerf.taichi_device import init_taichi
+
+    bad = [m for m in p.methods if m not in METHODS]
+    if bad or not p.methods:
+        raise UserError(f"depth: methods = {p.methods}; choose from {', '.join(METHODS)}")
+    cfg = DepthConfig(threshold=p.threshold, step=p.step, refine=p.refine, min_opacity=p.min_opacity)
+    try:
+        cfg.check()
+    except ValueError as e:
+        raise UserError(f"depth: {e}") from None
+    c = p.camera
+    if c.width < 1 or c.height < 1 or c.fx <= 0 or c.fy <= 0:
+        raise UserError(f"depth: camera {c.width} x {c.height}, fx = {c.fx}, fy = {c.fy}: sizes and focal "
+                        "lengths must be positive")
+    if np.allclose(c.eye, c.target):
+        raise UserError("depth: camera eye and target are the same point")
+    camera = Camera(c.width, c.height, c.fx, c.fy, c.cx, c.cy, look_at(c.eye, c.target))
+
+    model_file, scene = _find_inputs(ctx, p)
+    try:
+        model = DensityModel.load(model_file)
+    except (ModelError, OSError, ValueError, KeyError) as e:
+        raise UserError(f"depth: {model_file} is not a usable NeRF model ({e})") from None
+    arch = init_taichi(ctx.device, ctx.seed, "depth")
+    started = time.perf_counter()
+    renderer = DepthRenderer(model, cfg)
+    ctx.timings["occupancy grid"] = time.perf_counter() - started
+    renderer.render(camera)  # compiles (or loads from Taichi's cache); the timed render follows
+    started = time.perf_counter()
+    rendered = renderer.render(camera)
+    ctx.timings["render (all methods, one image)"] = time.perf_counter() - started
+
+    depths = {m: rendered[m].astype(np.float32) for m in p.methods}
+    truth = _scene_truth(scene, camera) if scene is not None else None
+    if truth is not None and truth.get("sensor") is not None:
+        depths["sensor"] = truth["sensor"]
+    (ctx.out / "camera.json").write_text(json.dumps(camera.to_json(), indent=1))
+    np.save(ctx.out / "opacity.npy", rendered["opacity"].astype(np.float32))
+    metrics = {"device": arch, "threshold_per_metre": p.threshold, "step_m": p.step,
+               "occupied_fraction": renderer.occupied_fraction, "model": p.model,
+               "ground_truth": "the scene's sensor view" if truth is not None else None, "methods": {}}
+    lo, hi = _depth_range(depths, truth)
+    _write_maps(ctx, camera, depths, lo, hi)
+    for name, d in depths.items():
+        m = {"hole_fraction_image": float(np.isnan(d).mean())}
+        if truth is not None:
+            from pipeline.nerf.depth_errors import depth_errors
+
+            m.update(depth_errors(d, truth["first"], truth["opaque"]))
+        metrics["methods"][name] = m
+    _comparison(ctx, depths, truth, lo, hi)
+    ctx.write_metrics(metrics)
+
+
+def _find_inputs(ctx, p: Params) -> tuple[Path, Path | None]:
+    """(the model file, the scene folder or None) among the inputs."""
+    model, scene = None, None
+    for name in ctx.input_names:
+        folder = ctx.input(name)
+        if (folder / p.model).is_file() and model is None:
+            model = folder / p.model
+        elif (folder / "gt" / "scene.json").is_file() and scene is None:
+            scene = folder
+    if model is None:
+        raise UserError(f"depth: no input holds {p.model} (inputs: {', '.join(ctx.input_names) or 'none'}); "
+                        "list a train stage in `inputs`")
+    return model, scene
+
+
+def _scene_truth(scene: Path, camera) -> dict | None:
+    """The scene's first-surface and opaque depth (and its sensor's depth) for `camera` when
+    `camera` is the scene's sensor camera; None otherwise."""
+    from pipeline.cameras import Camera
+
+    sensor = scene / "sensor"
+    if not (sensor / "camera.json").is_file():
+        return None
+    theirs = Camera.from_json(json.loads((sensor / "camera.json").read_text()))
+    same = ((theirs.width, theirs.height) == (camera.width, camera.height)
+            and np.allclose([theirs.fx, theirs.fy, theirs.cx, theirs.cy], [camera.fx, camera.fy, camera.cx, camera.cy])
+            and np.allclose(theirs.c2w, camera.c2w, atol=1e-6))
+    if not same:
+        return None
+    return {"first": np.load(sensor / "gt_depth.npy"), "opaque": np.load(sensor / "gt_depth_opaque.npy"),
+            "sensor": np.load(sensor / "depth.npy").astype(np.float32) if (sensor / "depth.npy").is_file() else None}
+
+
+def _depth_range(depths: dict, truth: dict | None) -> tuple[float, float]:
+    """One colour range for every picture: the truth's, else the rendered depths' 1-99 %."""
+    ref = truth["first"] if truth is not None else np.concatenate([d.ravel() for d in depths.values()])
+    ref = ref[np.isfinite(ref)]
+    if ref.size == 0:
+        return 0.0, 1.0
+    return float(np.percentile(ref, 1)), float(np.percentile(ref, 99))
+
+
+def _write_maps(ctx, camera, depths: dict, lo: float, hi: float) -> None:
+    import cv2
+
+    from pipeline.formats.depth_maps import backproject, write_depth_mm_png, write_ply
+    from pipeline.scenes.contact_sheet import colorize_depth
+
+    for name, d in depths.items():
+        np.save(ctx.out / f"{name}.npy", d)
+        write_depth_mm_png(ctx.out / f"{name}_mm.png", d)
+        rgb = colorize_depth(d, lo, hi)
+        cv2.imwrite(str(ctx.out / f"{name}_color.png"), rgb[..., ::-1])
+        points, idx = backproject(d, camera)
+        colors = rgb.reshape(-1, 3)[idx]
+        write_ply(ctx.out / f"{name}.ply", points, colors)
+        ctx.log.camera(f"world/{name}", camera, depth=d, static=True)
+        ctx.log.points(f"world/{name}_points", points.astype(np.float32), colors=colors, radii=0.001)
+
+
+def _comparison(ctx, depths: dict, truth: dict | None, lo: float, hi: float) -> None:
+    """comparison.png: sensor, vanilla, threshold, median and the truth side by side (black:
+    no depth), and under them each method's error against the truth."""
+    import cv2
+
+    from pipeline.scenes.contact_sheet import colorize_depth, contact_sheet
+
+    order = [m for m in ("sensor", "vanilla", "threshold", "median") if m in depths]
+    images = [colorize_depth(depths[m], lo, hi) for m in order]
+    labels = [f"{m} depth" for m in order]
+    if truth is not None:
+        images.append(colorize_depth(truth["first"], lo, hi))
+        labels.append("ground truth (first surface)")
+        for m in order:
+            err = np.abs(depths[m] - truth["first"])
+            images.append(_error_image(err, np.isfinite(truth["first"])))
+            labels.append(f"{m}: |error| 0-2 cm, white: hole")
+    sheet = contact_sheet(images, labels, columns=len(order) + (truth is not None))
+    cv2.imwrite(str(ctx.out / "comparison.png"), sheet[..., ::-1])
+
+
+def _error_image(err: np.ndarray, has_truth: np.ndarray) -> np.ndarray:
+    """|error| 0-2 cm as a grey ramp (black: exact), white where the truth has a surface and the
+    depth none, dark blue where neither has one."""
+    v = np.clip(np.nan_to_num(err, nan=0.0) / 0.02, 0, 1)
+    img = (np.stack([v, v * 0.35, v * 0.1], -1) * 255).astype(np.uint8)
+    img[np.isnan(err) & has_truth] = 255
+    img[~has_truth] = (20, 20, 60)
+    return img
