@@ -39,6 +39,7 @@ def main() -> None:
     ap.add_argument("--no-shuffle", action="store_true",
                     help="pixels drawn with replacement (default: one random order per epoch)")
     ap.add_argument("--train-views", type=int, default=3, help="training views scored at the end (fit against generalisation)")
+    ap.add_argument("--depth-repeats", type=int, default=20, help="timed depth renders after training")
     ap.add_argument("--save", help="write the final test renders (rgb, depth, opacity) to this .npz")
     args = ap.parse_args()
 
@@ -114,6 +115,20 @@ def main() -> None:
         fit.append(psnr(rgb, train.images[k]))
     if fit:
         print(f"training views {len(fit)}: PSNR {np.mean(fit):5.2f} dB (held-out {score:5.2f} dB)", flush=True)
+    if "sensor_camera" in d:  # the depth camera's view of the trained field, timed and scored
+        import json
+        from dataclasses import asdict
+
+        from depth_render import time_depth
+
+        from pipeline.cameras import Camera
+        from pipeline.nerf.depth_renderer import DensityModel
+
+        state = trainer.state()
+        state["config"] = np.array(json.dumps({"field": asdict(fcfg), "metres_per_unit": 1.0}))
+        truth = {"first": d["sensor_gt_depth"].astype(np.float32), "opaque": d["sensor_gt_depth_opaque"].astype(np.float32)}
+        time_depth(DensityModel.from_state(state), Camera.from_json(json.loads(str(d["sensor_camera"]))), truth,
+                   args.depth_repeats)
     if args.save:
         np.savez_compressed(args.save, rgb=np.stack([r[0] for r in renders]), dist=np.stack([r[1] for r in renders]),
                             opacity=np.stack([r[2] for r in renders]), occupancy=trainer.occupancy.to_numpy(),

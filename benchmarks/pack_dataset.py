@@ -1,6 +1,6 @@
 """Pack a scene stage's dataset into one compressed .npz for a machine without OpenCV (the lent
 GPU machine): train and test images (uint8), cameras, the scene box, and the test views'
-ground-truth depth and masks.
+ground-truth depth and masks, and the depth sensor's camera with its truth (float16).
 
     python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
 """
@@ -29,6 +29,11 @@ def main(src: str, dst: str) -> None:
         if split == "test":
             out["test_depth_first"] = np.stack([np.load(root / "gt" / "depth" / f"{f.stem}.npy") for f in files])
             out["test_depth_opaque"] = np.stack([np.load(root / "gt" / "depth_opaque" / f"{f.stem}.npy") for f in files])
+    sensor = root / "sensor"
+    if (sensor / "camera.json").is_file():  # the depth camera's view and its truth, for depth timing and scores
+        out["sensor_camera"] = np.array((sensor / "camera.json").read_text())
+        for name in ("gt_depth", "gt_depth_opaque", "depth"):
+            out[f"sensor_{name}"] = np.load(sensor / f"{name}.npy").astype(np.float16)
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(dst, **out)
     print(dst, f"{Path(dst).stat().st_size / 2**20:.1f} MiB")

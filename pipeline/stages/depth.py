@@ -29,12 +29,15 @@ class RenderCamera:
     width: int = 516
     """Image width, pixels (Dex-Net 4.0's PhoXi S: 516 x 386)."""
     height: int = 386
+    """Image height, pixels."""
     fx: float = 552.5
-    """Focal length, pixels."""
+    """Horizontal focal length, pixels."""
     fy: float = 552.5
+    """Vertical focal length, pixels."""
     cx: float = 256.0
-    """Principal point, pixels, with pixel centres at +0.5 (the PhoXi S's)."""
+    """Principal point's column, pixels, with pixel centres at +0.5 (the PhoXi S's)."""
     cy: float = 192.25
+    """Principal point's row, pixels."""
     eye: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.7])
     """Camera position, metres (the PhoXi S 0.7 m above the table)."""
     target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])

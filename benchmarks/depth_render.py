@@ -1,0 +1,92 @@
+"""Time one depth image of a trained NeRF (all three methods, one fused kernel) and score it
+against the scene's truth: the first run (compile, or Taichi's offline cache), then the kernel
+alone and the whole render with the copy back. Needs only numpy and taichi.
+
+    python benchmarks/depth_render.py outputs/dexnerf/train/model.npz [--scene outputs/dexnerf/scene]
+        [--arch cpu|cuda] [--repeats 20] [--threshold 15]
+
+benchmarks/gpu_train_probe.py calls `time_depth` on the model it has just trained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def time_depth(model, camera, truth: dict | None = None, repeats: int = 20, threshold: float = 15.0) -> dict:
+    """Print and return the timings (seconds) and, with `truth` ({'first', 'opaque'}), the scores."""
+    import taichi as ti
+
+    from pipeline.nerf.depth_errors import depth_errors
+    from pipeline.nerf.depth_renderer import DepthConfig, DepthRenderer
+
+    t = time.perf_counter()
+    renderer = DepthRenderer(model, DepthConfig(threshold=threshold))
+    ti.sync()
+    grid = time.perf_counter() - t
+    t = time.perf_counter()
+    out = renderer.render(camera)
+    first = time.perf_counter() - t
+    buffer = ti.ndarray(ti.f32, shape=(4, camera.width * camera.height))
+    kernel, whole = [], []
+    for _ in range(repeats):
+        ti.sync()
+        t = time.perf_counter()
+        renderer.launch(camera, buffer)
+        ti.sync()
+        kernel.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        out = renderer.render(camera)
+        whole.append(time.perf_counter() - t)
+    res = {"occupancy_grid_s": grid, "first_render_s": first, "kernel_s_median": float(np.median(kernel)),
+           "kernel_s_min": float(np.min(kernel)), "render_s_median": float(np.median(whole)),
+           "occupied_fraction": renderer.occupied_fraction}
+    print(f"depth {camera.width} x {camera.height} (m = {threshold:g}/m, step {renderer.cfg.step * 1000:g} mm) on "
+          f"{ti.lang.impl.current_cfg().arch}: occupancy grid {grid:.3f} s ({renderer.occupied_fraction:.3f} "
+          f"occupied), first render {first:.2f} s, kernel {1000 * res['kernel_s_median']:.2f} ms median "
+          f"({1000 * res['kernel_s_min']:.2f} min), with the copy back {1000 * res['render_s_median']:.2f} ms",
+          flush=True)
+    if truth is not None:
+        for method in ("vanilla", "threshold", "median"):
+            e = depth_errors(out[method], truth["first"], truth["opaque"])
+            res[method] = e
+            print(f"  {method:9s} transparent: MAE {e['mean_abs_error_mm_transparent']:7.1f} mm, median "
+                  f"{e['median_abs_error_mm_transparent']:6.1f} mm, holes {e['hole_fraction_transparent']:.3f}, "
+                  f"see-through {e['see_through_fraction_transparent']:.3f}, false surfaces "
+                  f"{e['false_surface_fraction_transparent']:.3f} | all: median {e['median_abs_error_mm_all']:.2f} mm",
+                  flush=True)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("model")
+    ap.add_argument("--scene", help="a scene stage's folder: its sensor camera and truth")
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--threshold", type=float, default=15.0)
+    args = ap.parse_args()
+    import taichi as ti
+
+    ti.init(arch=getattr(ti, args.arch), offline_cache=True, log_level=ti.ERROR)
+    from pipeline.cameras import Camera, phoxi_s
+    from pipeline.nerf.depth_renderer import DensityModel
+
+    camera, truth = phoxi_s(), None
+    if args.scene:
+        sensor = Path(args.scene) / "sensor"
+        camera = Camera.from_json(json.loads((sensor / "camera.json").read_text()))
+        truth = {"first": np.load(sensor / "gt_depth.npy"), "opaque": np.load(sensor / "gt_depth_opaque.npy")}
+    time_depth(DensityModel.load(args.model), camera, truth, args.repeats, args.threshold)
+
+
+if __name__ == "__main__":
+    main()
