@@ -126,7 +126,8 @@ def main() -> None:
 
         state = trainer.state()
         state["config"] = np.array(json.dumps({"field": asdict(fcfg), "metres_per_unit": 1.0}))
-        truth = {"first": d["sensor_gt_depth"].astype(np.float32), "opaque": d["sensor_gt_depth_opaque"].astype(np.float32)}
+        truth = {"first": d["sensor_gt_depth"].astype(np.float32),
+                 "opaque": d["sensor_gt_depth_opaque"].astype(np.float32)}
         time_depth(DensityModel.from_state(state), Camera.from_json(json.loads(str(d["sensor_camera"]))), truth,
                    args.depth_repeats)
     if args.save:
