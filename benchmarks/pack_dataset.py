@@ -1,6 +1,6 @@
 """Pack a scene stage's dataset into one compressed .npz for a machine without OpenCV (the lent
 GPU machine): train and test images (uint8), cameras, the scene box, and the test views'
-ground-truth depth and masks, and the depth sensor's camera with its truth (float16).
+ground-truth depth and masks, and the depth sensor's camera with its truth.
 
     python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
 """
@@ -33,7 +33,7 @@ def main(src: str, dst: str) -> None:
     if (sensor / "camera.json").is_file():  # the depth camera's view and its truth, for depth timing and scores
         out["sensor_camera"] = np.array((sensor / "camera.json").read_text())
         for name in ("gt_depth", "gt_depth_opaque", "depth"):
-            out[f"sensor_{name}"] = np.load(sensor / f"{name}.npy").astype(np.float16)
+            out[f"sensor_{name}"] = np.load(sensor / f"{name}.npy").astype(np.float32)
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(dst, **out)
     print(dst, f"{Path(dst).stat().st_size / 2**20:.1f} MiB")

@@ -141,6 +141,11 @@ class StageLog:
         if self._stream is not None:
             self.log(name, self._rr.TextLog(message, level=level))
 
+    def document(self, name: str, markdown: str) -> None:
+        """A Markdown document (shown in a text-document view)."""
+        if self._stream is not None:
+            self.log(name, self._rr.TextDocument(markdown, media_type=self._rr.MediaType.MARKDOWN), static=True)
+
     def image(self, name: str, rgb: np.ndarray) -> None:
         """(H, W, 3|4) uint8 or float image."""
         if self._stream is not None:

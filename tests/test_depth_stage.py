@@ -71,7 +71,7 @@ def test_depth_stage_writes_every_method_and_scores_it(project):
     cam = json.loads((art / "camera.json").read_text())
     assert (cam["w"], cam["h"], cam["fl_x"]) == (516, 386, 552.5)
     truth = np.load(project.root / "outputs" / "t" / "scene" / "sensor" / "gt_depth.npy")
-    for method in ("vanilla", "threshold", "median", "sensor"):
+    for method in ("vanilla", "threshold", "median", "sensor", "truth"):
         depth = np.load(art / f"{method}.npy")
         assert depth.shape == (386, 516) and depth.dtype == np.float32
         mm = cv2.imread(str(art / f"{method}_mm.png"), cv2.IMREAD_UNCHANGED)
@@ -95,6 +95,7 @@ def test_depth_stage_writes_every_method_and_scores_it(project):
         np.testing.assert_array_equal(np.load(art / f"{method}.npy"), direct[method])
     np.testing.assert_array_equal(np.load(art / "sensor.npy"),
                                   np.load(project.root / "outputs" / "t" / "scene" / "sensor" / "depth.npy"))
+    np.testing.assert_array_equal(np.load(art / "truth.npy"), truth)
     assert np.isfinite(truth).mean() > 0.9
     metrics = json.loads((art / "metrics.json").read_text())
     assert metrics["ground_truth"] == "the scene's sensor view"

@@ -4,7 +4,8 @@ raw density exceeds m, the paper's m = 15 per metre) and the `median` depth.
 
 Inputs: a train stage (its model.npz or a checkpoint) and, optionally, the scene stage: when the
 render camera is the scene's depth sensor, the sensor's own depth is copied as the `sensor`
-method and every method is scored against the scene's ground truth. Writes, per method,
+method, the true first surface as `truth` (its files alike, for pictures), and every method is
+scored against it. Writes, per method,
 METHOD.npy (float32 z-depth in metres, NaN holes), METHOD_mm.png (16-bit millimetres, 0 = hole),
 METHOD_color.png and METHOD.ply (the world-frame point cloud); camera.json, comparison.png
 (the methods and the truth side by side) and metrics.json.
@@ -102,6 +103,8 @@ def run(ctx, p: Params) -> None:
     truth = _scene_truth(scene, camera) if scene is not None else None
     if truth is not None and truth.get("sensor") is not None:
         depths["sensor"] = truth["sensor"]
+    if truth is not None:  # the truth beside the methods, drawn alike (not a method: not scored)
+        depths["truth"] = truth["first"].astype(np.float32)
     (ctx.out / "camera.json").write_text(json.dumps(camera.to_json(), indent=1))
     np.save(ctx.out / "opacity.npy", rendered["opacity"].astype(np.float32))
     metrics = {"device": arch, "threshold_per_metre": p.threshold, "step_m": p.step,
@@ -110,6 +113,8 @@ def run(ctx, p: Params) -> None:
     lo, hi = _depth_range(depths, truth)
     _write_maps(ctx, camera, depths, lo, hi)
     for name, d in depths.items():
+        if name == "truth":
+            continue
         m = {"hole_fraction_image": float(np.isnan(d).mean())}
         if truth is not None:
             from pipeline.nerf.depth_errors import depth_errors
@@ -191,7 +196,7 @@ def _comparison(ctx, depths: dict, truth: dict | None, lo: float, hi: float) -> 
     images = [colorize_depth(depths[m], lo, hi) for m in order]
     labels = [f"{m} depth" for m in order]
     if truth is not None:
-        images.append(colorize_depth(truth["first"], lo, hi))
+        images.append(colorize_depth(depths["truth"], lo, hi))
         labels.append("ground truth (first surface)")
         for m in order:
             err = np.abs(depths[m] - truth["first"])

@@ -1,0 +1,1 @@
+"""The report stage's figures and tables."""

@@ -1,0 +1,287 @@
+"""The report: what the pipeline's stages found, at a glance, in report.md with its pictures.
+
+Reads every input stage's metrics.json and manifest (.pipeline.json: its kind, seconds and
+timings) and, by kind, the files worth showing: the YuMi's grasp success per method (execute),
+the depth methods side by side with their errors against the truth (depth), the NeRF's quality
+and loss curve (train), the grasps planned (grasp), the pose errors (calibrate) and the scene.
+Writes report.md, its PNGs (plots by matplotlib, pictures copied from the stages), and
+metrics.json with the headline numbers; Rerun gets the same document and pictures.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import UserError
+
+PAPER = ("Dex-NeRF (Ichnowski et al., CoRL 2021), Table 1, six transparent objects, 10 grasps each on "
+         "a physical YuMi: Dex-NeRF threshold depth 9-10/10 per object, the PhoXi depth camera 0/10 "
+         "(its depth misses the glass).")
+
+
+@dataclass
+class Params:
+    title: str = "Dex-NeRF pipeline report"
+    """The report's heading."""
+
+
+@dataclass
+class Entry:
+    name: str
+    kind: str
+    path: Path
+    metrics: dict[str, Any]
+    manifest: dict[str, Any]
+
+
+def run(ctx, p: Params) -> None:
+    entries = _entries(ctx)
+    if not entries:
+        raise UserError("report: needs input stages to report on (list them in `inputs`)")
+    lines = [f"# {p.title}", ""]
+    summary: dict[str, Any] = {}
+    by_kind: dict[str, list[Entry]] = {}
+    for e in entries:
+        by_kind.setdefault(e.kind, []).append(e)
+    for kind, section in (("execute", _execute), ("depth", _depth), ("train", _train), ("grasp", _grasps),
+                          ("calibrate", _calibrate), ("scene", _scene)):
+        for e in by_kind.get(kind, []):
+            lines += section(ctx, e, summary)
+    lines += _timings(entries)
+    text = "\n".join(lines).rstrip() + "\n"
+    (ctx.out / "report.md").write_text(text)
+    ctx.log.document("report", text)
+    ctx.write_metrics(summary)
+
+
+def _entries(ctx) -> list[Entry]:
+    out = []
+    for ref in ctx.input_names:
+        for a in ctx.inputs(ref):
+            manifest = _read_json(a.path / ".pipeline.json")
+            out.append(Entry(a.name, manifest.get("kind", "?"), a.path, _read_json(a.path / "metrics.json"), manifest))
+    return out
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _copy(ctx, src: Path, name: str) -> str | None:
+    """Copy a picture into the report (and show it in Rerun); its name there, or None if the
+    stage wrote none."""
+    if not src.is_file():
+        return None
+    if src != ctx.out / name:
+        shutil.copyfile(src, ctx.out / name)
+    _show(ctx, name)
+    return name
+
+
+def _show(ctx, name: str) -> None:
+    import cv2
+
+    img = cv2.imread(str(ctx.out / name))
+    if img is not None:
+        ctx.log.image(f"pictures/{Path(name).stem}", img[..., ::-1])
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    def cell(v):
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+        return str(v)
+
+    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows] + [""])
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.1f} %"
+
+
+def _mm(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f} mm"
+
+
+# -- sections -------------------------------------------------------------------------------------
+
+def _execute(ctx, e: Entry, summary: dict) -> list[str]:
+    from pipeline.report.plots import success_bars
+
+    doc = _read_json(e.path / "summary.json")
+    methods = doc.get("methods", {})
+    if not methods:
+        return []
+    lines = [f"## Grasp success: the YuMi in simulation (`{e.name}`)", ""]
+    rows, names, lifted, trials = [], [], [], []
+    for method, m in methods.items():
+        o = m.get("outcomes", {})
+        rows.append([method, _fraction(m) if m.get("trials") else "no grasp", _pct(m.get("success_rate")),
+                     m.get("grasps_planned"), ", ".join(f"{k} {v}" for k, v in o.items() if v) or "no trial"])
+        names.append(method.removeprefix("grasp_"))
+        lifted.append(int(m.get("lifted", 0)))
+        trials.append(int(m.get("trials", 0)))
+    lines += _table(["method", "lifted", "success", "grasps planned", "outcomes"], rows)
+    success_bars(ctx.out / "success.png", names, lifted, trials)
+    _show(ctx, "success.png")
+    lines += ["![grasp success per method](success.png)", ""]
+    objects = sorted({obj for m in methods.values() for obj in m.get("per_object", {})})
+    if objects:
+        rows = [[obj] + [_fraction(methods[m].get("per_object", {}).get(obj)) for m in methods] for obj in objects]
+        lines += ["Per object (lifted / trials on it):", ""] + _table(["object"] + list(methods), rows)
+    lines += [f"Success: {doc.get('success', 'the object was lifted')}.", "", f"The paper: {PAPER}", ""]
+    lines += _agreement(methods)
+    summary["success_rate"] = {k: m.get("success_rate") for k, m in methods.items()}
+    summary["lifted"] = {k: f"{m.get('lifted', 0)}/{m.get('trials', 0)}" for k, m in methods.items()}
+    return lines
+
+
+def _fraction(m: dict | None) -> str:
+    return "-" if not m else f"{m.get('lifted', 0)}/{m.get('trials', 0)}"
+
+
+def _agreement(methods: dict) -> list[str]:
+    """Where our numbers agree with the paper's and where they do not, said plainly."""
+    def rate(key):
+        for k, m in methods.items():
+            if key in k:
+                return m.get("success_rate"), m.get("trials", 0)
+        return None, 0
+
+    out = []
+    thr, n_thr = rate("threshold")
+    sensor, n_sensor = rate("sensor")
+    vanilla, n_van = rate("vanilla")
+    if n_thr:
+        verdict = "agrees with" if thr >= 0.9 else "falls short of"
+        out.append(f"- Threshold depth: {_pct(thr)} of {n_thr} trials, which {verdict} the paper's 90-100 %.")
+    if sensor is not None or n_sensor == 0:
+        if any("sensor" in k for k in methods):
+            said = ("no grasp could be planned on it (its depth has no surface on the glass)" if n_sensor == 0
+                    else f"{_pct(sensor)} of {n_sensor} trials")
+            agree = "agrees with" if (n_sensor == 0 or (sensor or 0) <= 0.1) else "differs from"
+            out.append(f"- Sensor depth: {said}, which {agree} the paper's 0 % for the PhoXi.")
+    if n_van:
+        out.append(f"- Vanilla NeRF depth: {_pct(vanilla)} of {n_van} trials (the paper shows its depth maps, "
+                   "not its grasps: no number to compare).")
+    return out + ([""] if out else [])
+
+
+def _depth(ctx, e: Entry, summary: dict) -> list[str]:
+    import cv2
+
+    from pipeline.report.plots import depth_error_bars
+    from pipeline.scenes.contact_sheet import contact_sheet
+
+    lines = [f"## Depth of the glass (`{e.name}`)", ""]
+    order = [m for m in ("sensor", "vanilla", "threshold", "median", "truth") if (e.path / f"{m}_color.png").is_file()]
+    labels = {"sensor": "sensor (PhoXi-like)", "vanilla": "NeRF expected depth", "median": "NeRF median depth",
+              "threshold": f"Dex-NeRF threshold, m = {e.metrics.get('threshold_per_metre', '?')}/m",
+              "truth": "ground truth"}
+    images = [cv2.imread(str(e.path / f"{m}_color.png"))[..., ::-1] for m in order]
+    if images:
+        sheet = contact_sheet(images, [labels[m] for m in order], columns=len(images))
+        cv2.imwrite(str(ctx.out / "depth.png"), sheet[..., ::-1])
+        ctx.log.image("pictures/depth", sheet)
+        lines += ["![depth methods side by side](depth.png)", "",
+                  "Near is red, far is blue, black is no depth. Errors against the truth, per pixel: "
+                  "[depth_errors.png](depth_errors.png).", ""]
+        _copy(ctx, e.path / "comparison.png", "depth_errors.png")
+    methods = e.metrics.get("methods", {})
+    known = ["sensor", "vanilla", "threshold", "median"]
+    scored = sorted((m for m in methods if "mean_abs_error_mm_transparent" in methods[m]),
+                    key=lambda m: known.index(m) if m in known else len(known))
+    if scored:
+        rows = [[m, _mm(methods[m]["mean_abs_error_mm_transparent"]), _mm(methods[m]["median_abs_error_mm_transparent"]),
+                 _pct(methods[m]["hole_fraction_transparent"]), _pct(methods[m]["see_through_fraction_transparent"]),
+                 _pct(methods[m]["false_surface_fraction_transparent"]), _mm(methods[m]["median_abs_error_mm_all"])]
+                for m in scored]
+        lines += ["On the pixels whose first surface is glass "
+                  f"({methods[scored[0]]['pixels_transparent']} pixels):", ""]
+        lines += _table(["method", "mean error", "median error", "holes", "sees through (> 1 cm behind)",
+                         "false surface (> 1 cm in front)", "all pixels: median error"], rows)
+        depth_error_bars(ctx.out / "depth_metrics.png", scored,
+                         [methods[m]["missing_fraction_transparent"] for m in scored],
+                         [methods[m]["false_surface_fraction_transparent"] for m in scored],
+                         [methods[m]["median_abs_error_mm_transparent"] for m in scored])
+        _show(ctx, "depth_metrics.png")
+        lines += ["![depth errors on the glass](depth_metrics.png)", ""]
+        summary["depth_glass_median_error_mm"] = {m: methods[m]["median_abs_error_mm_transparent"] for m in scored}
+        summary["depth_glass_missing_fraction"] = {m: methods[m]["missing_fraction_transparent"] for m in scored}
+    return lines
+
+
+def _train(ctx, e: Entry, summary: dict) -> list[str]:
+    from pipeline.report.plots import loss_curve
+
+    m = e.metrics
+    lines = [f"## The NeRF (`{e.name}`)", ""]
+    rows = [["held-out PSNR", f"{m['psnr_test']:.2f} dB" if "psnr_test" in m else None],
+            ["training PSNR (last steps)", f"{m['psnr_train']:.2f} dB" if "psnr_train" in m else None],
+            ["expected depth on opaque surfaces, median error",
+             _mm(m.get("expected_depth_error_opaque_median_mm"))],
+            ["steps", m.get("iterations")], ["device", m.get("device")],
+            ["training time", f"{m['seconds_training']:.0f} s" if "seconds_training" in m else None],
+            ["samples per second", f"{m['samples_per_second'] / 1e3:.0f} k" if "samples_per_second" in m else None]]
+    lines += _table(["", ""], rows)
+    if m.get("loss_curve"):
+        loss_curve(ctx.out / "loss.png", m["loss_curve"])
+        _show(ctx, "loss.png")
+        lines += ["![training loss](loss.png)", ""]
+    summary["psnr_test"] = m.get("psnr_test")
+    return lines
+
+
+def _grasps(ctx, e: Entry, summary: dict) -> list[str]:
+    m = e.metrics
+    lines = [f"### Grasps planned on `{e.name}`", ""]
+    if not m.get("candidates"):
+        return lines + ["No grasp candidate: the depth image held no antipodal pair.", ""]
+    lines += [f"{m.get('collision_free', 0)} of {m['candidates']} candidates collision-free; the best has quality "
+              f"{m.get('best_quality', 0):.2f} (robust Ferrari-Canny {m.get('best_robust_ferrari_canny', 0):.4f}, "
+              f"gravity resistance {m.get('best_gravity_resistance', 0):.2f}).", ""]
+    name = _copy(ctx, e.path / "grasps.png", f"grasps_{e.name}.png".replace("@", "_").replace("=", "-"))
+    if name:
+        lines += [f"![grasps on {e.name}]({name})", ""]
+    return lines
+
+
+def _calibrate(ctx, e: Entry, summary: dict) -> list[str]:
+    m = e.metrics
+    if "translation_error_mm_median" not in m:
+        return [f"## Camera poses (`{e.name}`): {m.get('views', '?')} views, no ground truth to compare", ""]
+    return [f"## Camera poses (`{e.name}`)", "",
+            f"{m.get('views')} views calibrated ({m.get('rejected', 0)} rejected), reprojection RMS "
+            f"{m.get('overall_rms_px', 0):.2f} px; against the true poses: position error median "
+            f"{m['translation_error_mm_median']:.1f} mm (max {m['translation_error_mm_max']:.1f}), rotation "
+            f"{m['rotation_error_deg_median']:.2f} degrees (max {m['rotation_error_deg_max']:.2f}).", ""]
+
+
+def _scene(ctx, e: Entry, summary: dict) -> list[str]:
+    m = e.metrics
+    lines = [f"## The scene (`{e.name}`)", "",
+             f"{', '.join(m.get('objects', []))}; {m.get('views', '?')} views ({m.get('train_views', '?')} training, "
+             f"{m.get('test_views', '?')} held out) at {m.get('width', '?')} x {m.get('height', '?')}, "
+             f"{m.get('spp', '?')} samples per pixel.", ""]
+    name = _copy(ctx, e.path / "contact_sheet.png", "scene.png")
+    if name:
+        lines += ["![the scene's views and its sensor](scene.png)", ""]
+    return lines
+
+
+def _timings(entries: list[Entry]) -> list[str]:
+    rows = [[e.name, e.kind, f"{e.manifest['seconds']:.1f}" if "seconds" in e.manifest else None,
+             e.manifest.get("host")] for e in entries]
+    total = sum(e.manifest.get("seconds", 0.0) for e in entries)
+    return (["## Stage times", "", "Seconds each artifact took when it was made (cached ones are not rerun):", ""]
+            + _table(["stage", "kind", "seconds", "host"], rows) + [f"In all: {total:.0f} s.", ""])

@@ -1,0 +1,74 @@
+"""The report stage at the end of a tiny whole pipeline: scene -> train -> depth -> grasps ->
+trials -> report.md with its tables and pictures; a second run has nothing to do."""
+
+import json
+
+import cv2
+
+from test_depth_stage import STAGES as DEPTH_STAGES
+
+STAGES = DEPTH_STAGES + """
+[stages.grasp_threshold]
+kind = "grasp"
+inputs = ["depth"]
+depth = "threshold.npy"
+camera = "camera.json"
+
+[stages.grasp_truth]
+kind = "grasp"
+inputs = ["scene"]
+
+[stages.execute]
+kind = "execute"
+inputs = ["scene", "grasp_threshold", "grasp_truth"]
+top = 2
+
+[stages.report]
+kind = "report"
+inputs = ["scene", "train", "depth", "grasp_threshold", "grasp_truth", "execute"]
+"""
+
+
+def test_report_gathers_the_pipeline(project):
+    project.stages(STAGES)
+    code, _, err = project.cli("run")
+    assert code == 0, err
+    out = project.root / "outputs" / "t"
+    art = out / "report"
+    text = (art / "report.md").read_text()
+    summary = json.loads((out / "execute" / "summary.json").read_text())
+    truth = summary["methods"]["grasp_truth"]
+    assert truth["trials"] == 2
+    # the success table row of each method, as the trials counted it
+    assert f"| grasp_truth | {truth['lifted']}/2 |" in text
+    assert "| grasp_threshold |" in text
+    for heading in ("## Grasp success", "## Depth of the glass", "## The NeRF", "## The scene", "## Stage times"):
+        assert heading in text
+    for picture in ("success.png", "depth.png", "depth_errors.png", "depth_metrics.png", "loss.png", "scene.png"):
+        assert f"]({picture})" in text and cv2.imread(str(art / picture)) is not None, picture
+    # the depth picture: sensor, vanilla, threshold, median and the truth side by side
+    assert cv2.imread(str(art / "depth.png")).shape[1] == 5 * 320
+    depth = json.loads((out / "depth" / "metrics.json").read_text())
+    for method, m in depth["methods"].items():  # each depth row shows its own numbers
+        row = next(line for line in text.splitlines() if line.startswith(f"| {method} |"))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[3] == f"{100 * m['hole_fraction_transparent']:.1f} %"
+        assert cells[4] == f"{100 * m['see_through_fraction_transparent']:.1f} %"
+    for stage in ("scene", "train", "depth", "grasp_threshold", "grasp_truth", "execute"):
+        assert f"| {stage} |" in text.split("## Stage times")[1]
+    metrics = json.loads((art / "metrics.json").read_text())
+    assert metrics["success_rate"]["grasp_truth"] == truth["success_rate"]
+    from rerun.chunk import RrdReader
+
+    summary_rrd = RrdReader(out.parent / "t.rrd").stream().collect().summary()
+    entities = {line.split()[0] for line in summary_rrd.splitlines()}
+    assert {"/report/report", "/report/pictures/depth", "/report/pictures/success"} <= entities
+
+    code, stdout, err = project.cli("run", "--rerun", "off")
+    assert code == 0 and "nothing to do" in stdout + err
+
+
+def test_report_needs_inputs(project):
+    project.stages('[pipeline]\nname = "t"\n\n[stages.report]\nkind = "report"\n')
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 1 and "report: needs input stages" in err and "Traceback" not in err
