@@ -202,7 +202,8 @@ def _depth(ctx, e: Entry, summary: dict) -> list[str]:
     scored = sorted((m for m in methods if "mean_abs_error_mm_transparent" in methods[m]),
                     key=lambda m: known.index(m) if m in known else len(known))
     if scored:
-        rows = [[m, _mm(methods[m]["mean_abs_error_mm_transparent"]), _mm(methods[m]["median_abs_error_mm_transparent"]),
+        rows = [[m, _mm(methods[m]["mean_abs_error_mm_transparent"]),
+                 _mm(methods[m]["median_abs_error_mm_transparent"]),
                  _pct(methods[m]["hole_fraction_transparent"]), _pct(methods[m]["see_through_fraction_transparent"]),
                  _pct(methods[m]["false_surface_fraction_transparent"]), _mm(methods[m]["median_abs_error_mm_all"])]
                 for m in scored]
