@@ -98,9 +98,12 @@ def run(ctx, p: Params) -> None:
     cv2.imwrite(str(ctx.out / "grasps.png"), _picture(depth, planned, camera, p)[..., ::-1])
     free = [g for g in grasps if g["collision_free"]]
     best = grasps[0] if grasps else None
+    # The planning time goes to the manifest, not the artifact: the same grasps give the same
+    # bytes, so a rerun upstream that changes nothing does not rerun the trials.
+    ctx.timings["planning"] = seconds
     ctx.write_metrics({
         "policy": p.policy, "candidates": len(grasps), "collision_free": len(free),
-        "with_contacts": int(planned.found.sum()), "seconds": seconds,
+        "with_contacts": int(planned.found.sum()),
         "best_quality": best["quality"] if best else None,
         "best_collision_free": best["collision_free"] if best else None,
         "best_robust_ferrari_canny": best["metrics"]["robust_ferrari_canny"] if best else None,
