@@ -3,7 +3,9 @@
 A `[stages.NAME]` table names a `kind`, its `inputs` and the kind's parameters. `matrix`
 expands one table into an instance per combination of values (`depth@threshold=15`);
 `foreach = "UP"` makes one instance per instance of the upstream stage UP. An input that
-names a matrix stage by its base name receives all of its instances.
+names a matrix stage by its base name receives all of its instances, except those whose matrix
+values disagree with the receiving instance's own: `execute@object=flask` gets only the
+`grasp@object=flask` of a sweep over objects.
 
 Every mistake is reported as a `UserError` naming the file, line, table and key.
 """
@@ -373,6 +375,11 @@ def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], r
                 if not instances:
                     raise where.error(spec.name, "inputs", f"{ref!r} matches no instance of {base!r} "
                                       f"(instances: {', '.join(bases[base])})")
+            if labels:
+                instances = [n for n in instances if _agrees(done[n].labels, labels)]
+                if not instances:
+                    raise where.error(spec.name, "inputs", f"{ref!r}: no instance of {base!r} agrees with {name} "
+                                      f"on its matrix values (instances: {', '.join(bases[base])})")
             slots.append(InputSlot(ref, tuple(instances)))
         yield Stage(name=name, base=spec.name, kind=spec.kind, module=spec.module, params=params,
                     params_json=P.to_json(params, root), inputs=slots, labels=labels)
@@ -392,6 +399,11 @@ def _parse_selector(selector: str) -> dict[str, str] | None:
             return None
         wanted[key.strip()] = value.strip()
     return wanted
+
+
+def _agrees(theirs: dict[str, Any], ours: dict[str, Any]) -> bool:
+    """Whether two instances' matrix values agree on every key they share."""
+    return all(_label(theirs[k]) == _label(ours[k]) for k in theirs.keys() & ours.keys())
 
 
 def _matches(labels: dict[str, Any], wanted: dict[str, str]) -> bool:

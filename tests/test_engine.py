@@ -166,6 +166,41 @@ def test_matrix_expands_and_each_instance_is_cached_on_its_own(project):
     assert project.run("--force", "sweep", "--only", "sweep") == ["sweep@value=1", "sweep@value=5", "sweep@value=15"]
 
 
+def test_inputs_of_an_instance_agree_with_its_matrix_values(project):
+    """A sweep over objects: each object's trials get that object's grasps only, whichever of
+    their inputs carries the sweep (foreach on one, the base name on another)."""
+    project.stages("""
+[pipeline]
+name = "t"
+
+[stages.scene]
+kind = "kinds.counter"
+matrix = { value = [1, 2] }
+
+[stages.grasp]
+kind = "kinds.counter"
+inputs = ["scene"]
+foreach = "scene"
+value = 0
+
+[stages.trials]
+kind = "kinds.counter"
+inputs = ["scene", "grasp"]
+foreach = "scene"
+value = 0
+
+[stages.report]
+kind = "kinds.counter"
+inputs = ["trials"]
+value = 0
+""")
+    project.run()
+    assert project.value("trials@value=2") == 4 + 4  # scene@value=2 and grasp@value=2, not grasp@value=1
+    assert project.value("report") == (2 + 2) + (4 + 4)  # no labels of its own: every instance
+    code, out, _ = project.cli("dag")
+    assert "<- scene@value=1, grasp@value=1\n" in out and "grasp@value=2, grasp@value=1" not in out
+
+
 def test_matrix_in_dag_and_show(project):
     project.stages(MATRIX)
     project.run()

@@ -47,6 +47,8 @@ def run(ctx, p: Params) -> None:
     by_kind: dict[str, list[Entry]] = {}
     for e in entries:
         by_kind.setdefault(e.kind, []).append(e)
+    if len(by_kind.get("execute", [])) > 1:
+        lines += _success_grid(by_kind["execute"], summary)
     for kind, section in (("execute", _execute), ("depth", _depth), ("train", _train), ("grasp", _grasps),
                           ("calibrate", _calibrate), ("scene", _scene)):
         for e in by_kind.get(kind, []):
@@ -144,6 +146,29 @@ def _execute(ctx, e: Entry, summary: dict) -> list[str]:
     summary["success_rate"] = {k: m.get("success_rate") for k, m in methods.items()}
     summary["lifted"] = {k: f"{m.get('lifted', 0)}/{m.get('trials', 0)}" for k, m in methods.items()}
     return lines
+
+
+def _success_grid(entries: list[Entry], summary: dict) -> list[str]:
+    """One row per trials stage (a sweep's instance: an object, a threshold), one column per
+    method: lifted / trials, as the paper's Table 1."""
+    rows, columns, grid = [], [], {}
+    for e in entries:
+        row = ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
+        rows.append(row)
+        for method, m in _read_json(e.path / "summary.json").get("methods", {}).items():
+            col = method.split("@")[0].removeprefix("grasp_")
+            if col not in columns:
+                columns.append(col)
+            grid[row, col] = m
+    table = [[row] + [(_fraction(grid[row, c]) if grid[row, c].get("trials") else "no grasp")
+                      if (row, c) in grid else "-" for c in columns] for row in rows]
+    totals = ["all"]
+    for c in columns:
+        cells = [grid[r, c] for r in rows if (r, c) in grid]
+        totals.append(f"{sum(m.get('lifted', 0) for m in cells)}/{sum(m.get('trials', 0) for m in cells)}")
+    summary["grid"] = {row: {c: _fraction(grid[row, c]) for c in columns if (row, c) in grid} for row in rows}
+    return (["## Grasps lifted, per instance and depth method", ""]
+            + _table(["instance"] + columns, table + [totals]) + [f"The paper: {PAPER}", ""])
 
 
 def _fraction(m: dict | None) -> str:

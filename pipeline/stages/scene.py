@@ -13,7 +13,7 @@ import json
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -106,6 +106,9 @@ class Params:
     objects: list[ObjectSpec] = field(default_factory=lambda: [
         ObjectSpec("wineglass"), ObjectSpec("bottle"), ObjectSpec("flask"), ObjectSpec("tumbler")])
     """The objects on the table."""
+    object: str = ""
+    """One library object by name in place of `objects` (with its defaults), so that a matrix
+    can sweep objects: `matrix = { object = ["wineglass", "flask"] }`."""
     layout: Literal["singulated", "clutter"] = "clutter"
     """singulated: apart from each other (one object: at the centre); clutter: dropped together."""
     lights: Literal["single", "array"] = "array"
@@ -145,6 +148,12 @@ class Params:
 def run(ctx, p: Params) -> None:
     import cv2
 
+    if p.object:
+        from pipeline.scenes.objects import LIBRARY
+
+        if p.object not in LIBRARY:
+            raise UserError(f"scene: object {p.object!r} is not in the library ({', '.join(sorted(LIBRARY))})")
+        p = replace(p, objects=[ObjectSpec(p.object)])
     from pipeline.cameras import Camera, intrinsics_from_fov, look_at, phoxi_s
     from pipeline.formats.transforms import write_transforms
     from pipeline.scenes import board as B, lights as L, rigs
