@@ -72,3 +72,38 @@ def test_report_needs_inputs(project):
     project.stages('[pipeline]\nname = "t"\n\n[stages.report]\nkind = "report"\n')
     code, _, err = project.cli("run", "--rerun", "off")
     assert code == 1 and "report: needs input stages" in err and "Traceback" not in err
+
+
+def test_report_of_a_sweep_has_grids_and_a_picture_per_instance(project):
+    project.stages(DEPTH_STAGES.replace('inputs = ["train", "scene"]',
+                                        'inputs = ["train", "scene"]\nmatrix = { threshold = [15.0, 150.0] }') + """
+[stages.grasp]
+kind = "grasp"
+inputs = ["depth"]
+foreach = "depth"
+depth = "threshold.npy"
+camera = "camera.json"
+
+[stages.execute]
+kind = "execute"
+inputs = ["scene", "grasp"]
+foreach = "grasp"
+top = 1
+
+[stages.report]
+kind = "report"
+inputs = ["execute", "depth"]
+""")
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    art = project.root / "outputs" / "t" / "report"
+    text = (art / "report.md").read_text()
+    grid = text.split("## Grasps lifted, per instance and depth method")[1].split("##")[0]
+    assert "| threshold=15.0 |" in grid and "| threshold=150.0 |" in grid and "| all |" in grid
+    depth_grid = text.split("## Depth on the glass, per instance and method")[1].split("##")[0]
+    assert "| threshold=15.0 | threshold |" in depth_grid and "| threshold=150.0 | threshold |" in depth_grid
+    assert depth_grid.count("| sensor |") == 1
+    for picture in ("depth_threshold-15.0.png", "depth_threshold-150.0.png", "success_threshold-15.0.png",
+                    "success_threshold-150.0.png"):
+        assert f"]({picture})" in text and (art / picture).is_file(), picture
+    assert set(json.loads((art / "metrics.json").read_text())["grid"]) == {"threshold=15.0", "threshold=150.0"}

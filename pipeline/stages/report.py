@@ -49,6 +49,8 @@ def run(ctx, p: Params) -> None:
         by_kind.setdefault(e.kind, []).append(e)
     if len(by_kind.get("execute", [])) > 1:
         lines += _success_grid(by_kind["execute"], summary)
+    if len(by_kind.get("depth", [])) > 1:
+        lines += _depth_grid(by_kind["depth"], summary)
     for kind, section in (("execute", _execute), ("depth", _depth), ("train", _train), ("grasp", _grasps),
                           ("calibrate", _calibrate), ("scene", _scene)):
         for e in by_kind.get(kind, []):
@@ -95,6 +97,12 @@ def _show(ctx, name: str) -> None:
         ctx.log.image(f"pictures/{Path(name).stem}", img[..., ::-1])
 
 
+def _suffix(e: Entry) -> str:
+    """'' for a stage without matrix values, else '_key-value_...' (picture names per instance)."""
+    labels = e.manifest.get("labels", {})
+    return "".join(f"_{k}-{v}" for k, v in labels.items()).replace("/", "-").replace(" ", "")
+
+
 def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
     def cell(v):
         if v is None:
@@ -134,9 +142,10 @@ def _execute(ctx, e: Entry, summary: dict) -> list[str]:
         lifted.append(int(m.get("lifted", 0)))
         trials.append(int(m.get("trials", 0)))
     lines += _table(["method", "lifted", "success", "grasps planned", "outcomes"], rows)
-    success_bars(ctx.out / "success.png", names, lifted, trials)
-    _show(ctx, "success.png")
-    lines += ["![grasp success per method](success.png)", ""]
+    picture = f"success{_suffix(e)}.png"
+    success_bars(ctx.out / picture, names, lifted, trials)
+    _show(ctx, picture)
+    lines += [f"![grasp success per method]({picture})", ""]
     objects = sorted({obj for m in methods.values() for obj in m.get("per_object", {})})
     if objects:
         rows = [[obj] + [_fraction(methods[m].get("per_object", {}).get(obj)) for m in methods] for obj in objects]
@@ -169,6 +178,29 @@ def _success_grid(entries: list[Entry], summary: dict) -> list[str]:
     summary["grid"] = {row: {c: _fraction(grid[row, c]) for c in columns if (row, c) in grid} for row in rows}
     return (["## Grasps lifted, per instance and depth method", ""]
             + _table(["instance"] + columns, table + [totals]) + [f"The paper: {PAPER}", ""])
+
+
+def _depth_grid(entries: list[Entry], summary: dict) -> list[str]:
+    """One row per depth stage instance and method, scored on the glass (a threshold sweep's m
+    side by side)."""
+    rows = []
+    for e in entries:
+        label = ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
+        for method, m in e.metrics.get("methods", {}).items():
+            if method == "sensor" and rows and any(r[1] == "sensor" for r in rows):
+                continue  # the same sensor depth in every instance: once is enough
+            if "mean_abs_error_mm_transparent" in m:
+                rows.append([label, method, _mm(m["mean_abs_error_mm_transparent"]),
+                             _mm(m["median_abs_error_mm_transparent"]), _pct(m["hole_fraction_transparent"]),
+                             _pct(m["see_through_fraction_transparent"]), _pct(m["false_surface_fraction_transparent"]),
+                             _mm(m["median_abs_error_mm_all"])])
+    if not rows:
+        return []
+    summary["depth_grid"] = [dict(zip(["instance", "method", "mean", "median", "holes", "see_through",
+                                       "false_surfaces", "all_median"], r)) for r in rows]
+    return (["## Depth on the glass, per instance and method", ""]
+            + _table(["instance", "method", "mean error", "median error", "holes", "sees through",
+                      "false surface", "all pixels: median error"], rows))
 
 
 def _fraction(m: dict | None) -> str:
@@ -216,12 +248,12 @@ def _depth(ctx, e: Entry, summary: dict) -> list[str]:
     images = [cv2.imread(str(e.path / f"{m}_color.png"))[..., ::-1] for m in order]
     if images:
         sheet = contact_sheet(images, [labels[m] for m in order], columns=len(images))
-        cv2.imwrite(str(ctx.out / "depth.png"), sheet[..., ::-1])
+        cv2.imwrite(str(ctx.out / f"depth{_suffix(e)}.png"), sheet[..., ::-1])
         ctx.log.image("pictures/depth", sheet)
-        lines += ["![depth methods side by side](depth.png)", "",
-                  "Near is red, far is blue, black is no depth. Errors against the truth, per pixel: "
-                  "[depth_errors.png](depth_errors.png).", ""]
-        _copy(ctx, e.path / "comparison.png", "depth_errors.png")
+        errors = _copy(ctx, e.path / "comparison.png", f"depth_errors{_suffix(e)}.png")
+        lines += [f"![depth methods side by side](depth{_suffix(e)}.png)", "",
+                  "Near is red, far is blue, black is no depth."
+                  + (f" Errors against the truth, per pixel: [{errors}]({errors})." if errors else ""), ""]
     methods = e.metrics.get("methods", {})
     known = ["sensor", "vanilla", "threshold", "median"]
     scored = sorted((m for m in methods if "mean_abs_error_mm_transparent" in methods[m]),
@@ -236,12 +268,13 @@ def _depth(ctx, e: Entry, summary: dict) -> list[str]:
                   f"({methods[scored[0]]['pixels_transparent']} pixels):", ""]
         lines += _table(["method", "mean error", "median error", "holes", "sees through (> 1 cm behind)",
                          "false surface (> 1 cm in front)", "all pixels: median error"], rows)
-        depth_error_bars(ctx.out / "depth_metrics.png", scored,
+        picture = f"depth_metrics{_suffix(e)}.png"
+        depth_error_bars(ctx.out / picture, scored,
                          [methods[m]["missing_fraction_transparent"] for m in scored],
                          [methods[m]["false_surface_fraction_transparent"] for m in scored],
                          [methods[m]["median_abs_error_mm_transparent"] for m in scored])
-        _show(ctx, "depth_metrics.png")
-        lines += ["![depth errors on the glass](depth_metrics.png)", ""]
+        _show(ctx, picture)
+        lines += [f"![depth errors on the glass]({picture})", ""]
         summary["depth_glass_median_error_mm"] = {m: methods[m]["median_abs_error_mm_transparent"] for m in scored}
         summary["depth_glass_missing_fraction"] = {m: methods[m]["missing_fraction_transparent"] for m in scored}
     return lines
@@ -261,9 +294,10 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
             ["samples per second", f"{m['samples_per_second'] / 1e3:.0f} k" if "samples_per_second" in m else None]]
     lines += _table(["", ""], rows)
     if m.get("loss_curve"):
-        loss_curve(ctx.out / "loss.png", m["loss_curve"])
-        _show(ctx, "loss.png")
-        lines += ["![training loss](loss.png)", ""]
+        picture = f"loss{_suffix(e)}.png"
+        loss_curve(ctx.out / picture, m["loss_curve"])
+        _show(ctx, picture)
+        lines += [f"![training loss]({picture})", ""]
     summary["psnr_test"] = m.get("psnr_test")
     return lines
 
@@ -276,7 +310,7 @@ def _grasps(ctx, e: Entry, summary: dict) -> list[str]:
     lines += [f"{m.get('collision_free', 0)} of {m['candidates']} candidates collision-free; the best has quality "
               f"{m.get('best_quality', 0):.2f} (robust Ferrari-Canny {m.get('best_robust_ferrari_canny', 0):.4f}, "
               f"gravity resistance {m.get('best_gravity_resistance', 0):.2f}).", ""]
-    name = _copy(ctx, e.path / "grasps.png", f"grasps_{e.name}.png".replace("@", "_").replace("=", "-"))
+    name = _copy(ctx, e.path / "grasps.png", f"grasps_{e.name.split('@')[0]}{_suffix(e)}.png")
     if name:
         lines += [f"![grasps on {e.name}]({name})", ""]
     return lines
@@ -299,7 +333,7 @@ def _scene(ctx, e: Entry, summary: dict) -> list[str]:
              f"{', '.join(m.get('objects', []))}; {m.get('views', '?')} views ({m.get('train_views', '?')} training, "
              f"{m.get('test_views', '?')} held out) at {m.get('width', '?')} x {m.get('height', '?')}, "
              f"{m.get('spp', '?')} samples per pixel.", ""]
-    name = _copy(ctx, e.path / "contact_sheet.png", "scene.png")
+    name = _copy(ctx, e.path / "contact_sheet.png", f"scene{_suffix(e)}.png")
     if name:
         lines += ["![the scene's views and its sensor](scene.png)", ""]
     return lines
