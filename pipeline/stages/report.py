@@ -51,6 +51,8 @@ def run(ctx, p: Params) -> None:
         lines += _success_grid(by_kind["execute"], summary)
     if len(by_kind.get("depth", [])) > 1:
         lines += _depth_grid(by_kind["depth"], summary)
+    if len(by_kind.get("train", [])) > 1:
+        lines += _train_grid(by_kind["train"], summary)
     for kind, section in (("execute", _execute), ("depth", _depth), ("train", _train), ("grasp", _grasps),
                           ("calibrate", _calibrate), ("scene", _scene)):
         for e in by_kind.get(kind, []):
@@ -201,6 +203,21 @@ def _depth_grid(entries: list[Entry], summary: dict) -> list[str]:
     return (["## Depth on the glass, per instance and method", ""]
             + _table(["instance", "method", "mean error", "median error", "holes", "sees through",
                       "false surface", "all pixels: median error"], rows))
+
+
+def _train_grid(entries: list[Entry], summary: dict) -> list[str]:
+    """One row per NeRF: held-out and training PSNR, opaque depth error, training time."""
+    rows = []
+    for e in entries:
+        m = e.metrics
+        label = ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
+        rows.append([label, f"{m['psnr_test']:.2f} dB" if "psnr_test" in m else None,
+                     f"{m['psnr_train']:.2f} dB" if "psnr_train" in m else None,
+                     _mm(m.get("expected_depth_error_opaque_median_mm")),
+                     f"{m['seconds_training']:.0f} s" if "seconds_training" in m else None])
+    summary["train_grid"] = {r[0]: {"psnr_test": r[1], "psnr_train": r[2]} for r in rows}
+    return (["## The NeRFs, per instance", ""]
+            + _table(["instance", "held-out PSNR", "training PSNR", "opaque depth error", "training time"], rows))
 
 
 def _fraction(m: dict | None) -> str:
