@@ -142,7 +142,8 @@ def load(path: str | Path) -> Graph:
         if not isinstance(table, dict):
             raise where.error(name, None, f"expected a table, got {P.describe(table)}")
 
-    matrix_keys = {n: set(t["matrix"]) if isinstance(t.get("matrix"), dict) else set() for n, t in tables.items()}
+    matrix_keys = {n: set(_flatten(t["matrix"])) if isinstance(t.get("matrix"), dict) else set()
+                   for n, t in tables.items()}
     specs = {name: _read_table(name, table, where, matrix_keys) for name, table in tables.items()}
     order = _dependency_order(specs, where)
     stages: dict[str, Stage] = {}
@@ -280,10 +281,12 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
     matrix = table.get("matrix", {})
     if not isinstance(matrix, dict):
         raise where.error(name, "matrix", f"expected a table of arrays, got {P.describe(matrix)}")
+    matrix = _flatten(matrix)  # { cameras.grid_n = [...] } sweeps a nested parameter
     for key, values in matrix.items():
-        if key not in fields:
-            raise where.error(name, f"matrix.{key}", f"not a parameter of kind {kind!r}" + P.did_you_mean(key, fields))
-        if key in table:
+        head = key.split(".")[0]
+        if head not in fields:
+            raise where.error(name, f"matrix.{key}", f"not a parameter of kind {kind!r}" + P.did_you_mean(head, fields))
+        if _nested_get(table, key) is not None:
             raise where.error(name, f"matrix.{key}", "is also set as a plain parameter; set it in one place")
         if not isinstance(values, list) or not values:
             raise where.error(name, f"matrix.{key}", f"expected a non-empty array, got {P.describe(values)}")
@@ -353,7 +356,7 @@ def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], r
         labels = {**fe_labels, **own}
         name = spec.name + ("@" + ",".join(f"{k}={_label(v)}" for k, v in labels.items()) if labels else "")
         try:
-            params = P.build(spec.module.Params, {**spec.params, **own}, root)
+            params = P.build(spec.module.Params, _with_values(spec.params, own), root)
         except P.ParamError as e:
             key = e.key if e.key not in own else f"matrix.{e.key}"
             raise where.error(spec.name, key, e.message + (f" (in instance {name})" if labels else "")) from None
@@ -383,6 +386,39 @@ def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], r
             slots.append(InputSlot(ref, tuple(instances)))
         yield Stage(name=name, base=spec.name, kind=spec.kind, module=spec.module, params=params,
                     params_json=P.to_json(params, root), inputs=slots, labels=labels)
+
+
+def _flatten(matrix: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{'cameras': {'grid_n': [2, 3]}} -> {'cameras.grid_n': [2, 3]} (TOML's dotted keys nest)."""
+    out = {}
+    for key, value in matrix.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _nested_get(table: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        if not isinstance(table, dict) or part not in table:
+            return None
+        table = table[part]
+    return table
+
+
+def _with_values(params: dict[str, Any], values: dict[str, Any]) -> dict[str, Any]:
+    """A copy of a table's parameters with matrix values set, dotted keys into nested tables."""
+    out = dict(params)
+    for dotted, value in values.items():
+        *path, last = dotted.split(".")
+        node = out
+        for part in path:
+            child = node.get(part)
+            node[part] = dict(child) if isinstance(child, dict) else {}
+            node = node[part]
+        node[last] = value
+    return out
 
 
 def _label(value: Any) -> str:

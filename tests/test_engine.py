@@ -325,3 +325,33 @@ def test_manifest_records_the_key_components(project):
     assert set(comps["code"]) == {"kinds/counter.py", "kinds/helper.py", "kinds/__init__.py"}
     assert set(comps["versions"]) == {"numpy", "taichi", "warp-lang", "pybullet", "rerun-sdk"}
     assert list(comps["inputs"]) == ["a"] and man["files"]["value.txt"][0] == 2
+
+
+def test_matrix_sweeps_a_nested_parameter(project):
+    """TOML's dotted keys nest: `matrix = { cameras.grid_n = [2, 3] }` sweeps the scene's
+    [cameras] grid_n, keeping the table's other camera settings."""
+    from pipeline import graph
+
+    project.stages("""
+[pipeline]
+name = "t"
+
+[stages.scene]
+kind = "scene"
+matrix = { cameras.grid_n = [2, 3] }
+[stages.scene.cameras]
+rig = "grid"
+width = 64
+""")
+    g = graph.load(project.root / "stages.toml")
+    instances = g.stages
+    assert set(instances) == {"scene@cameras.grid_n=2", "scene@cameras.grid_n=3"}
+    cams = instances["scene@cameras.grid_n=3"].params.cameras
+    assert (cams.grid_n, cams.rig, cams.width) == (3, "grid", 64)
+    project.stages(project.root.joinpath("stages.toml").read_text().replace("width = 64", "width = 64\ngrid_n = 4"))
+    code, _, err = project.cli("dag")
+    assert code == 2 and "matrix.cameras.grid_n" in err and "set it in one place" in err
+    project.stages(project.root.joinpath("stages.toml").read_text().replace("grid_n = 4\n", "")
+                   .replace("cameras.grid_n = [2, 3]", "cameras.grid_m = [2, 3]"))
+    code, _, err = project.cli("dag")
+    assert code == 2 and "grid_m" in err
