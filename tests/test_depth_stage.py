@@ -49,7 +49,7 @@ OWN_CAMERA = """
 [stages.side]
 kind = "depth"
 inputs = ["train"]
-model = "checkpoints/model_00100.npz"
+checkpoint = 100
 methods = ["threshold"]
 [stages.side.camera]
 width = 40
@@ -115,13 +115,16 @@ def test_depth_stage_writes_every_method_and_scores_it(project):
     assert not (side / "vanilla.npy").exists()
     metrics = json.loads((side / "metrics.json").read_text())
     assert metrics["ground_truth"] is None and "mean_abs_error_mm_all" not in metrics["methods"]["threshold"]
+    assert metrics["model"] == "checkpoints/model_00100.npz"
 
 
 def test_bad_depth_settings_are_refused_by_name(project):
     project.stages(STAGES.replace("iterations = 300", "iterations = 20"))
     assert project.cli("run", "--rerun", "off", "--until", "train")[0] == 0
     for extra, message in (('methods = ["expected"]', "methods"), ("step = 0.005", "step = 0.005"),
-                           ("threshold = -1.0", "threshold = -1.0"), ('model = "nope.npz"', "no input holds nope.npz")):
+                           ("threshold = -1.0", "threshold = -1.0"), ('model = "nope.npz"', "no input holds nope.npz"),
+                           ("checkpoint = 7", "checkpoints/model_00007.npz (inputs: train, scene); its train stage "
+                                              "saves it only if `checkpoints` lists that iteration")):
         project.stages(STAGES.replace("iterations = 300", "iterations = 20") + extra + "\n")
         code, _, err = project.cli("run", "--rerun", "off")
         assert code == 1 and "Traceback" not in err, err

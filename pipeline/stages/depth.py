@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+import zipfile
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,9 @@ class RenderCamera:
 class Params:
     model: str = "model.npz"
     """The model in the train stage's folder (or e.g. checkpoints/model_01000.npz)."""
+    checkpoint: int = 0
+    """A training checkpoint's iteration, in place of `model` (0: `model`): reads
+    checkpoints/model_NNNNN.npz, so a matrix can sweep training time."""
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     """Depths to render: vanilla, threshold, median."""
     threshold: float = 15.0
@@ -85,10 +89,14 @@ def run(ctx, p: Params) -> None:
         raise UserError("depth: camera eye and target are the same point")
     camera = Camera(c.width, c.height, c.fx, c.fy, c.cx, c.cy, look_at(c.eye, c.target))
 
+    if p.checkpoint < 0:
+        raise UserError(f"depth: checkpoint = {p.checkpoint}; expected an iteration (0: the final model)")
+    if p.checkpoint:
+        p = replace(p, model=f"checkpoints/model_{p.checkpoint:05d}.npz")
     model_file, scene = _find_inputs(ctx, p)
     try:
         model = DensityModel.load(model_file)
-    except (ModelError, OSError, ValueError, KeyError) as e:
+    except (ModelError, OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise UserError(f"depth: {model_file} is not a usable NeRF model ({e})") from None
     arch = init_taichi(ctx.device, ctx.seed, "depth")
     started = time.perf_counter()
@@ -135,8 +143,9 @@ def _find_inputs(ctx, p: Params) -> tuple[Path, Path | None]:
         elif (folder / "gt" / "scene.json").is_file() and scene is None:
             scene = folder
     if model is None:
-        raise UserError(f"depth: no input holds {p.model} (inputs: {', '.join(ctx.input_names) or 'none'}); "
-                        "list a train stage in `inputs`")
+        hint = ("; its train stage saves it only if `checkpoints` lists that iteration" if p.checkpoint
+                else "; list a train stage in `inputs`")
+        raise UserError(f"depth: no input holds {p.model} (inputs: {', '.join(ctx.input_names) or 'none'})" + hint)
     return model, scene
 
 
