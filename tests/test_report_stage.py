@@ -107,6 +107,10 @@ inputs = ["execute", "depth"]
                     "success_threshold-150.0.png"):
         assert f"]({picture})" in text and (art / picture).is_file(), picture
     assert set(json.loads((art / "metrics.json").read_text())["grid"]) == {"threshold=15.0", "threshold=150.0"}
+    # m is a number: success against it, if any grasp was tried
+    tried = any(json.loads((project.root / "outputs" / "t" / f"execute@threshold={m}" / "summary.json").read_text())
+                ["methods"][f"grasp@threshold={m}"]["trials"] for m in ("15.0", "150.0"))
+    assert ("](success_sweep.png)" in text) == tried and (art / "success_sweep.png").is_file() == tried
 
 
 def test_train_grid_has_a_row_per_nerf(tmp_path):

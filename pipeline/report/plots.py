@@ -21,10 +21,10 @@ def success_bars(path: Path, methods: list[str], lifted: list[int], trials: list
     """Lifted / trials per method as bars (a method with no trial shows as 0 with 'no grasp')."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(1.4 * len(methods) + 2, 3.2), dpi=120)
-    rates = [100.0 * l / t if t else 0.0 for l, t in zip(lifted, trials)]
+    rates = [100.0 * n / t if t else 0.0 for n, t in zip(lifted, trials)]
     bars = ax.bar(methods, rates, color=["#2a9d8f" if t else "#bbbbbb" for t in trials])
-    for bar, l, t in zip(bars, lifted, trials):
-        ax.text(bar.get_x() + bar.get_width() / 2, bar.get_height() + 2, f"{l}/{t}" if t else "no grasp",
+    for bar, n, t in zip(bars, lifted, trials):
+        ax.text(bar.get_x() + bar.get_width() / 2, bar.get_height() + 2, f"{n}/{t}" if t else "no grasp",
                 ha="center", va="bottom", fontsize=9)
     ax.set_ylim(0, 115)
     ax.set_ylabel("grasps lifted (%)")
@@ -69,6 +69,24 @@ def loss_curve(path: Path, curve: list[list[float]]) -> None:
                                                    lambda p: 10 ** (-p / 10)))
     right.set_ylabel("PSNR (dB)")
     ax.spines[["top"]].set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def sweep_lines(path: Path, x_name: str, series: dict[str, list[tuple[float, float]]], y_label: str) -> None:
+    """One line per series of (x, y) points against a swept parameter (y in [0, 1], shown in %)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 3.4), dpi=120)
+    for name, points in series.items():
+        xs, ys = zip(*sorted(points))
+        ax.plot(xs, [100 * y for y in ys], marker="o", lw=1.5, label=name)
+    ax.set_xlabel(x_name)
+    ax.set_ylabel(y_label)
+    ax.set_ylim(-5, 105)
+    if len(series) > 1:
+        ax.legend(fontsize=8, frameon=False)
+    ax.spines[["top", "right"]].set_visible(False)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -48,7 +48,7 @@ def run(ctx, p: Params) -> None:
     for e in entries:
         by_kind.setdefault(e.kind, []).append(e)
     if len(by_kind.get("execute", [])) > 1:
-        lines += _success_grid(by_kind["execute"], summary)
+        lines += _success_grid(ctx, by_kind["execute"], summary)
     if len(by_kind.get("depth", [])) > 1:
         lines += _depth_grid(by_kind["depth"], summary)
     if len(by_kind.get("train", [])) > 1:
@@ -159,7 +159,7 @@ def _execute(ctx, e: Entry, summary: dict) -> list[str]:
     return lines
 
 
-def _success_grid(entries: list[Entry], summary: dict) -> list[str]:
+def _success_grid(ctx, entries: list[Entry], summary: dict) -> list[str]:
     """One row per trials stage (a sweep's instance: an object, a threshold), one column per
     method: lifted / trials, as the paper's Table 1."""
     rows, columns, grid = [], [], {}
@@ -178,8 +178,35 @@ def _success_grid(entries: list[Entry], summary: dict) -> list[str]:
         cells = [grid[r, c] for r in rows if (r, c) in grid]
         totals.append(f"{sum(m.get('lifted', 0) for m in cells)}/{sum(m.get('trials', 0) for m in cells)}")
     summary["grid"] = {row: {c: _fraction(grid[row, c]) for c in columns if (row, c) in grid} for row in rows}
-    return (["## Grasps lifted, per instance and depth method", ""]
-            + _table(["instance"] + columns, table + [totals]) + [f"The paper: {PAPER}", ""])
+    lines = (["## Grasps lifted, per instance and depth method", ""]
+             + _table(["instance"] + columns, table + [totals]) + [f"The paper: {PAPER}", ""])
+    return lines + _sweep_plot(ctx, entries, columns)
+
+
+def _sweep_plot(ctx, entries: list[Entry], columns: list[str]) -> list[str]:
+    """Success against a numeric swept parameter (training checkpoint, m, grid size), a line per
+    method and other swept value; nothing when no parameter is numeric."""
+    from pipeline.report.plots import sweep_lines
+
+    labels = [e.manifest.get("labels", {}) for e in entries]
+    numeric = [k for k in labels[0] if all(isinstance(lab.get(k), (int, float)) and not isinstance(lab.get(k), bool)
+                                           for lab in labels)]
+    if not numeric:
+        return []
+    x = max(numeric, key=lambda k: len({lab[k] for lab in labels}))
+    series: dict[str, list[tuple[float, float]]] = {}
+    for e, lab in zip(entries, labels):
+        others = ", ".join(f"{k}={v}" for k, v in lab.items() if k != x)
+        for method, m in _read_json(e.path / "summary.json").get("methods", {}).items():
+            if m.get("trials"):
+                col = method.split("@")[0].removeprefix("grasp_")
+                name = col + (f" ({others})" if others else "")
+                series.setdefault(name, []).append((lab[x], m["lifted"] / m["trials"]))
+    if not series:
+        return []
+    sweep_lines(ctx.out / "success_sweep.png", x, series, "grasps lifted (%)")
+    _show(ctx, "success_sweep.png")
+    return [f"![grasp success against {x}](success_sweep.png)", ""]
 
 
 def _depth_grid(entries: list[Entry], summary: dict) -> list[str]:
