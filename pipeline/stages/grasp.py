@@ -33,6 +33,9 @@ class Params:
     mask: str = ""
     """Optional segmentation image in the input's folder, or an absolute path (nonzero = an
     object); grasps then start on its edges only."""
+    speckle_px: int = 150
+    """Patches of depth of at most this many pixels that stand more than 1 cm apart from all
+    around them (a NeRF's floaters) are removed before planning (0: keep them)."""
     policy: Literal["cem", "rank"] = "cem"
     """cem: Dex-Net 4.0's cross-entropy method (`[cem]`), which refines sampled seeds and ranks
     its last set; rank: sample `candidates` grasps and rank them all."""
@@ -87,6 +90,13 @@ def run(ctx, p: Params) -> None:
             raise UserError(f"grasp: mask {p.mask!r} is missing or not {camera.width} x {camera.height}")
         mask = (m if m.ndim == 2 else m[..., 0]) > 0
 
+    from pipeline.grasp.speckles import remove_speckles
+
+    if p.speckle_px < 0:
+        raise UserError(f"grasp: speckle_px = {p.speckle_px}; expected a pixel count (0: keep every patch)")
+    depth, speckles = remove_speckles(depth, p.speckle_px)
+    if not np.isfinite(depth).any():
+        raise UserError(f"grasp: depth {depth_file.name} holds nothing but speckles of at most {p.speckle_px} pixels")
     device = "cpu" if ctx.device in ("cpu", "auto") else ctx.device
     t = time.perf_counter()
     planned = plan_grasps(depth, camera, p.candidates, ctx.rng(), p.sampler, p.quality, p.collision, mask, device,
@@ -103,7 +113,7 @@ def run(ctx, p: Params) -> None:
     ctx.timings["planning"] = seconds
     ctx.write_metrics({
         "policy": p.policy, "candidates": len(grasps), "collision_free": len(free),
-        "with_contacts": int(planned.found.sum()),
+        "with_contacts": int(planned.found.sum()), "speckle_pixels_removed": speckles,
         "best_quality": best["quality"] if best else None,
         "best_collision_free": best["collision_free"] if best else None,
         "best_robust_ferrari_canny": best["metrics"]["robust_ferrari_canny"] if best else None,
