@@ -102,9 +102,13 @@ def run(ctx, p: Params) -> None:
     started = time.perf_counter()
     renderer = DepthRenderer(model, cfg)
     ctx.timings["occupancy grid"] = time.perf_counter() - started
-    renderer.render(camera)  # compiles (or loads from Taichi's cache); the timed render follows
+    # The camera is placed in metres; the field lives in its own world units.
+    pose = camera.c2w.copy()
+    pose[:3, 3] /= model.metres_per_unit
+    in_units = camera.with_pose(pose)
+    renderer.render(in_units)  # compiles (or loads from Taichi's cache); the timed render follows
     started = time.perf_counter()
-    rendered = renderer.render(camera)
+    rendered = renderer.render(in_units)
     ctx.timings["render (all methods, one image)"] = time.perf_counter() - started
 
     depths = {m: rendered[m].astype(np.float32) for m in p.methods}
