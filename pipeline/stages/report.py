@@ -27,6 +27,8 @@ PAPER = ("Dex-NeRF (Ichnowski et al., CoRL 2021), Table 1, six transparent objec
 class Params:
     title: str = "Dex-NeRF pipeline report"
     """The report's heading."""
+    paper: str = ""
+    """What the paper found for this experiment, stated beside our numbers (unset: its Table 1)."""
 
 
 @dataclass
@@ -43,7 +45,7 @@ def run(ctx, p: Params) -> None:
     if not entries:
         raise UserError("report: needs input stages to report on (list them in `inputs`)")
     lines = [f"# {p.title}", ""]
-    summary: dict[str, Any] = {}
+    summary: dict[str, Any] = {"paper": p.paper or PAPER}
     by_kind: dict[str, list[Entry]] = {}
     for e in entries:
         by_kind.setdefault(e.kind, []).append(e)
@@ -152,8 +154,9 @@ def _execute(ctx, e: Entry, summary: dict) -> list[str]:
     if objects:
         rows = [[obj] + [_fraction(methods[m].get("per_object", {}).get(obj)) for m in methods] for obj in objects]
         lines += ["Per object (lifted / trials on it):", ""] + _table(["object"] + list(methods), rows)
-    lines += [f"Success: {doc.get('success', 'the object was lifted')}.", "", f"The paper: {PAPER}", ""]
-    lines += _agreement(methods)
+    lines += [f"Success: {doc.get('success', 'the object was lifted')}.", "", f"The paper: {summary['paper']}", ""]
+    if summary["paper"] == PAPER:  # Table 1's comparison; an experiment states its own figure
+        lines += _agreement(methods)
     summary["success_rate"] = {k: m.get("success_rate") for k, m in methods.items()}
     summary["lifted"] = {k: f"{m.get('lifted', 0)}/{m.get('trials', 0)}" for k, m in methods.items()}
     return lines
@@ -179,7 +182,7 @@ def _success_grid(ctx, entries: list[Entry], summary: dict) -> list[str]:
         totals.append(f"{sum(m.get('lifted', 0) for m in cells)}/{sum(m.get('trials', 0) for m in cells)}")
     summary["grid"] = {row: {c: _fraction(grid[row, c]) for c in columns if (row, c) in grid} for row in rows}
     lines = (["## Grasps lifted, per instance and depth method", ""]
-             + _table(["instance"] + columns, table + [totals]) + [f"The paper: {PAPER}", ""])
+             + _table(["instance"] + columns, table + [totals]) + [f"The paper: {summary['paper']}", ""])
     return lines + _sweep_plot(ctx, entries, columns)
 
 
