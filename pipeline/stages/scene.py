@@ -109,6 +109,10 @@ class Params:
     object: str = ""
     """One library object by name in place of `objects` (with its defaults), so that a matrix
     can sweep objects: `matrix = { object = ["wineglass", "flask"] }`."""
+    layout_seed: int | None = None
+    """Seed of the objects' placement and drop. Unset: from the pipeline seed and the stage's
+    name, so each instance of a sweep drops its own way; set it to keep one arrangement across a
+    sweep (one light against an array, camera grids)."""
     layout: Literal["singulated", "clutter"] = "clutter"
     """singulated: apart from each other (one object: at the centre); clutter: dropped together."""
     lights: Literal["single", "array"] = "array"
@@ -161,7 +165,7 @@ def run(ctx, p: Params) -> None:
     from pipeline.scenes.renderer import SceneRenderer, SensorModel, srgb8
 
     _check(p)
-    rng = ctx.rng()
+    rng = ctx.rng() if p.layout_seed is None else np.random.default_rng([ctx.seed, p.layout_seed])
     objects = _build_objects(ctx, p, rng)
     board = B.make_board(half=p.board_half, marker=p.board_marker)
     panels = (L.single(p.light_height, radiance=p.light_radiance) if p.lights == "single"
