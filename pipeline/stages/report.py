@@ -219,13 +219,15 @@ def _depth_grid(entries: list[Entry], summary: dict) -> list[str]:
     for e in entries:
         label = ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
         for method, m in e.metrics.get("methods", {}).items():
-            if method == "sensor" and rows and any(r[1] == "sensor" for r in rows):
-                continue  # the same sensor depth in every instance: once is enough
-            if "mean_abs_error_mm_transparent" in m:
-                rows.append([label, method, _mm(m["mean_abs_error_mm_transparent"]),
-                             _mm(m["median_abs_error_mm_transparent"]), _pct(m["hole_fraction_transparent"]),
-                             _pct(m["see_through_fraction_transparent"]), _pct(m["false_surface_fraction_transparent"]),
-                             _mm(m["median_abs_error_mm_all"])])
+            if "mean_abs_error_mm_transparent" not in m:
+                continue
+            row = [label, method, _mm(m["mean_abs_error_mm_transparent"]),
+                   _mm(m["median_abs_error_mm_transparent"]), _pct(m["hole_fraction_transparent"]),
+                   _pct(m["see_through_fraction_transparent"]), _pct(m["false_surface_fraction_transparent"]),
+                   _mm(m["median_abs_error_mm_all"])]
+            if method == "sensor" and any(r[1:] == row[1:] for r in rows):
+                continue  # the same sensor depth in another instance (a sweep of m): once is enough
+            rows.append(row)
     if not rows:
         return []
     summary["depth_grid"] = [dict(zip(["instance", "method", "mean", "median", "holes", "see_through",
