@@ -23,9 +23,6 @@ from kernels.nerf import depth as kernels
 from pipeline.cameras import Camera
 from pipeline.nerf.field import FieldConfig
 
-METHODS = ("vanilla", "median", "threshold")
-
-
 @dataclass
 class DepthConfig:
     threshold: float = 15.0

@@ -106,10 +106,10 @@ def run(ctx, p: Params) -> None:
     pose = camera.c2w.copy()
     pose[:3, 3] /= model.metres_per_unit
     in_units = camera.with_pose(pose)
-    renderer.render(in_units)  # compiles (or loads from Taichi's cache); the timed render follows
     started = time.perf_counter()
     rendered = renderer.render(in_units)
-    ctx.timings["render (all methods, one image)"] = time.perf_counter() - started
+    # Compile (or Taichi's cache) included; benchmarks/depth_render.py times the warm kernel.
+    ctx.timings["render (all methods, one image, compile included)"] = time.perf_counter() - started
 
     depths = {m: rendered[m].astype(np.float32) for m in p.methods}
     truth = _scene_truth(scene, camera) if scene is not None else None

@@ -142,7 +142,7 @@ def _execute(ctx, e: Entry, summary: dict) -> list[str]:
         o = m.get("outcomes", {})
         rows.append([method, _fraction(m) if m.get("trials") else "no grasp", _pct(m.get("success_rate")),
                      m.get("grasps_planned"), ", ".join(f"{k} {v}" for k, v in o.items() if v) or "no trial"])
-        names.append(method.removeprefix("grasp_"))
+        names.append(_column(method))
         lifted.append(int(m.get("lifted", 0)))
         trials.append(int(m.get("trials", 0)))
     lines += _table(["method", "lifted", "success", "grasps planned", "outcomes"], rows)
@@ -158,7 +158,7 @@ def _execute(ctx, e: Entry, summary: dict) -> list[str]:
     if summary["paper"] == PAPER:  # Table 1's comparison; an experiment states its own figure
         lines += _agreement(methods)
     summary["success_rate"] = {k: m.get("success_rate") for k, m in methods.items()}
-    summary["lifted"] = {k: f"{m.get('lifted', 0)}/{m.get('trials', 0)}" for k, m in methods.items()}
+    summary["lifted"] = {k: _fraction(m) for k, m in methods.items()}
     return lines
 
 
@@ -167,10 +167,10 @@ def _success_grid(ctx, entries: list[Entry], summary: dict) -> list[str]:
     method: lifted / trials, as the paper's Table 1."""
     rows, columns, grid = [], [], {}
     for e in entries:
-        row = ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
+        row = _instance(e)
         rows.append(row)
         for method, m in _read_json(e.path / "summary.json").get("methods", {}).items():
-            col = method.split("@")[0].removeprefix("grasp_")
+            col = _column(method)
             if col not in columns:
                 columns.append(col)
             grid[row, col] = m
@@ -183,12 +183,13 @@ def _success_grid(ctx, entries: list[Entry], summary: dict) -> list[str]:
     summary["grid"] = {row: {c: _fraction(grid[row, c]) for c in columns if (row, c) in grid} for row in rows}
     lines = (["## Grasps lifted, per instance and depth method", ""]
              + _table(["instance"] + columns, table + [totals]) + [f"The paper: {summary['paper']}", ""])
-    return lines + _sweep_plot(ctx, entries, columns)
+    return lines + _sweep_plot(ctx, entries, grid)
 
 
-def _sweep_plot(ctx, entries: list[Entry], columns: list[str]) -> list[str]:
+def _sweep_plot(ctx, entries: list[Entry], grid: dict[tuple[str, str], dict]) -> list[str]:
     """Success against a numeric swept parameter (training checkpoint, m, grid size), a line per
-    method and other swept value; nothing when no parameter is numeric."""
+    method and other swept value; nothing when no parameter is numeric. `grid`: (instance,
+    method column) -> that method's summary."""
     from pipeline.report.plots import sweep_lines
 
     labels = [e.manifest.get("labels", {}) for e in entries]
@@ -200,9 +201,8 @@ def _sweep_plot(ctx, entries: list[Entry], columns: list[str]) -> list[str]:
     series: dict[str, list[tuple[float, float]]] = {}
     for e, lab in zip(entries, labels):
         others = ", ".join(f"{k}={v}" for k, v in lab.items() if k != x)
-        for method, m in _read_json(e.path / "summary.json").get("methods", {}).items():
-            if m.get("trials"):
-                col = method.split("@")[0].removeprefix("grasp_")
+        for (row, col), m in grid.items():
+            if row == _instance(e) and m.get("trials"):
                 name = col + (f" ({others})" if others else "")
                 series.setdefault(name, []).append((lab[x], m["lifted"] / m["trials"]))
     if not series:
@@ -217,7 +217,7 @@ def _depth_grid(entries: list[Entry], summary: dict) -> list[str]:
     side by side)."""
     rows = []
     for e in entries:
-        label = ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
+        label = _instance(e)
         for method, m in e.metrics.get("methods", {}).items():
             if "mean_abs_error_mm_transparent" not in m:
                 continue
@@ -242,7 +242,7 @@ def _train_grid(entries: list[Entry], summary: dict) -> list[str]:
     rows = []
     for e in entries:
         m = e.metrics
-        label = ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
+        label = _instance(e)
         rows.append([label, f"{m['psnr_test']:.2f} dB" if "psnr_test" in m else None,
                      f"{m['psnr_train']:.2f} dB" if "psnr_train" in m else None,
                      _mm(m.get("expected_depth_error_opaque_median_mm")),
@@ -250,6 +250,16 @@ def _train_grid(entries: list[Entry], summary: dict) -> list[str]:
     summary["train_grid"] = {r[0]: {"psnr_test": r[1], "psnr_train": r[2]} for r in rows}
     return (["## The NeRFs, per instance", ""]
             + _table(["instance", "held-out PSNR", "training PSNR", "opaque depth error", "training time"], rows))
+
+
+def _instance(e: Entry) -> str:
+    """A sweep instance's row name: its matrix values ('object=flask'), else its stage name."""
+    return ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
+
+
+def _column(method: str) -> str:
+    """A method's column: its grasp stage's table name without 'grasp_' ('threshold')."""
+    return method.split("@")[0].removeprefix("grasp_")
 
 
 def _fraction(m: dict | None) -> str:
@@ -271,12 +281,11 @@ def _agreement(methods: dict) -> list[str]:
     if n_thr:
         verdict = "agrees with" if thr >= 0.9 else "falls short of"
         out.append(f"- Threshold depth: {_pct(thr)} of {n_thr} trials, which {verdict} the paper's 90-100 %.")
-    if sensor is not None or n_sensor == 0:
-        if any("sensor" in k for k in methods):
-            said = ("no grasp could be planned on it (its depth has no surface on the glass)" if n_sensor == 0
-                    else f"{_pct(sensor)} of {n_sensor} trials")
-            agree = "agrees with" if (n_sensor == 0 or (sensor or 0) <= 0.1) else "differs from"
-            out.append(f"- Sensor depth: {said}, which {agree} the paper's 0 % for the PhoXi.")
+    if any("sensor" in k for k in methods):
+        said = ("no grasp could be planned on it (its depth has no surface on the glass)" if n_sensor == 0
+                else f"{_pct(sensor)} of {n_sensor} trials")
+        agree = "agrees with" if (n_sensor == 0 or (sensor or 0) <= 0.1) else "differs from"
+        out.append(f"- Sensor depth: {said}, which {agree} the paper's 0 % for the PhoXi.")
     if n_van:
         out.append(f"- Vanilla NeRF depth: {_pct(vanilla)} of {n_van} trials (the paper shows its depth maps, "
                    "not its grasps: no number to compare).")
