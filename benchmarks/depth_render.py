@@ -21,6 +21,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
+def num(x: float | None, spec: str = ".3f") -> str:
+    """A score for a printed table: '-' where it is None (no pixel to score)."""
+    return "-" if x is None else format(x, spec)
+
+
 def time_depth(model, camera, truth: dict | None = None, repeats: int = 20, threshold: float = 15.0) -> dict:
     """Print and return the timings (seconds) and, with `truth` ({'first', 'opaque'}), the scores."""
     import taichi as ti
@@ -58,11 +63,11 @@ def time_depth(model, camera, truth: dict | None = None, repeats: int = 20, thre
         for method in ("vanilla", "threshold", "median"):
             e = depth_errors(out[method], truth["first"], truth["opaque"])
             res[method] = e
-            print(f"  {method:9s} transparent: MAE {e['mean_abs_error_mm_transparent']:7.1f} mm, median "
-                  f"{e['median_abs_error_mm_transparent']:6.1f} mm, holes {e['hole_fraction_transparent']:.3f}, "
-                  f"see-through {e['see_through_fraction_transparent']:.3f}, false surfaces "
-                  f"{e['false_surface_fraction_transparent']:.3f} | all: median {e['median_abs_error_mm_all']:.2f} mm",
-                  flush=True)
+            print(f"  {method:9s} transparent: MAE {num(e['mean_abs_error_mm_transparent'], '7.1f')} mm, median "
+                  f"{num(e['median_abs_error_mm_transparent'], '6.1f')} mm, holes "
+                  f"{num(e['hole_fraction_transparent'])}, see-through {num(e['see_through_fraction_transparent'])}, "
+                  f"false surfaces {num(e['false_surface_fraction_transparent'])} | all: median "
+                  f"{num(e['median_abs_error_mm_all'], '.2f')} mm", flush=True)
     return res
 
 

@@ -11,11 +11,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from depth_render import num, time_depth  # noqa: E402  (benchmarks/ is the script's own folder)
 
 
 def main() -> None:
@@ -41,6 +43,10 @@ def main() -> None:
     ap.add_argument("--train-views", type=int, default=3, help="training views scored at the end (fit against generalisation)")
     ap.add_argument("--depth-repeats", type=int, default=20, help="timed depth renders after training")
     ap.add_argument("--save", help="write the final test renders (rgb, depth, opacity) to this .npz")
+    ap.add_argument("--depth-at", type=float, nargs="*", default=[],
+                    help="seconds of training at which to render the sensor camera's depth (needs the dataset's "
+                         "sensor camera) into --depth-dir/depth_<S>s_<method>.npy, for the grasp stage on the CPU")
+    ap.add_argument("--depth-dir", default=".", help="folder for the --depth-at depth maps")
     args = ap.parse_args()
 
     import taichi as ti
@@ -86,6 +92,31 @@ def main() -> None:
             errors.append(opaque_depth_errors(z, opacity, d["test_depth_first"][k], d["test_depth_opaque"][k]))
         return float(np.mean(psnrs)), float(1000 * np.median(np.concatenate(errors)))
 
+    snapshots = sorted(args.depth_at)
+
+    def snapshot(seconds: float) -> None:  # the threshold and vanilla depth of the field as trained so far
+        import json
+
+        from pipeline.cameras import Camera
+        from pipeline.nerf.depth_errors import depth_errors
+        from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer
+
+        state = trainer.state()
+        state["config"] = np.array(json.dumps({"field": asdict(fcfg), "metres_per_unit": 1.0}))
+        camera = Camera.from_json(json.loads(str(d["sensor_camera"])))
+        t = time.perf_counter()
+        out = DepthRenderer(DensityModel.from_state(state), DepthConfig()).render(camera)
+        took = time.perf_counter() - t
+        folder = Path(args.depth_dir)
+        folder.mkdir(parents=True, exist_ok=True)
+        for method in ("threshold", "vanilla"):
+            np.save(folder / f"depth_{seconds:g}s_{method}.npy", out[method].astype(np.float32))
+            e = depth_errors(out[method], d["sensor_gt_depth"].astype(np.float32),
+                             d["sensor_gt_depth_opaque"].astype(np.float32))
+            print(f"  depth after {seconds:g} s ({steps} steps, rendered in {took:.2f} s): {method:9s} glass median "
+                  f"{num(e['median_abs_error_mm_transparent'])} mm, missing {num(e['missing_fraction_transparent'])}"
+                  f", false surfaces {num(e['false_surface_fraction_transparent'])}", flush=True)
+
     trained, steps, samples, next_eval = 0.0, 1, 0, args.eval_every
     step_times = []
     while trained < args.seconds and steps < args.iterations:
@@ -97,6 +128,8 @@ def main() -> None:
         steps += 1
         samples += n
         step_times.append(dt)
+        while snapshots and trained >= snapshots[0]:
+            snapshot(snapshots.pop(0))
         if trained >= next_eval:
             t = time.perf_counter()
             score, err = evaluate()
@@ -117,9 +150,6 @@ def main() -> None:
         print(f"training views {len(fit)}: PSNR {np.mean(fit):5.2f} dB (held-out {score:5.2f} dB)", flush=True)
     if "sensor_camera" in d:  # the depth camera's view of the trained field, timed and scored
         import json
-        from dataclasses import asdict
-
-        from depth_render import time_depth
 
         from pipeline.cameras import Camera
         from pipeline.nerf.depth_renderer import DensityModel
