@@ -116,10 +116,10 @@ inputs = ["execute", "depth"]
 def test_train_grid_has_a_row_per_nerf(tmp_path):
     from pipeline.stages.report import Entry, _train_grid
 
-    entries = [Entry(f"train@lights={k}", "train", tmp_path, {"psnr_test": v, "psnr_train": v + 1,
+    entries = [Entry(f"train@lights={k}", "train", tmp_path, {"psnr_test": v, "ssim_test": 0.9, "psnr_train": v + 1,
                      "expected_depth_error_opaque_median_mm": 0.4, "seconds_training": 250.0},
                      {"labels": {"lights": k}}) for k, v in (("single", 24.5), ("array", 26.75))]
     summary = {}
     text = "\n".join(_train_grid(entries, summary))
-    assert "| lights=single | 24.50 dB | 25.50 dB | 0.4 mm | 250 s |" in text
+    assert "| lights=single | 24.50 dB | 0.900 | 25.50 dB | 0.4 mm | 250 s |" in text
     assert "| lights=array | 26.75 dB |" in text and set(summary["train_grid"]) == {"lights=single", "lights=array"}

@@ -52,6 +52,7 @@ def test_train_learns_and_writes_model_and_metrics(project):
     first, last = np.mean([l for _, l in curve[:2]]), np.mean([l for _, l in curve[-3:]])
     assert last < 0.5 * first  # it learns
     assert metrics["psnr_test"] > 14 and len(metrics["psnr_test_per_view"]) == 2
+    assert 0.3 < metrics["ssim_test"] < 1 and len(metrics["ssim_test_per_view"]) == 2
     assert metrics["seconds_training"] > 0 and metrics["samples_per_second"] > 0
     assert np.isfinite(metrics["expected_depth_error_opaque_median_mm"])
     model = np.load(art / "model.npz")

@@ -47,7 +47,18 @@ class Detection:
 
 
 def make_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
+    """OpenCV's detector, tuned for small markers on a textured table: a wider range of adaptive
+    threshold windows, smaller markers accepted (DETECT_UPSAMPLE makes them twice as large) and more
+    border bits allowed wrong (the board's checker texture touches the markers' black border)."""
     params = cv2.aruco.DetectorParameters()
+    params.adaptiveThreshWinSizeMin = 3
+    params.adaptiveThreshWinSizeMax = 53
+    params.adaptiveThreshWinSizeStep = 4
+    params.minMarkerPerimeterRate = 0.01
+    params.polygonalApproxAccuracyRate = 0.05
+    params.perspectiveRemovePixelPerCell = 8
+    params.maxErroneousBitsInBorderRate = 0.5
+    params.errorCorrectionRate = 0.8
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = 3
     params.cornerRefinementMaxIterations = 50
@@ -55,15 +66,23 @@ def make_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
     return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
 
 
+DETECT_UPSAMPLE = 2
+"""Markers are found in the image enlarged this many times (cubic): at 320 x 240 a marker seen
+from above is some 40 pixels wide and its 4 x 4 bits are too few pixels each to be read
+reliably. Their corners are then refined by edge fitting in the original image."""
+
+
 def detect(gray: np.ndarray, board: BoardSpec, detector: cv2.aruco.ArucoDetector, refine: bool = True) -> Detection:
     """Markers of the board found in an 8-bit sRGB grayscale image (ids not on the board are
     ignored), their corners refined by edge fitting (see refine_edges)."""
-    corners, ids, _ = detector.detectMarkers(gray)
+    up = cv2.resize(gray, None, fx=DETECT_UPSAMPLE, fy=DETECT_UPSAMPLE, interpolation=cv2.INTER_CUBIC)
+    corners, ids, _ = detector.detectMarkers(up)
     img_pts, world_pts, mids = [], [], []
     if ids is not None:
         for c, i in zip(corners, ids.ravel()):
             if int(i) in board.corners:
-                img_pts.append(c.reshape(4, 2))
+                # pixel centres: (i + 0.5) / s - 0.5 in the original image
+                img_pts.append((c.reshape(4, 2) + 0.5) / DETECT_UPSAMPLE - 0.5)
                 world_pts.append(board.corners[int(i)])
                 mids += [int(i)] * 4
     if not img_pts:

@@ -184,10 +184,14 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
                                     torque_scaling=quality.torque_scaling)
         gr[rank] = Q.gravity_resistance(contacts, normals, com[rank], closing[j], model, quality.mass,
                                         quality.force_limit)[0]
-    # Within the top k, equal robust force closure (it saturates at 1 for many grasps) is broken
-    # by robust Ferrari-Canny; collision-free grasps stay ahead of colliding ones.
+    # Within the top k, collision-free grasps stay ahead of colliding ones, then grasps that hold
+    # the object against gravity (Dex-NeRF's grasp quality in simulation: wrench resistance to
+    # gravity) ahead of those that do not; equal robust force closure (it saturates at 1 for many
+    # grasps) is broken by robust Ferrari-Canny.
     if k:
-        head = np.lexsort((-np.nan_to_num(fc[:k], nan=-1.0), -rfc[order[:k]], coll.colliding[order[:k]]))
+        resists = np.nan_to_num(gr[:k], nan=0.0) > 0
+        head = np.lexsort((-np.nan_to_num(fc[:k], nan=-1.0), -rfc[order[:k]], ~resists,
+                           coll.colliding[order[:k]]))
         order[:k], com[:k], fc[:k], gr[:k] = order[:k][head], com[:k][head], fc[:k][head], gr[:k][head]
     clock("top_k_metrics")
     sel = (lambda a: a[order])

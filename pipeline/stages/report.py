@@ -244,12 +244,14 @@ def _train_grid(entries: list[Entry], summary: dict) -> list[str]:
         m = e.metrics
         label = _instance(e)
         rows.append([label, f"{m['psnr_test']:.2f} dB" if "psnr_test" in m else None,
+                     f"{m['ssim_test']:.3f}" if "ssim_test" in m else None,
                      f"{m['psnr_train']:.2f} dB" if "psnr_train" in m else None,
                      _mm(m.get("expected_depth_error_opaque_median_mm")),
                      f"{m['seconds_training']:.0f} s" if "seconds_training" in m else None])
-    summary["train_grid"] = {r[0]: {"psnr_test": r[1], "psnr_train": r[2]} for r in rows}
+    summary["train_grid"] = {r[0]: {"psnr_test": r[1], "ssim_test": r[2], "psnr_train": r[3]} for r in rows}
     return (["## The NeRFs, per instance", ""]
-            + _table(["instance", "held-out PSNR", "training PSNR", "opaque depth error", "training time"], rows))
+            + _table(["instance", "held-out PSNR", "held-out SSIM", "training PSNR", "opaque depth error",
+                      "training time"], rows))
 
 
 def _instance(e: Entry) -> str:
@@ -344,6 +346,7 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
     m = e.metrics
     lines = [f"## The NeRF (`{e.name}`)", ""]
     rows = [["held-out PSNR", f"{m['psnr_test']:.2f} dB" if "psnr_test" in m else None],
+            ["held-out SSIM", f"{m['ssim_test']:.3f}" if "ssim_test" in m else None],
             ["training PSNR (last steps)", f"{m['psnr_train']:.2f} dB" if "psnr_train" in m else None],
             ["expected depth on opaque surfaces, median error",
              _mm(m.get("expected_depth_error_opaque_median_mm"))],
@@ -357,6 +360,7 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
         _show(ctx, picture)
         lines += [f"![training loss]({picture})", ""]
     summary["psnr_test"] = m.get("psnr_test")
+    summary["ssim_test"] = m.get("ssim_test")
     return lines
 
 

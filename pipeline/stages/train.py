@@ -202,15 +202,15 @@ def _preview(ctx, trainer, test, cams, it: int) -> None:
 
 
 def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
-    """PSNR on held-out views, and expected-depth error on opaque surfaces when the views are a
+    """PSNR and SSIM on held-out views, and expected-depth error on opaque surfaces when the views are a
     synthetic scene's (gt/ beside the images, found through the images' hard links)."""
     import cv2
 
-    from pipeline.nerf.evaluation import expected_z_depth, opaque_depth_errors, psnr
+    from pipeline.nerf.evaluation import expected_z_depth, opaque_depth_errors, psnr, ssim
 
     out = ctx.out / "test"
     out.mkdir()
-    psnrs, depth_errors = [], []
+    psnrs, ssims, depth_errors = [], [], []
     gt = _ground_truth_index(data)
     chosen = range(len(cams)) if not limit else range(min(limit, len(cams)))
     for k in chosen:
@@ -221,6 +221,7 @@ def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
         if test.alpha is not None:  # cut-outs are scored on white, where the trainer renders them
             reference = reference * test.alpha[k][..., None] + (1.0 - test.alpha[k][..., None])
         psnrs.append(psnr(rgb, reference))
+        ssims.append(ssim(rgb, reference))
         rgb8 = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
         cv2.imwrite(str(out / f"{k:03d}.png"), rgb8[..., ::-1])
         ctx.log.set_time("test_view", k)
@@ -230,7 +231,8 @@ def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
             first, opaque = truth
             z = expected_z_depth(dist, opacity, intr, cam.width, cam.height)
             depth_errors.append(opaque_depth_errors(z, opacity, first, opaque))
-    metrics = {"psnr_test": float(np.mean(psnrs)), "psnr_test_per_view": psnrs}
+    metrics = {"psnr_test": float(np.mean(psnrs)), "psnr_test_per_view": psnrs,
+               "ssim_test": float(np.mean(ssims)), "ssim_test_per_view": ssims}
     e = np.concatenate(depth_errors) if depth_errors else np.zeros(0)
     if e.size:
         metrics["expected_depth_error_opaque_median_mm"] = float(1000 * np.median(e))
