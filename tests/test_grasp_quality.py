@@ -211,3 +211,15 @@ def test_robust_quality():
     held = robust_quality(gravity_resistance, CONTACTS, NORMALS, ORIGIN, CLOSING, model, np.random.default_rng(0),
                           samples=5, mass=0.1)
     assert held > 0
+
+
+def test_grasps_that_hold_against_gravity_rank_ahead_of_better_closures_that_do_not():
+    from pipeline.grasp.planner import rank_head
+
+    colliding = np.array([True, False, False, False, False])
+    gravity = np.array([1.0, 0.0, 0.5, 0.3, np.nan])  # nan: no contacts, no score
+    rfc = np.array([1.0, 1.0, 0.8, 0.8, np.nan])
+    fc = np.array([0.1, 0.01, 0.001, 0.002, np.nan])
+    # D and C hold (equal closure: Ferrari-Canny decides), B does not though its closure is best,
+    # E has no contacts, A collides whatever its scores.
+    assert rank_head(colliding, gravity, rfc, fc).tolist() == [3, 2, 1, 4, 0]

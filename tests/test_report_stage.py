@@ -4,6 +4,7 @@ trials -> report.md with its tables and pictures; a second run has nothing to do
 import json
 
 import cv2
+import pytest
 
 from test_depth_stage import STAGES as DEPTH_STAGES
 
@@ -123,3 +124,37 @@ def test_train_grid_has_a_row_per_nerf(tmp_path):
     text = "\n".join(_train_grid(entries, summary))
     assert "| lights=single | 24.50 dB | 0.900 | 25.50 dB | 0.4 mm | 250 s |" in text
     assert "| lights=array | 26.75 dB |" in text and set(summary["train_grid"]) == {"lights=single", "lights=array"}
+
+
+def test_success_grid_sets_the_papers_numbers_beside_ours_with_a_verdict_each(tmp_path):
+    from pipeline.stages.report import Entry, _success_grid
+
+    ours = {"bottle": {"threshold": (10, 10), "sensor": (0, 0)}, "lion": {"threshold": (7, 10), "sensor": (0, 0)}}
+    entries = []
+    for obj, methods in ours.items():
+        folder = tmp_path / obj
+        folder.mkdir()
+        (folder / "summary.json").write_text(json.dumps({"methods": {
+            f"grasp_{m}@object={obj}": {"lifted": a, "trials": b, "success_rate": a / b if b else None}
+            for m, (a, b) in methods.items()}}))
+        entries.append(Entry(f"execute@object={obj}", "execute", folder, {}, {"labels": {"object": obj}}))
+    paper = {"object=bottle": {"threshold": "10/10", "sensor": "0/10"},
+             "object=lion": {"threshold": "10/10", "sensor": "0/10"}}
+    summary = {"paper": "Table 1"}
+    text = "\n".join(_success_grid(None, entries, summary, paper))
+    assert "| instance | threshold | threshold (paper) | sensor | sensor (paper) |" in text
+    assert "| object=bottle | 10/10 | 10/10 | no grasp | 0/10 |" in text
+    assert "| all | 17/20 | 20/20 | 0/0 | 0/20 |" in text
+    assert "- object=lion, threshold: 7/10 against the paper's 10/10: does not agree." in text
+    assert "- object=bottle, sensor: no grasp against the paper's 0/10: agrees." in text
+    assert "3 of 4 agree." in text and summary["against_paper"]["object=lion, threshold"] is False
+
+
+def test_a_paper_number_that_is_not_a_fraction_is_refused(tmp_path):
+    from pipeline.errors import UserError
+    from pipeline.stages.report import _parse_fraction
+
+    assert _parse_fraction("9/10") == (9, 10)
+    for bad in ("90 %", "11/10", "3/0"):
+        with pytest.raises(UserError, match="paper_lifted"):
+            _parse_fraction(bad)

@@ -184,14 +184,8 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
                                     torque_scaling=quality.torque_scaling)
         gr[rank] = Q.gravity_resistance(contacts, normals, com[rank], closing[j], model, quality.mass,
                                         quality.force_limit)[0]
-    # Within the top k, collision-free grasps stay ahead of colliding ones, then grasps that hold
-    # the object against gravity (Dex-NeRF's grasp quality in simulation: wrench resistance to
-    # gravity) ahead of those that do not; equal robust force closure (it saturates at 1 for many
-    # grasps) is broken by robust Ferrari-Canny.
     if k:
-        resists = np.nan_to_num(gr[:k], nan=0.0) > 0
-        head = np.lexsort((-np.nan_to_num(fc[:k], nan=-1.0), -rfc[order[:k]], ~resists,
-                           coll.colliding[order[:k]]))
+        head = rank_head(coll.colliding[order[:k]], gr[:k], rfc[order[:k]], fc[:k])
         order[:k], com[:k], fc[:k], gr[:k] = order[:k][head], com[:k][head], fc[:k][head], gr[:k][head]
     clock("top_k_metrics")
     sel = (lambda a: a[order])
@@ -199,6 +193,15 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
                          sel(centre), sel(closing), sel(approach), sel(width), sel(c.p1), sel(c.p2), com,
                          sel(c.found), sel(rfc), fc, gr, sel(coll.colliding), sel(coll.table_hit),
                          sel(coll.point_hits))
+
+
+def rank_head(colliding: np.ndarray, gravity: np.ndarray, rfc: np.ndarray, fc: np.ndarray) -> np.ndarray:
+    """The order of the top k candidates: collision-free ahead of colliding, then those that hold
+    the object against gravity (Dex-NeRF's grasp quality in simulation: wrench resistance to
+    gravity) ahead of those that do not, then robust force closure, which saturates at 1 for many
+    grasps, with ties broken by robust Ferrari-Canny. NaN scores (no contacts) count as the worst."""
+    resists = np.nan_to_num(gravity, nan=0.0) > 0
+    return np.lexsort((-np.nan_to_num(fc, nan=-1.0), -np.nan_to_num(rfc, nan=-1.0), ~resists, colliding))
 
 
 class _Clock:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,9 @@ class Params:
     """The report's heading."""
     paper: str = ""
     """What the paper found for this experiment, stated beside our numbers (unset: its Table 1)."""
+    paper_lifted: dict[str, dict[str, str]] = field(default_factory=dict)
+    """The paper's grasps lifted per instance and method, "lifted/trials" (`"object=flask" =
+    { threshold = "9/10" }`): set beside ours in the success grid, each with a verdict."""
 
 
 @dataclass
@@ -50,7 +53,7 @@ def run(ctx, p: Params) -> None:
     for e in entries:
         by_kind.setdefault(e.kind, []).append(e)
     if len(by_kind.get("execute", [])) > 1:
-        lines += _success_grid(ctx, by_kind["execute"], summary)
+        lines += _success_grid(ctx, by_kind["execute"], summary, p.paper_lifted)
     if len(by_kind.get("depth", [])) > 1:
         lines += _depth_grid(by_kind["depth"], summary)
     if len(by_kind.get("train", [])) > 1:
@@ -162,9 +165,10 @@ def _execute(ctx, e: Entry, summary: dict) -> list[str]:
     return lines
 
 
-def _success_grid(ctx, entries: list[Entry], summary: dict) -> list[str]:
+def _success_grid(ctx, entries: list[Entry], summary: dict, paper: dict[str, dict[str, str]]) -> list[str]:
     """One row per trials stage (a sweep's instance: an object, a threshold), one column per
-    method: lifted / trials, as the paper's Table 1."""
+    method: lifted / trials, as the paper's Table 1; the paper's own numbers (`paper`: instance ->
+    method column -> "lifted/trials") in a column beside each method's, and a verdict for each."""
     rows, columns, grid = [], [], {}
     for e in entries:
         row = _instance(e)
@@ -174,16 +178,70 @@ def _success_grid(ctx, entries: list[Entry], summary: dict) -> list[str]:
             if col not in columns:
                 columns.append(col)
             grid[row, col] = m
-    table = [[row] + [(_fraction(grid[row, c]) if grid[row, c].get("trials") else "no grasp")
-                      if (row, c) in grid else "-" for c in columns] for row in rows]
+    quoted = [c for c in columns if any(c in paper.get(r, {}) for r in rows)]
+
+    def ours(row, c):
+        if (row, c) not in grid:
+            return "-"
+        return _fraction(grid[row, c]) if grid[row, c].get("trials") else "no grasp"
+
+    header, table = ["instance"], []
+    for c in columns:
+        header += [c] + ([f"{c} (paper)"] if c in quoted else [])
+    for row in rows:
+        cells = [row]
+        for c in columns:
+            cells += [ours(row, c)] + ([paper.get(row, {}).get(c, "-")] if c in quoted else [])
+        table.append(cells)
     totals = ["all"]
     for c in columns:
         cells = [grid[r, c] for r in rows if (r, c) in grid]
         totals.append(f"{sum(m.get('lifted', 0) for m in cells)}/{sum(m.get('trials', 0) for m in cells)}")
+        if c in quoted:
+            theirs = [_parse_fraction(paper[r][c]) for r in rows if c in paper.get(r, {})]
+            totals.append(f"{sum(a for a, _ in theirs)}/{sum(b for _, b in theirs)}")
     summary["grid"] = {row: {c: _fraction(grid[row, c]) for c in columns if (row, c) in grid} for row in rows}
     lines = (["## Grasps lifted, per instance and depth method", ""]
-             + _table(["instance"] + columns, table + [totals]) + [f"The paper: {summary['paper']}", ""])
+             + _table(header, table + [totals]) + [f"The paper: {summary['paper']}", ""])
+    if quoted:
+        lines += _against_paper(rows, quoted, grid, paper, summary)
     return lines + _sweep_plot(ctx, entries, grid)
+
+
+def _parse_fraction(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise UserError(f"report: paper_lifted value {text!r} is not 'lifted/trials' (as '9/10')") from None
+    if not 0 <= a <= b or b == 0:
+        raise UserError(f"report: paper_lifted value {text!r}: expected 0 <= lifted <= trials, trials > 0")
+    return a, b
+
+
+def _against_paper(rows: list[str], columns: list[str], grid: dict, paper: dict, summary: dict) -> list[str]:
+    """Each quoted cell, ours against the paper's: they agree when the success rates differ by
+    at most 10 points (one grasp in ten), or when we plan no grasp where the paper lifted none."""
+    lines, verdicts = ["### Against the paper", ""], {}
+    for row in rows:
+        for c in columns:
+            if c not in paper.get(row, {}):
+                continue
+            a, b = _parse_fraction(paper[row][c])
+            m = grid.get((row, c))
+            if not m:
+                continue
+            if m.get("trials"):
+                rate = m["lifted"] / m["trials"]
+                agree, said = abs(rate - a / b) <= 0.1 + 1e-9, _fraction(m)
+            else:
+                agree, said = a == 0, "no grasp"
+            verdicts[f"{row}, {c}"] = agree
+            lines.append(f"- {row}, {c}: {said} against the paper's {a}/{b}: "
+                         + ("agrees." if agree else "does not agree."))
+    n = sum(verdicts.values())
+    lines += ["", f"{n} of {len(verdicts)} agree.", ""]
+    summary["against_paper"] = verdicts
+    return lines
 
 
 def _sweep_plot(ctx, entries: list[Entry], grid: dict[tuple[str, str], dict]) -> list[str]:
