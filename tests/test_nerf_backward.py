@@ -85,6 +85,20 @@ def test_hash_encoding_interpolates_the_table():
     np.testing.assert_allclose(out.to_numpy()[:, 0], expected, rtol=1e-12)
 
 
+def test_a_level_too_fine_for_a_dense_table_is_hashed_even_past_int32_vertex_counts():
+    # At 1479 cells a side, (res + 1)^3 = 3.2e9 vertices overflows a 32-bit count: the level must
+    # still be hashed (Instant-NGP's default 16 levels up to 2048 have such a level).
+    from kernels.nerf import hashgrid
+
+    res, size = 1479, 16
+    table = np.arange(size, dtype=np.float64).reshape(1, size, 1)
+    corner = np.array([3, 5, 7])
+    out = zeros((1, 1))
+    hashgrid.encode_forward(nd(((corner + 1e-9) / res)[None]), nd(table), nd(np.array([res], np.int32)), out, 1)
+    h = (3 ^ ((5 * 2654435761) & 0xFFFFFFFF) ^ ((7 * 805459861) & 0xFFFFFFFF)) & (size - 1)
+    assert out.to_numpy()[0, 0] == pytest.approx(float(h), abs=1e-5)
+
+
 # Layers with outputs in multiples of 4 run register-blocked (with a tail of n % 4 samples),
 # others one output per task, unrolled up to 16 inputs, a plain loop beyond: test each.
 # Weight gradients of inputs wider than 32 are summed in blocks of 32 (40: a partial block).

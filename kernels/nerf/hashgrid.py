@@ -16,7 +16,8 @@ import taichi as ti
 def vertex_index(c: ti.math.ivec3, res: ti.i32, size: ti.i32) -> ti.i32:
     side = res + 1
     idx = 0
-    if side * side * side <= size:
+    # The vertex count in 64 bits: at 1291 cells a side and beyond it overflows 32.
+    if ti.i64(side) * side * side <= size:
         idx = c[0] + side * (c[1] + side * c[2])
     else:
         h = ti.u32(c[0]) ^ (ti.u32(c[1]) * ti.u32(2654435761)) ^ (ti.u32(c[2]) * ti.u32(805459861))
