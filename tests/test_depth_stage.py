@@ -151,3 +151,15 @@ def test_depth_errors_count_holes_see_through_and_false_surfaces():
     assert e["false_surface_fraction_transparent"] == pytest.approx(0.2)
     np.testing.assert_allclose(e["median_abs_error_mm_transparent"], 26.0)  # of 0, 2, 50, 100
     assert abs(e["see_through_fraction_all"] - 2 / 9) < 1e-12  # 0.6 on glass, 0.52 on the table
+
+
+def test_the_colour_range_keeps_a_small_object_of_the_truth():
+    from pipeline.stages.depth import _depth_range
+
+    first = np.full((100, 100), 0.70, np.float32)
+    first[50:55, 50:55] = 0.65  # 0.25 % of the pixels: a percentile range would lose it
+    first[0, 0] = np.nan
+    assert _depth_range({"threshold": first}, {"first": first}) == pytest.approx((0.65, 0.70))
+    flat = np.full((4, 4), 0.7, np.float32)
+    lo, hi = _depth_range({"threshold": flat}, {"first": flat})
+    assert lo < 0.7 < hi

@@ -172,8 +172,14 @@ def _scene_truth(scene: Path, camera) -> dict | None:
 
 
 def _depth_range(depths: dict, truth: dict | None) -> tuple[float, float]:
-    """One colour range for every picture: the truth's, else the rendered depths' 1-99 %."""
-    ref = truth["first"] if truth is not None else np.concatenate([d.ravel() for d in depths.values()])
+    """One colour range for every picture: the truth's nearest to farthest surface (percentiles
+    would lose a singulated object, a percent of the pixels), else the rendered depths' 1-99 %."""
+    if truth is not None:
+        ref = truth["first"][np.isfinite(truth["first"])]
+        if ref.size:
+            lo, hi = float(ref.min()), float(ref.max())
+            return (lo, hi) if hi > lo else (lo - 0.01, hi + 0.01)
+    ref = np.concatenate([d.ravel() for d in depths.values()])
     ref = ref[np.isfinite(ref)]
     if ref.size == 0:
         return 0.0, 1.0
