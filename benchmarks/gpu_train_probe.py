@@ -20,6 +20,42 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from depth_render import num, time_depth  # noqa: E402  (benchmarks/ is the script's own folder)
 
 
+def profile(trainer, steps: int) -> None:
+    """Milliseconds per step of every training kernel: each wrapped to sync and time itself (the
+    syncs cost a little; the sum is compared with the step's own time)."""
+    import taichi as ti
+
+    from kernels.nerf import activations, adam, envmap, hashgrid, march, mlp, occupancy, rays, render, sh
+
+    spent: dict[str, float] = {}
+    originals = []
+    for mod in (activations, adam, envmap, hashgrid, march, mlp, occupancy, rays, render, sh):
+        for name in dir(mod):
+            f = getattr(mod, name)
+            if hasattr(f, "_primal"):  # a Taichi kernel
+                def timed(*a, _f=f, _key=f"{mod.__name__.split('.')[-1]}.{name}", **k):
+                    t = time.perf_counter()
+                    out = _f(*a, **k)
+                    ti.sync()
+                    spent[_key] = spent.get(_key, 0.0) + time.perf_counter() - t
+                    return out
+                originals.append((mod, name, f))
+                setattr(mod, name, timed)
+    ti.sync()
+    t = time.perf_counter()
+    samples = 0
+    for _ in range(steps):
+        samples += trainer.step()[1]
+    ti.sync()
+    whole = time.perf_counter() - t
+    for mod, name, f in originals:
+        setattr(mod, name, f)
+    print(f"profile over {steps} steps ({samples / steps / 1e3:.0f} k samples a step): {1000 * whole / steps:.2f} ms "
+          f"a step with a sync after every kernel, kernels {1000 * sum(spent.values()) / steps:.2f} ms", flush=True)
+    for key, sec in sorted(spent.items(), key=lambda kv: -kv[1]):
+        print(f"  {key:40s} {1000 * sec / steps:7.3f} ms", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("data")
@@ -47,6 +83,8 @@ def main() -> None:
                     help="seconds of training at which to render the sensor camera's depth (needs the dataset's "
                          "sensor camera) into --depth-dir/depth_<S>s_<method>.npy, for the grasp stage on the CPU")
     ap.add_argument("--depth-dir", default=".", help="folder for the --depth-at depth maps")
+    ap.add_argument("--profile-steps", type=int, default=0,
+                    help="after training, time this many steps kernel by kernel (a sync after each)")
     args = ap.parse_args()
 
     import taichi as ti
@@ -148,6 +186,8 @@ def main() -> None:
         fit.append(psnr(rgb, train.images[k]))
     if fit:
         print(f"training views {len(fit)}: PSNR {np.mean(fit):5.2f} dB (held-out {score:5.2f} dB)", flush=True)
+    if args.profile_steps:
+        profile(trainer, args.profile_steps)
     if "sensor_camera" in d:  # the depth camera's view of the trained field, timed and scored
         import json
 
