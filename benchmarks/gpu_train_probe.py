@@ -132,25 +132,37 @@ def main() -> None:
 
     snapshots = sorted(args.depth_at)
 
-    def snapshot(seconds: float) -> None:  # the threshold and vanilla depth of the field as trained so far
+    def density_model():  # the density half of the field as trained so far, for the depth renderer
         import json
 
-        from pipeline.cameras import Camera
-        from pipeline.nerf.depth_errors import depth_errors
-        from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer
+        from pipeline.nerf.depth_renderer import DensityModel
 
         state = trainer.state()
         state["config"] = np.array(json.dumps({"field": asdict(fcfg), "metres_per_unit": 1.0}))
-        camera = Camera.from_json(json.loads(str(d["sensor_camera"])))
+        return DensityModel.from_state(state)
+
+    def sensor():  # the packed scene's depth camera and its truth
+        import json
+
+        from pipeline.cameras import Camera
+
+        return (Camera.from_json(json.loads(str(d["sensor_camera"]))),
+                {"first": d["sensor_gt_depth"].astype(np.float32),
+                 "opaque": d["sensor_gt_depth_opaque"].astype(np.float32)})
+
+    def snapshot(seconds: float) -> None:  # the threshold and vanilla depth of the field as trained so far
+        from pipeline.nerf.depth_errors import depth_errors
+        from pipeline.nerf.depth_renderer import DepthConfig, DepthRenderer
+
+        camera, truth = sensor()
         t = time.perf_counter()
-        out = DepthRenderer(DensityModel.from_state(state), DepthConfig()).render(camera)
+        out = DepthRenderer(density_model(), DepthConfig()).render(camera)
         took = time.perf_counter() - t
         folder = Path(args.depth_dir)
         folder.mkdir(parents=True, exist_ok=True)
         for method in ("threshold", "vanilla"):
             np.save(folder / f"depth_{seconds:g}s_{method}.npy", out[method].astype(np.float32))
-            e = depth_errors(out[method], d["sensor_gt_depth"].astype(np.float32),
-                             d["sensor_gt_depth_opaque"].astype(np.float32))
+            e = depth_errors(out[method], truth["first"], truth["opaque"])
             print(f"  depth after {seconds:g} s ({steps} steps, rendered in {took:.2f} s): {method:9s} glass median "
                   f"{num(e['median_abs_error_mm_transparent'])} mm, missing {num(e['missing_fraction_transparent'])}"
                   f", false surfaces {num(e['false_surface_fraction_transparent'])}", flush=True)
@@ -189,17 +201,8 @@ def main() -> None:
     if args.profile_steps:
         profile(trainer, args.profile_steps)
     if "sensor_camera" in d:  # the depth camera's view of the trained field, timed and scored
-        import json
-
-        from pipeline.cameras import Camera
-        from pipeline.nerf.depth_renderer import DensityModel
-
-        state = trainer.state()
-        state["config"] = np.array(json.dumps({"field": asdict(fcfg), "metres_per_unit": 1.0}))
-        truth = {"first": d["sensor_gt_depth"].astype(np.float32),
-                 "opaque": d["sensor_gt_depth_opaque"].astype(np.float32)}
-        time_depth(DensityModel.from_state(state), Camera.from_json(json.loads(str(d["sensor_camera"]))), truth,
-                   args.depth_repeats)
+        camera, truth = sensor()
+        time_depth(density_model(), camera, truth, args.depth_repeats)
     if args.save:
         np.savez_compressed(args.save, rgb=np.stack([r[0] for r in renders]), dist=np.stack([r[1] for r in renders]),
                             opacity=np.stack([r[2] for r in renders]), occupancy=trainer.occupancy.to_numpy(),

@@ -148,6 +148,13 @@ def test_success_grid_sets_the_papers_numbers_beside_ours_with_a_verdict_each(tm
     assert "- object=lion, threshold: 7/10 against the paper's 10/10: does not agree." in text
     assert "- object=bottle, sensor: no grasp against the paper's 0/10: agrees." in text
     assert "3 of 4 agree." in text and summary["against_paper"]["object=lion, threshold"] is False
+    from pipeline.errors import UserError
+
+    for typo, what in (({"object=botle": {"threshold": "10/10"}}, "instance 'object=botle'"),
+                       ({"object=bottle": {"treshold": "10/10"}}, "method 'treshold'"),
+                       ({"object=bottle": {"threshold": "ten"}}, "'ten'")):
+        with pytest.raises(UserError, match=what):
+            _success_grid(None, entries, {"paper": "Table 1"}, typo)
 
 
 def test_a_paper_number_that_is_not_a_fraction_is_refused(tmp_path):

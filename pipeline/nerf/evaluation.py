@@ -30,13 +30,13 @@ def ssim(rgb: np.ndarray, reference: np.ndarray) -> float:
     if x.ndim == 2:
         x, y = x[..., None], y[..., None]
     c1, c2, pad = 0.01 ** 2, 0.03 ** 2, 5
+
+    def blur(img):
+        return gaussian_filter(img, 1.5, truncate=3.5, mode="reflect")
+
     scores = []
     for c in range(x.shape[2]):
         a, b = x[..., c], y[..., c]
-
-        def blur(img):
-            return gaussian_filter(img, 1.5, truncate=3.5, mode="reflect")
-
         mu_a, mu_b = blur(a), blur(b)
         var_a = blur(a * a) - mu_a ** 2
         var_b = blur(b * b) - mu_b ** 2

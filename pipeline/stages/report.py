@@ -178,6 +178,15 @@ def _success_grid(ctx, entries: list[Entry], summary: dict, paper: dict[str, dic
             if col not in columns:
                 columns.append(col)
             grid[row, col] = m
+    for row, methods in paper.items():  # a misspelt instance or method would drop silently
+        if row not in rows:
+            raise UserError(f"report: paper_lifted names instance {row!r}, which no input has (instances: "
+                            f"{', '.join(rows)})")
+        for c, text in methods.items():
+            if c not in columns:
+                raise UserError(f"report: paper_lifted.{row!r} names method {c!r}, which no input has (methods: "
+                                f"{', '.join(columns)})")
+            _parse_fraction(text)
     quoted = [c for c in columns if any(c in paper.get(r, {}) for r in rows)]
 
     def ours(row, c):
@@ -259,8 +268,9 @@ def _sweep_plot(ctx, entries: list[Entry], grid: dict[tuple[str, str], dict]) ->
     series: dict[str, list[tuple[float, float]]] = {}
     for e, lab in zip(entries, labels):
         others = ", ".join(f"{k}={v}" for k, v in lab.items() if k != x)
+        instance = _instance(e)
         for (row, col), m in grid.items():
-            if row == _instance(e) and m.get("trials"):
+            if row == instance and m.get("trials"):
                 name = col + (f" ({others})" if others else "")
                 series.setdefault(name, []).append((lab[x], m["lifted"] / m["trials"]))
     if not series:
