@@ -82,7 +82,9 @@ def main() -> None:
     ap.add_argument("--depth-at", type=float, nargs="*", default=[],
                     help="seconds of training at which to render the sensor camera's depth (needs the dataset's "
                          "sensor camera) into --depth-dir/depth_<S>s_<method>.npy, for the grasp stage on the CPU")
+    ap.add_argument("--depth-final", action="store_true", help="also write the depth maps at the end of training")
     ap.add_argument("--depth-dir", default=".", help="folder for the --depth-at depth maps")
+    ap.add_argument("--distortion", type=float, default=0.0, help="weight of the distortion loss")
     ap.add_argument("--profile-steps", type=int, default=0,
                     help="after training, time this many steps kernel by kernel (a sync after each)")
     args = ap.parse_args()
@@ -105,7 +107,7 @@ def main() -> None:
                        occupancy_cell=args.occupancy_cell, occupancy_warmup=args.warmup,
                        occupancy_threshold=args.occupancy_threshold,
                        step_size=args.step, shuffle=not args.no_shuffle, env_height=args.env[0],
-                       env_width=args.env[1])
+                       env_width=args.env[1], distortion=args.distortion)
     t = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, d["aabb"])
     ti.sync()
@@ -150,7 +152,7 @@ def main() -> None:
                 {"first": d["sensor_gt_depth"].astype(np.float32),
                  "opaque": d["sensor_gt_depth_opaque"].astype(np.float32)})
 
-    def snapshot(seconds: float) -> None:  # the threshold and vanilla depth of the field as trained so far
+    def snapshot(seconds: float, name: str = "") -> None:  # the threshold and vanilla depth of the field as trained so far
         from pipeline.nerf.depth_errors import depth_errors
         from pipeline.nerf.depth_renderer import DepthConfig, DepthRenderer
 
@@ -161,7 +163,7 @@ def main() -> None:
         folder = Path(args.depth_dir)
         folder.mkdir(parents=True, exist_ok=True)
         for method in ("threshold", "vanilla"):
-            np.save(folder / f"depth_{seconds:g}s_{method}.npy", out[method].astype(np.float32))
+            np.save(folder / f"depth_{name or f'{seconds:g}s'}_{method}.npy", out[method].astype(np.float32))
             e = depth_errors(out[method], truth["first"], truth["opaque"])
             print(f"  depth after {seconds:g} s ({steps} steps, rendered in {took:.2f} s): {method:9s} glass median "
                   f"{num(e['median_abs_error_mm_transparent'])} mm, missing {num(e['missing_fraction_transparent'])}"
@@ -188,6 +190,8 @@ def main() -> None:
                   f"{trainer.occupied_fraction:.3f}: test PSNR {score:5.2f} dB, opaque depth error {err:6.2f} mm "
                   f"(eval {time.perf_counter() - t:.1f} s)", flush=True)
             next_eval += args.eval_every
+    if args.depth_final:
+        snapshot(trained, "final")
     score, err = evaluate()
     print(f"final: {trained:.1f} s trained, {steps} steps: test PSNR {score:5.2f} dB, opaque depth error {err:6.2f} mm",
           flush=True)

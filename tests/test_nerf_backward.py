@@ -193,6 +193,40 @@ def test_volume_rendering_backward(t_stop):
         assert (g_sigma.to_numpy() == 0).any()  # some samples lie past the stopping point
 
 
+@pytest.mark.parametrize("t_stop", [0.0, 1e-3])
+def test_distortion_loss_backward(t_stop):
+    from kernels.nerf import render
+
+    rng = np.random.default_rng(5)
+    counts = np.array([6, 0, 1, 9], np.int32)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    s, r = int(counts.sum()), len(counts)
+    sigma = rng.uniform(0.5, 40.0, s) * (4.0 if t_stop else 1.0)
+    delta = rng.uniform(0.01, 0.1, s)
+    t = np.cumsum(delta)
+    fixed = [nd(delta), nd(t), nd(starts), nd(counts)]
+    weight = 0.75  # exact in the kernel's float32 argument
+
+    def loss(sig, grad=None):
+        return render.distortion_backward(nd(sig), *fixed, grad if grad is not None else zeros((s,)), r, t_stop,
+                                          weight)
+
+    # The loss against its definition, summed over all pairs of samples.
+    expected = 0.0
+    for k in range(r):
+        a, b = starts[k], starts[k] + counts[k]
+        alpha = 1 - np.exp(-sigma[a:b] * delta[a:b])
+        trans = np.cumprod(np.concatenate([[1.0], 1 - alpha]))[:-1]
+        w = np.where(trans < t_stop, 0.0, trans * alpha)
+        expected += (w[:, None] * w[None, :] * np.abs(t[a:b, None] - t[None, a:b])).sum() + (w ** 2 * delta[a:b]).sum() / 3
+    assert loss(sigma) == pytest.approx(weight * expected / r, rel=1e-12)
+    g = nd(np.full(s, 0.25))  # added to what is there
+    loss(sigma, g)
+    assert rel_error(g.to_numpy() - 0.25, finite_difference(loss, sigma.copy())) < TOL
+    if t_stop:
+        assert (g.to_numpy() == 0.25).any()  # some samples lie past the stopping point
+
+
 @pytest.mark.parametrize("hidden", [4, 20])  # narrow and wide layer kernels
 def test_full_loss_backward_through_field_and_renderer(hidden):
     """Pixels from a whole field (hash grid, both MLPs, activations) through volume rendering

@@ -131,6 +131,13 @@ def test_divergence_stops_training_naming_the_step(project):
     assert not (project.root / "outputs" / "t" / "train").exists()
 
 
+def test_a_negative_distortion_weight_is_refused(project):
+    project.stages(STAGES.replace("iterations = 300", "iterations = 300\ndistortion = -0.1"))
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 1 and "Traceback" not in err
+    assert "train: distortion = -0.1; expected a weight of 0 or more" in err
+
+
 def test_the_train_stage_itself_refuses_images_that_do_not_match_their_cameras(tmp_path):
     """Its own check, for input stages that do not check (calibrate's is tested above)."""
     from pipeline.cameras import Camera, look_at

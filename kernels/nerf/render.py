@@ -77,3 +77,73 @@ def mse_loss(pred: ti.types.ndarray(), target: ti.types.ndarray(), grad: ti.type
         grad[r, ch] = 2.0 * d * scale
         total += ti.f64(d * d * scale)
     return total
+
+
+@ti.kernel
+def distortion_backward(sigma: ti.types.ndarray(), delta: ti.types.ndarray(), t: ti.types.ndarray(),
+                        ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), grad_sigma: ti.types.ndarray(),
+                        n_rays: ti.i32, t_stop: ti.f32, weight: ti.f32) -> ti.f64:
+    """Mip-NeRF 360's distortion loss, weight x its mean over rays, returned; its gradient is
+    added into grad_sigma (after composite_backward wrote the colour's). Per ray, with the
+    weights w_i of the quadrature above and sample i standing for [t_i - delta_i/2, t_i + delta_i/2]:
+        L = sum_ij w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 delta_i.
+    It is small where a ray's weight sits in one thin surface and large where it is spread out
+    (a haze in front of the table, a floater): the field is pushed to put it in one place.
+    With W, S the sums of w and w t before (<) and after (>) sample k,
+        dL/dw_k = g_k = 2 (t_k (W_< - W_>) - S_< + S_>) + 2/3 w_k delta_k,
+    and through w_k = T_k alpha_k, as for a colour channel with value g:
+        dL/dsigma_i = delta_i (T_{i+1} g_i - sum_{k>i} w_k g_k)."""
+    total = ti.f64(0.0)
+    scale = weight / ti.max(n_rays, 1)
+    for r in range(n_rays):
+        start = ray_start[r]
+        end = start + ray_count[r]
+        # Pass 1: the sums of w and w t over the ray.
+        trans = 1.0
+        w_all = 0.0
+        wt_all = 0.0
+        for s in range(start, end):
+            if trans < t_stop:
+                break
+            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+            w = trans * alpha
+            w_all += w
+            wt_all += w * t[s]
+            trans *= 1.0 - alpha
+        # Pass 2: the loss and sum_k w_k g_k.
+        trans = 1.0
+        w_before = 0.0
+        wt_before = 0.0
+        loss = 0.0
+        wg_all = 0.0
+        for s in range(start, end):
+            if trans < t_stop:
+                break
+            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+            w = trans * alpha
+            inner = t[s] * (2.0 * w_before + w - w_all) + (wt_all - wt_before - w * t[s]) - wt_before
+            loss += w * inner + w * w * delta[s] / 3.0
+            wg_all += w * (2.0 * inner + 2.0 / 3.0 * w * delta[s])
+            w_before += w
+            wt_before += w * t[s]
+            trans *= 1.0 - alpha
+        total += ti.f64(scale * loss)
+        # Pass 3: the gradient, front to back.
+        trans = 1.0
+        w_before = 0.0
+        wt_before = 0.0
+        wg_before = 0.0
+        for s in range(start, end):
+            if trans < t_stop:
+                break
+            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+            w = trans * alpha
+            inner = t[s] * (2.0 * w_before + w - w_all) + (wt_all - wt_before - w * t[s]) - wt_before
+            g = 2.0 * inner + 2.0 / 3.0 * w * delta[s]
+            after = trans * (1.0 - alpha)
+            wg_before += w * g
+            grad_sigma[s] += scale * delta[s] * (after * g - (wg_all - wg_before))
+            w_before += w
+            wt_before += w * t[s]
+            trans = after
+    return total

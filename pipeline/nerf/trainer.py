@@ -43,6 +43,9 @@ class TrainConfig:
     shuffle: bool = True
     """Draw pixels without replacement, epoch by epoch, instead of independently each step."""
     density_clamp: float = 15.0
+    distortion: float = 0.0
+    """Weight of Mip-NeRF 360's distortion loss (kernels/nerf/render.py), which gathers each
+    ray's weight into one place: a haze of low density around glass becomes empty space."""
     l2: float = 1e-6
     seed: int = 0
 
@@ -107,6 +110,7 @@ class Trainer:
         self.g_sigma = _nd(np.zeros(s, np.float32))
         self.g_rgb = _nd(np.zeros((s, 3), np.float32))
         self.step_count = 0
+        self.last_distortion = 0.0
         self._order: np.ndarray | None = None
         self._cursor = 0
 
@@ -156,6 +160,9 @@ class Trainer:
             raise FloatingPointError(f"the loss is {loss} at step {it}")
         render.composite_backward(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.out_rgb, self.g_out,
                                   self.g_sigma, self.g_rgb, self.g_bg, n_rays, cfg.t_stop)
+        if cfg.distortion > 0:
+            self.last_distortion = render.distortion_backward(sigma, self.delta, self.ts, self.starts, self.counts,
+                                                              self.g_sigma, n_rays, cfg.t_stop, cfg.distortion)
         # The gradients are zero here: they start so, and each Adam step zeroes them.
         f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp)
         if self.alpha is None:

@@ -149,11 +149,15 @@ def mount() -> trimesh.Trimesh:
 # -- stand-ins for the paper's physical objects -------------------------------------------------
 
 def tape_dispenser() -> trimesh.Trimesh:
-    """A block body 40 mm wide with a rounded front that holds the roll."""
-    body = _box((0.10, 0.040, 0.030), (0, 0, 0.015))
-    roll = _cyl(0.028, 0.040, "y", (0.020, 0, 0.030))
-    blade = _box((0.020, 0.040, 0.006), (-0.055, 0, 0.027))
-    return _union(body, roll, blade)
+    """A handheld tape dispenser: a clear plastic shell 28 mm wide with 2 mm walls, a round
+    housing for the roll (60 mm across) and a low nose that carries the cutting edge."""
+    def body(inset: float) -> trimesh.Trimesh:
+        width = 0.028 - 2 * inset
+        housing = _cyl(0.030 - inset, width, "y", (0.010, 0, 0.030))
+        nose = _box((0.050 - inset, width, 0.020 - 2 * inset), (-0.030 + inset / 2, 0, 0.010))
+        return _union(housing, nose)
+
+    return _difference(body(0.0), body(0.002))
 
 
 def safety_glasses() -> trimesh.Trimesh:

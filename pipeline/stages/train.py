@@ -59,6 +59,9 @@ class Params:
     (0: never)."""
     test_views: int = 0
     """Held-out views to evaluate at the end (0: all)."""
+    distortion: float = 0.0
+    """Weight of Mip-NeRF 360's distortion loss, which gathers each ray's weight in one place
+    (0: off, the paper's plain photometric loss)."""
 
 
 DEVICE_DEFAULTS = {
@@ -76,6 +79,8 @@ def run(ctx, p: Params) -> None:
     if not ctx.input_names:
         raise UserError("train: needs an input stage with transforms_train.json (a scene or calibrate stage)")
     data = ctx.input(ctx.input_names[0])
+    if not (p.distortion >= 0 and math.isfinite(p.distortion)):
+        raise UserError(f"train: distortion = {p.distortion}; expected a weight of 0 or more")
     if p.occupancy_threshold >= 15.0:
         raise UserError("train: occupancy_threshold must stay below the depth threshold m = 15 per metre")
     arch = init_taichi(ctx.device, ctx.seed, "train")
@@ -99,7 +104,7 @@ def run(ctx, p: Params) -> None:
     tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
                        max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
-                       occupancy_warmup=p.occupancy_warmup, seed=ctx.seed)
+                       occupancy_warmup=p.occupancy_warmup, distortion=p.distortion, seed=ctx.seed)
     started = time.perf_counter()
     trainer = Trainer(fcfg, tcfg, train, box)
     setup = time.perf_counter() - started
