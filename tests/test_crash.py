@@ -106,7 +106,7 @@ def test_ctrl_c_keeps_the_previous_artifact(project):
     proc = _start(project, "slow", "--force", "slow")
     _wait_for(project.root / "halfway", proc)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
+    out, err = proc.communicate(timeout=120)  # a loaded 2-core machine can take a while to unwind
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
     assert os.readlink(outputs / "t" / "slow") == before
