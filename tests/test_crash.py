@@ -52,9 +52,12 @@ def _start(project, mode: str, *args: str, stderr=None) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=f"{project.root}{os.pathsep}{REPO}", MODE=mode,
                HALFWAY=str(project.root / "halfway"), RELEASE=str(project.root / "release"),
                PYTHONDONTWRITEBYTECODE="1")
+    # Ctrl-C as a terminal delivers it: a test run started in the background (`.ci/run &`) hands
+    # its children SIGINT ignored, and Python then never raises KeyboardInterrupt.
     return subprocess.Popen([sys.executable, "-m", "pipeline", "run", "--rerun", "off", *args],
                             cwd=project.root, env=env, stdout=subprocess.PIPE,
-                            stderr=stderr or subprocess.PIPE, text=True)
+                            stderr=stderr or subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _wait_for(path, proc, timeout=60.0):
@@ -106,7 +109,7 @@ def test_ctrl_c_keeps_the_previous_artifact(project):
     proc = _start(project, "slow", "--force", "slow")
     _wait_for(project.root / "halfway", proc)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=120)  # a loaded 2-core machine can take a while to unwind
+    out, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
     assert os.readlink(outputs / "t" / "slow") == before
