@@ -41,6 +41,14 @@ checkpoints = [50]
 """
 
 
+def _rerun_entities(project) -> set[str]:
+    """The entity paths in the run's recording, outputs/t.rrd."""
+    from rerun.chunk import RrdReader
+
+    summary = RrdReader(project.root / "outputs" / "t.rrd").stream().collect().summary()
+    return {line.split()[0] for line in summary.splitlines()}
+
+
 def test_train_learns_and_writes_model_and_metrics(project):
     project.stages(STAGES)
     code, _, err = project.cli("run")
@@ -60,9 +68,7 @@ def test_train_learns_and_writes_model_and_metrics(project):
     assert json.loads(str(model["config"]))["iteration"] == 300
     assert (art / "checkpoints" / "model_00050.npz").exists()
     assert cv2.imread(str(art / "test" / "000.png")).shape == (48, 64, 3)
-    from rerun.chunk import RrdReader
-
-    entities = {l.split()[0] for l in RrdReader(project.root / "outputs" / "t.rrd").stream().collect().summary().splitlines()}
+    entities = _rerun_entities(project)
     assert {"/train/loss", "/train/psnr_train", "/train/preview", "/train/test/render", "/train/occupancy"} <= entities
 
 
@@ -136,6 +142,15 @@ def test_a_negative_distortion_weight_is_refused(project):
     code, _, err = project.cli("run", "--rerun", "off")
     assert code == 1 and "Traceback" not in err
     assert "train: distortion = -0.1; expected a weight of 0 or more" in err
+
+
+def test_the_distortion_term_streams_to_rerun_beside_the_loss(project):
+    project.stages(STAGES.replace("iterations = 300", "iterations = 20\ndistortion = 0.05")
+                   .replace("checkpoints = [50]", "checkpoints = []"))
+    code, _, err = project.cli("run")
+    assert code == 0, err
+    entities = _rerun_entities(project)
+    assert {"/train/loss", "/train/distortion"} <= entities
 
 
 def test_the_train_stage_itself_refuses_images_that_do_not_match_their_cameras(tmp_path):

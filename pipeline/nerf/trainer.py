@@ -111,6 +111,7 @@ class Trainer:
         self.g_rgb = _nd(np.zeros((s, 3), np.float32))
         self.step_count = 0
         self.last_distortion = 0.0
+        """The distortion term of the latest step (weighted), for logging."""
         self._order: np.ndarray | None = None
         self._cursor = 0
 

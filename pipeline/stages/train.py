@@ -123,6 +123,8 @@ def run(ctx, p: Params) -> None:
                 ctx.log.set_time("iteration", it)
                 ctx.log.scalar("loss", loss)
                 ctx.log.scalar("psnr_train", -10 * math.log10(max(loss, 1e-12)))
+                if tcfg.distortion > 0:
+                    ctx.log.scalar("distortion", trainer.last_distortion)
             if it % 100 == 0:
                 _check_finite(trainer, it)
             if it in p.checkpoints:
