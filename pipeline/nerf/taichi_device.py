@@ -10,9 +10,21 @@ from __future__ import annotations
 
 from pipeline.errors import UserError
 
+_started: tuple[object, object, object] | None = None
+"""(arch asked for, Taichi's program, arch it runs on) of the last start here."""
+
 
 def init_taichi(device: str, seed: int, stage: str) -> str:
-    """ti.init for `device`; returns the arch Taichi runs on ('x64', 'arm64' or 'cuda')."""
+    """ti.init for `device`, once per process and arch; returns the arch Taichi runs on ('x64',
+    'arm64' or 'cuda').
+
+    A stage that finds Taichi already started here for the same arch (and nobody else's ti.init
+    since) keeps that runtime, with its compiled kernels: starting Taichi 1.7.4 again in a process
+    whose earlier runtime freed ndarrays now and then breaks a new runtime's ndarrays ("invalid
+    DeviceAllocation"; about 1 start in 25 on the dev VM, and one depth stage in 80 of a run of
+    experiments/singulated.toml failed so). Our kernels draw no Taichi random numbers, so `seed`
+    only seeds a fresh start."""
+    global _started
     import taichi as ti
 
     if device not in ("auto", "cpu", "cuda"):
@@ -20,12 +32,17 @@ def init_taichi(device: str, seed: int, stage: str) -> str:
     arch = ti.cpu
     if device == "cuda" or (device == "auto" and cuda_available()):
         arch = ti.cuda
+    runtime = ti.lang.impl.get_runtime()
+    if _started is not None and _started[0] == arch and _started[1] is runtime.prog and runtime.prog is not None:
+        return _started[2]
     ti.init(arch=arch, offline_cache=True, random_seed=seed, log_level=ti.ERROR,
             device_memory_fraction=0.7 if arch == ti.cuda else 0.0)
     actual = ti.lang.impl.current_cfg().arch
     if device == "cuda" and actual != ti.cuda:
         raise UserError(f"{stage}: device = 'cuda' was asked for, but Taichi found no CUDA device")
-    return str(actual).split(".")[-1]
+    name = str(actual).split(".")[-1]
+    _started = (arch, ti.lang.impl.get_runtime().prog, name)
+    return name
 
 
 def cuda_available() -> bool:
