@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from pipeline.errors import UserError
 
-_started: tuple[object, object, object] | None = None
-"""(arch asked for, Taichi's program, arch it runs on) of the last start here."""
+_program = None
+"""Taichi's program as the last start here left it (None: not started here)."""
 
 
 def init_taichi(device: str, seed: int, stage: str) -> str:
@@ -24,7 +24,7 @@ def init_taichi(device: str, seed: int, stage: str) -> str:
     DeviceAllocation"; about 1 start in 25 on the dev VM, and one depth stage in 80 of a run of
     experiments/singulated.toml failed so). Our kernels draw no Taichi random numbers, so `seed`
     only seeds a fresh start."""
-    global _started
+    global _program
     import taichi as ti
 
     if device not in ("auto", "cpu", "cuda"):
@@ -32,17 +32,20 @@ def init_taichi(device: str, seed: int, stage: str) -> str:
     arch = ti.cpu
     if device == "cuda" or (device == "auto" and cuda_available()):
         arch = ti.cuda
-    runtime = ti.lang.impl.get_runtime()
-    if _started is not None and _started[0] == arch and _started[1] is runtime.prog and runtime.prog is not None:
-        return _started[2]
+    if _program is not None and ti.lang.impl.get_runtime().prog is _program and ti.lang.impl.current_cfg().arch == arch:
+        return _arch_name()
     ti.init(arch=arch, offline_cache=True, random_seed=seed, log_level=ti.ERROR,
             device_memory_fraction=0.7 if arch == ti.cuda else 0.0)
-    actual = ti.lang.impl.current_cfg().arch
-    if device == "cuda" and actual != ti.cuda:
+    if device == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:
         raise UserError(f"{stage}: device = 'cuda' was asked for, but Taichi found no CUDA device")
-    name = str(actual).split(".")[-1]
-    _started = (arch, ti.lang.impl.get_runtime().prog, name)
-    return name
+    _program = ti.lang.impl.get_runtime().prog
+    return _arch_name()
+
+
+def _arch_name() -> str:
+    import taichi as ti
+
+    return str(ti.lang.impl.current_cfg().arch).split(".")[-1]
 
 
 def cuda_available() -> bool:
