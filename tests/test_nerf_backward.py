@@ -102,8 +102,11 @@ def test_a_level_too_fine_for_a_dense_table_is_hashed_even_past_int32_vertex_cou
 # Layers with outputs in multiples of 4 run register-blocked (with a tail of n % 4 samples),
 # others one output per task, unrolled up to 16 inputs, a plain loop beyond: test each.
 # Weight gradients of inputs wider than 32 are summed in blocks of 32 (40: a partial block).
+# The GPU's kernels run on the CPU too: the weight gradient's 4 x 4 tiles (`tiled`, with partial
+# tiles at the edges of 18, 17, 5 and 3) and the input-major weights (`major`).
+@pytest.mark.parametrize("tiled,major", [(False, False), (True, True)])
 @pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17), (24, 20, 8), (40, 36, 4)])
-def test_two_layer_mlp_backward(k, m, j):
+def test_two_layer_mlp_backward(k, m, j, tiled, major):
     """y = W2 relu(W1 x): the input gradient with the ReLU's backward fused in, and both weight
     gradients."""
     from kernels.nerf import mlp
@@ -114,54 +117,60 @@ def test_two_layer_mlp_backward(k, m, j):
     h, y = zeros((n, m)), zeros((n, j))
 
     def loss(xv, w1v, w2v):
-        mlp.linear_forward(nd(xv), nd(w1v), h, n, 1)
-        mlp.linear_forward(h, nd(w2v), y, n, 0)
+        mlp.linear_forward(nd(xv), nd(w1v.T.copy() if major else w1v), h, n, 1, major)
+        mlp.linear_forward(h, nd(w2v.T.copy() if major else w2v), y, n, 0, major)
         return float((y.to_numpy() * weights).sum())
 
     loss(x, w1, w2)
     gy = nd(weights.copy())
     gh, gx, gw1, gw2 = zeros((n, m)), zeros((n, k)), zeros((m, k)), zeros((j, m))
-    w1t, w2t = zeros((k, m)), zeros((m, j))
-    mlp.transpose(nd(w1), w1t)
-    mlp.transpose(nd(w2), w2t)
-    mlp.linear_backward_weight(gy, h, gw2, zeros((j * 3 * m,)), n, 3)
-    mlp.linear_backward_input(gy, w2t, gh, n, gate=h)  # dy W2, zero where the ReLU clamped
+    mlp.linear_backward_weight(gy, h, gw2, zeros((j * 3 * m,)), n, 3, tiled)
+    mlp.linear_backward_input(gy, nd(w2 if major else w2.T.copy()), gh, n, h, major)  # dy W2, zero where clamped
     assert 0 < (h.to_numpy() > 0).mean() < 1, "the ReLU clamps some units and passes others"
-    mlp.linear_backward_weight(gh, nd(x), gw1, zeros((m * 3 * k,)), n, 3)
-    mlp.linear_backward_input(gh, w1t, gx, n)
+    mlp.linear_backward_weight(gh, nd(x), gw1, zeros((m * 3 * k,)), n, 3, tiled)
+    mlp.linear_backward_input(gh, nd(w1 if major else w1.T.copy()), gx, n, None, major)
     assert rel_error(gx.to_numpy(), finite_difference(lambda v: loss(v, w1, w2), x.copy())) < TOL
     assert rel_error(gw1.to_numpy(), finite_difference(lambda v: loss(x, v, w2), w1.copy())) < TOL
     assert rel_error(gw2.to_numpy(), finite_difference(lambda v: loss(x, w1, v), w2.copy())) < TOL
 
 
 def test_activations_backward():
+    """sigma = exp(raw[:, 0]) and the colour input [raw, SH(dir)] in one pass, and its backward
+    (the colour input's gradient plus the density's); colour = sigmoid."""
     from kernels.nerf import activations as act
 
     rng = np.random.default_rng(2)
-    n = 6
-    raw = rng.normal(size=(n, 3))
-    gs, gc = rng.normal(size=n), rng.normal(size=(n, 3))
-    sigma, rgb = zeros((n,)), zeros((n, 3))
+    n, k = 6, 3
+    raw = rng.normal(size=(n, k))
+    d = rng.normal(size=(n, 3))
+    dirs = nd(d / np.linalg.norm(d, axis=1, keepdims=True))
+    gs, gin, gc = rng.normal(size=n), rng.normal(size=(n, k + 16)), rng.normal(size=(n, 3))
+    sigma, color_in, rgb = zeros((n,)), zeros((n, k + 16)), zeros((n, 3))
 
-    def loss_sigma(r):
-        act.density_forward(nd(r), sigma, n)
-        return float((sigma.to_numpy() * gs).sum())
+    def loss_density(r):
+        act.density_and_color_input(nd(r), dirs, sigma, color_in, n)
+        return float((sigma.to_numpy() * gs).sum() + (color_in.to_numpy() * gin).sum())
 
     def loss_color(r):
         act.color_forward(nd(r), rgb, n)
         return float((rgb.to_numpy() * gc).sum())
 
-    g = zeros((n, 3))
-    act.density_backward(nd(raw), nd(gs), g, n, 1e30)
-    fd = finite_difference(loss_sigma, raw.copy())
-    assert rel_error(g.to_numpy()[:, 0], fd[:, 0]) < TOL
+    loss_density(raw)
+    assert np.allclose(color_in.to_numpy()[:, :k], raw)
+    assert np.allclose(color_in.to_numpy()[:, k], 0.28209479177387814)  # the SH's constant term
+    g = zeros((n, k))
+    act.density_and_color_input_backward(nd(raw), nd(gs), nd(gin), g, n, 1e30)
+    assert rel_error(g.to_numpy(), finite_difference(loss_density, raw.copy())) < TOL
+    g3 = zeros((n, 3))
     act.color_forward(nd(raw), rgb, n)
-    act.color_backward(rgb, nd(gc), g, n)
-    assert rel_error(g.to_numpy(), finite_difference(loss_color, raw.copy())) < TOL
+    act.color_backward(rgb, nd(gc), g3, n)
+    assert rel_error(g3.to_numpy(), finite_difference(loss_color, raw.copy())) < TOL
 
 
 @pytest.mark.parametrize("t_stop", [0.0, 1e-3])
 def test_volume_rendering_backward(t_stop):
+    """The training's fused rendering: its loss (the mean squared error of the pixels it renders,
+    which must match composite_forward's pixels) and that loss's gradients."""
     from kernels.nerf import render
 
     rng = np.random.default_rng(3)
@@ -173,24 +182,26 @@ def test_volume_rendering_backward(t_stop):
     delta = rng.uniform(0.01, 0.1, s)
     t = np.cumsum(delta)
     bg = rng.uniform(size=(r, 3))
-    weights = rng.normal(size=(r, 3))
-    out_rgb, out_d, out_a = zeros((r, 3)), zeros((r,)), zeros((r,))
-    fixed = dict(delta=nd(delta), t=nd(t), starts=nd(starts), counts=nd(counts))
+    target = rng.uniform(size=(r, 3))
+    out_rgb, out_d, out_a, ray_loss = zeros((r, 3)), zeros((r,)), zeros((r,)), zeros((r,))
+    g_sigma, g_rgb, g_bg = zeros((s,)), zeros((s, 3)), zeros((r, 3))
+    fixed = dict(delta=nd(delta), t=nd(t), starts=nd(starts), counts=nd(counts), target=nd(target))
 
     def run(sig, col, b):
-        render.composite_forward(nd(sig), nd(col), fixed["delta"], fixed["t"], fixed["starts"], fixed["counts"],
-                                 nd(b), out_rgb, out_d, out_a, r, t_stop)
-        return float((out_rgb.to_numpy() * weights).sum())
+        render.composite_train(nd(sig), nd(col), fixed["delta"], fixed["starts"], fixed["counts"], nd(b),
+                               fixed["target"], g_sigma, g_rgb, g_bg, ray_loss, r, t_stop)
+        return float(ray_loss.to_numpy().sum())
 
-    run(sigma, rgb, bg)
-    g_sigma, g_rgb, g_bg = zeros((s,)), zeros((s, 3)), zeros((r, 3))
-    render.composite_backward(nd(sigma), nd(rgb), fixed["delta"], fixed["starts"], fixed["counts"], nd(bg),
-                              out_rgb, nd(weights), g_sigma, g_rgb, g_bg, r, t_stop)
-    assert rel_error(g_sigma.to_numpy(), finite_difference(lambda v: run(v, rgb, bg), sigma.copy())) < TOL
-    assert rel_error(g_rgb.to_numpy(), finite_difference(lambda v: run(sigma, v, bg), rgb.copy())) < TOL
-    assert rel_error(g_bg.to_numpy(), finite_difference(lambda v: run(sigma, rgb, v), bg.copy())) < TOL
+    loss = run(sigma, rgb, bg)
+    render.composite_forward(nd(sigma), nd(rgb), fixed["delta"], fixed["t"], fixed["starts"], fixed["counts"],
+                             nd(bg), out_rgb, out_d, out_a, r, t_stop)
+    assert loss == pytest.approx(float(((out_rgb.to_numpy() - target) ** 2).mean()), rel=1e-12)
+    gs, gc, gb = g_sigma.to_numpy(), g_rgb.to_numpy(), g_bg.to_numpy()
+    assert rel_error(gs, finite_difference(lambda v: run(v, rgb, bg), sigma.copy())) < TOL
+    assert rel_error(gc, finite_difference(lambda v: run(sigma, v, bg), rgb.copy())) < TOL
+    assert rel_error(gb, finite_difference(lambda v: run(sigma, rgb, v), bg.copy())) < TOL
     if t_stop:
-        assert (g_sigma.to_numpy() == 0).any()  # some samples lie past the stopping point
+        assert (gs == 0).any()  # some samples lie past the stopping point
 
 
 @pytest.mark.parametrize("t_stop", [0.0, 1e-3])
@@ -227,8 +238,8 @@ def test_distortion_loss_backward(t_stop):
         assert (g.to_numpy() == 0.25).any()  # some samples lie past the stopping point
 
 
-@pytest.mark.parametrize("hidden", [4, 20])  # narrow and wide layer kernels
-def test_full_loss_backward_through_field_and_renderer(hidden):
+@pytest.mark.parametrize("hidden,major", [(4, False), (20, False), (20, True)])  # narrow and wide layers; both layouts
+def test_full_loss_backward_through_field_and_renderer(hidden, major):
     """Pixels from a whole field (hash grid, both MLPs, activations) through volume rendering
     and the MSE loss, differentiated with respect to every parameter."""
     from kernels.nerf import render
@@ -240,6 +251,7 @@ def test_full_loss_backward_through_field_and_renderer(hidden):
     starts = np.array([0, 4], np.int32)
     s, r = 7, 2
     field = NerfField(cfg, max_samples=s, dtype=ti.f64, seed=5)
+    field.major = major  # the GPU's layout of the weights, on the CPU
     # Bigger parameters than the initial ones, so every path carries gradient.
     for name in PARAM_NAMES:
         shape = field.params[name].shape
@@ -248,20 +260,18 @@ def test_full_loss_backward_through_field_and_renderer(hidden):
     d = rng.normal(size=(s, 3))
     dirs = nd(d / np.linalg.norm(d, axis=1, keepdims=True))
     delta = nd(rng.uniform(0.05, 0.2, s))
-    t = nd(np.cumsum(rng.uniform(0.05, 0.2, s)))
     bg = nd(rng.uniform(size=(r, 3)))
     target = nd(rng.uniform(size=(r, 3)))
-    out_rgb, out_d, out_a, g_out = zeros((r, 3)), zeros((r,)), zeros((r,)), zeros((r, 3))
+    ray_loss = zeros((r,))
+    g_sigma, g_rgb, g_bg = zeros((s,)), zeros((s, 3)), zeros((r, 3))
     st, ct = nd(starts), nd(counts)
 
     def loss_value():
         sigma, rgb = field.forward(points, dirs, s)
-        render.composite_forward(sigma, rgb, delta, t, st, ct, bg, out_rgb, out_d, out_a, r, 0.0)
-        return render.mse_loss(out_rgb, target, g_out, r)
+        render.composite_train(sigma, rgb, delta, st, ct, bg, target, g_sigma, g_rgb, g_bg, ray_loss, r, 0.0)
+        return float(ray_loss.to_numpy().sum())
 
     loss_value()
-    g_sigma, g_rgb, g_bg = zeros((s,)), zeros((s, 3)), zeros((r, 3))
-    render.composite_backward(field.sigma, field.rgb, delta, st, ct, bg, out_rgb, g_out, g_sigma, g_rgb, g_bg, r, 0.0)
     field.zero_grad()
     field.chunks = 2
     field.backward(points, g_sigma, g_rgb, s, density_clamp=1e30)

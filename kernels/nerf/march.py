@@ -1,6 +1,6 @@
 """Ray marching through the scene box with an occupancy grid: fixed steps (jittered per ray),
-samples only where the grid is occupied. Two passes keep the packing deterministic: count the
-samples of each ray, scan the counts into offsets, then write the samples.
+samples only where the grid is occupied. Each ray counts its samples, reserves their
+places in the packed arrays with one atomic add, then writes them (march_samples).
 
 Box: [box_min, box_max] in world units; samples carry box-normalised positions in [0, 1]^3 (the
 field's input), the world-space step `delta` and distance `t`. occupancy (gx, gy, gz) uint8 over
@@ -48,31 +48,33 @@ def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: 
 
 
 @ti.kernel
-def exclusive_scan(counts: ti.types.ndarray(), starts: ti.types.ndarray(), n_rays: ti.i32, capacity: ti.i32) -> ti.i32:
-    """starts = exclusive prefix sum of counts (serial: n_rays is a few thousand); rays that do
-    not fit in `capacity` are cut short. Returns the number of samples."""
-    total = 0
-    ti.loop_config(serialize=True)
-    for r in range(n_rays):
-        starts[r] = total
-        c = ti.min(counts[r], capacity - total)
-        counts[r] = c
-        total += c
-    return total
-
-
-@ti.kernel
-def march_write(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
-                box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
-                starts: ti.types.ndarray(), counts: ti.types.ndarray(), points: ti.types.ndarray(),
-                sample_dirs: ti.types.ndarray(), delta: ti.types.ndarray(), ts: ti.types.ndarray(), n_rays: ti.i32):
+def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
+                  box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
+                  total: ti.types.ndarray(), starts: ti.types.ndarray(), counts: ti.types.ndarray(),
+                  points: ti.types.ndarray(), sample_dirs: ti.types.ndarray(), delta: ti.types.ndarray(),
+                  ts: ti.types.ndarray(), n_rays: ti.i32, max_per_ray: ti.i32, capacity: ti.i32) -> ti.i32:
+    """Each ray marches twice: to count its samples, then, after reserving that many places in
+    the packed arrays with one atomic add on `total` (a one-element counter), to write them. The
+    rays' ranges come out in whatever order the threads reach the counter; a ray that does not
+    fit in `capacity` is cut short. Returns the number of samples written."""
+    total[0] = 0  # a top-level statement: runs before the loop (Taichi runs a kernel's parts in order)
     for r in range(n_rays):
         o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
         d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
         span = box_span(o, d, box_min, box_max)
-        s = starts[r]
-        end = s + counts[r]
-        t = span[0] + jitter[r] * step
+        t0 = span[0] + jitter[r] * step
+        n = 0
+        t = t0
+        while t < span[1] and n < max_per_ray:
+            if occupied(occupancy, o + t * d, box_min, box_max) != 0:
+                n += 1
+            t += step
+        s = ti.atomic_add(total[0], n)
+        n = ti.max(0, ti.min(n, capacity - s))
+        starts[r] = ti.min(s, capacity)
+        counts[r] = n
+        end = s + n
+        t = t0
         extent = box_max - box_min
         while t < span[1] and s < end:
             p = o + t * d
@@ -85,3 +87,4 @@ def march_write(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: 
                 ts[s] = t
                 s += 1
             t += step
+    return ti.min(total[0], capacity)

@@ -1,40 +1,72 @@
-"""Fully connected layers without bias: forward, weight gradient, and the transpose through
-which the input gradient runs as a forward pass (dx = dy W = linear_forward(dy, W^T)).
+"""Fully connected layers without bias: forward, input gradient and weight gradient.
 
-Shapes: x (n, k), w (j, k), y (n, j). The input gradient runs as a forward pass through W^T with
-the ReLU's backward fused in. The weight gradient sums over samples in `chunks` slices
-in parallel and adds each slice's partial sum once (per-sample atomics on every weight are the
-classic trap of a handwritten MLP backward).
+Shapes: x (n, k), W (j, k), y (n, j). Every pass is one product y = x M: the forward's M is W^T,
+the input gradient's (dx = dy W) is W. M is read in one of two layouts, each pass getting it
+either as W itself or as a transposed copy (mlp.transpose) of it:
+- input-major, M stored (k, j), for GPUs: the tasks next to each other, each on its own outputs,
+  read neighbouring weights, so a warp's weight loads fall in one or two cache lines;
+- output-major, M^T stored (j, k), for CPUs: a task's weights for one output lie contiguous
+  along k, as its inputs do (3x faster on 2 x64 cores than input-major).
+The ReLU's backward is fused into the input gradient. The weight gradient sums over samples in
+`chunks` slices in parallel and adds each slice's partial sum once (per-sample atomics on every
+weight are the classic trap of a handwritten MLP backward).
 """
 
 import taichi as ti
 
 
-def linear_forward(x, w, y, n: int, relu: int) -> None:
-    """y = x W^T (then ReLU when `relu`).
+def input_major() -> bool:
+    """The layout for the device Taichi runs on: input-major unless it is a CPU."""
+    return ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64)
+
+
+def linear_forward(x, m, y, n: int, relu: int, major: bool = False) -> None:
+    """y = x W^T (then ReLU when `relu`), given m = W^T stored input-major (k, j) when `major`,
+    else W (j, k) itself.
 
     Layers with a multiple of 4 outputs run register-blocked: each task computes a 4 x 4 tile
     (4 samples x 4 outputs) with 16 accumulators, reading each input once per 4 outputs and each
     weight once per 4 samples, 2-4x faster than one output per task on 2 x64 cores. Others
     (the 3 colour outputs) run one output per task: narrow inputs (up to 16) with the input row
-    in registers, wider ones with the plain loop that LLVM vectorises."""
-    _linear(x, w, y, n, relu, y, False)
+    in registers, wider ones with a plain loop."""
+    _linear(x, m, y, n, relu, y, False, major)
 
 
-def linear_backward_input(grad_y, w_t, grad_x, n: int, gate=None) -> None:
-    """grad_x = grad_y W, run as a forward pass through w_t = W^T (rows of both operands read
-    contiguously). With `gate`, the ReLU output this layer read, the gradient is zeroed where
-    that output was clamped (the ReLU's backward, fused)."""
-    _linear(grad_y, w_t, grad_x, n, 0, grad_x if gate is None else gate, gate is not None)
+def linear_backward_input(grad_y, m, grad_x, n: int, gate=None, major: bool = False) -> None:
+    """grad_x = grad_y W, given m = W (j, k) itself when `major` (it is this product's
+    input-major matrix), else W^T (k, j). With `gate`, the ReLU output this layer read, the
+    gradient is zeroed where that output was clamped (the ReLU's backward, fused)."""
+    _linear(grad_y, m, grad_x, n, 0, grad_x if gate is None else gate, gate is not None, major)
 
 
-def _linear(x, w, y, n, relu, gate, gated) -> None:
-    if w.shape[0] % 4 == 0:
-        _linear_blocked(x, w, y, n, relu, gate, gated)
-    elif w.shape[1] <= 16:
-        _linear_narrow(x, w, y, n, relu, gate, gated, w.shape[1])
+def _linear(x, m, y, n, relu, gate, gated, major) -> None:
+    ins, outs = m.shape if major else m.shape[::-1]
+    if outs % 4 == 0:
+        _linear_blocked(x, m, y, n, relu, gate, gated, major)
+    elif ins <= 16:
+        _linear_narrow(x, m, y, n, relu, gate, gated, ins, major)
     else:
-        _linear_wide(x, w, y, n, relu, gate, gated)
+        _linear_wide(x, m, y, n, relu, gate, gated, major)
+
+
+@ti.func
+def _weight(m: ti.template(), k, j, major: ti.template()):
+    """M[k, j] in either layout."""
+    v = 0.0
+    if ti.static(major):
+        v = m[k, j]
+    else:
+        v = m[j, k]
+    return v
+
+
+@ti.func
+def _shape(m: ti.template(), major: ti.template()):
+    """(inputs, outputs) of the product."""
+    ins, outs = m.shape[1], m.shape[0]
+    if ti.static(major):
+        ins, outs = m.shape[0], m.shape[1]
+    return ins, outs
 
 
 @ti.func
@@ -49,9 +81,9 @@ def _activate(s, i, j, relu: ti.i32, gate: ti.template(), gated: ti.template()):
 
 
 @ti.kernel
-def _linear_blocked(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
-                    gate: ti.types.ndarray(), gated: ti.template()):
-    outs, ins = w.shape[0], w.shape[1]
+def _linear_blocked(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
+                    gate: ti.types.ndarray(), gated: ti.template(), major: ti.template()):
+    ins, outs = _shape(m, major)
     full = n // 4
     for ib, jb in ti.ndrange(full, outs // 4):
         acc = ti.Matrix.zero(float, 4, 4)
@@ -59,7 +91,7 @@ def _linear_blocked(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.nd
             for a in ti.static(range(4)):
                 xa = x[ib * 4 + a, k]
                 for t in ti.static(range(4)):
-                    acc[a, t] += w[jb * 4 + t, k] * xa
+                    acc[a, t] += _weight(m, k, jb * 4 + t, major) * xa
         for a in ti.static(range(4)):
             for t in ti.static(range(4)):
                 i, j = ib * 4 + a, jb * 4 + t
@@ -68,25 +100,25 @@ def _linear_blocked(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.nd
         i = full * 4 + r
         s = 0.0
         for k in range(ins):
-            s += w[j, k] * x[i, k]
+            s += _weight(m, k, j, major) * x[i, k]
         y[i, j] = _activate(s, i, j, relu, gate, gated)
 
 
 @ti.kernel
-def _linear_wide(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
-                 gate: ti.types.ndarray(), gated: ti.template()):
-    outs, ins = w.shape[0], w.shape[1]
+def _linear_wide(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
+                 gate: ti.types.ndarray(), gated: ti.template(), major: ti.template()):
+    ins, outs = _shape(m, major)
     for i, j in ti.ndrange(n, outs):
         s = 0.0
         for k in range(ins):
-            s += w[j, k] * x[i, k]
+            s += _weight(m, k, j, major) * x[i, k]
         y[i, j] = _activate(s, i, j, relu, gate, gated)
 
 
 @ti.kernel
-def _linear_narrow(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
-                   gate: ti.types.ndarray(), gated: ti.template(), ins: ti.template()):
-    outs = w.shape[0]
+def _linear_narrow(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
+                   gate: ti.types.ndarray(), gated: ti.template(), ins: ti.template(), major: ti.template()):
+    outs = _shape(m, major)[1]
     for i in range(n):
         row = ti.Vector.zero(float, ins)
         for k in ti.static(range(ins)):
@@ -94,24 +126,58 @@ def _linear_narrow(x: ti.types.ndarray(), w: ti.types.ndarray(), y: ti.types.nda
         for j in range(outs):
             s = 0.0
             for k in ti.static(range(ins)):
-                s += w[j, k] * row[k]
+                s += _weight(m, k, j, major) * row[k]
             y[i, j] = _activate(s, i, j, relu, gate, gated)
 
 
-def linear_backward_weight(grad_y, x, grad_w, scratch, n: int, chunks: int) -> None:
+def linear_backward_weight(grad_y, x, grad_w, scratch, n: int, chunks: int, tiled: bool | None = None) -> None:
     """grad_w += sum_i grad_y[i]^T x[i].
 
-    Each (output, chunk) task sums its slice of samples into a register vector as wide as the
-    input (the width is a compile-time constant, so the vector stays in registers: 2-3x faster
-    than accumulating in memory), then stores it in its own row of `scratch`; after that loop
-    has finished (Taichi runs a kernel's top-level loops one after the other), each weight adds
-    up its `chunks` partials. No atomics. scratch holds at least outs * chunks * ins values.
+    The samples are summed in `chunks` slices in parallel; each slice's partial sums go to its
+    own rows of `scratch`, and after that loop has finished (Taichi runs a kernel's top-level
+    loops one after the other) each weight adds up its `chunks` partials. No atomics. scratch
+    holds at least outs * chunks * ins values.
+
+    On a CPU (or with `tiled` False) each (output, slice) task sums its slice into a register
+    vector as wide as the input (the width a compile-time constant, so it stays in registers:
+    2-3x faster than accumulating in memory). On a GPU (or with `tiled`) each task owns a 4 x 4
+    tile of the weights within a slice, with 16 accumulators fed by 8 loads a sample; the tasks
+    next to each other share a slice, so a warp reads the same rows of grad_y and x at once.
     """
+    if tiled is None:
+        tiled = ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64)
     ins = grad_w.shape[1]
-    if ins <= 32:
+    if tiled:
+        _linear_backward_weight_tiled(grad_y, x, grad_w, scratch, n, chunks)
+    elif ins <= 32:
         _linear_backward_weight(grad_y, x, grad_w, scratch, n, chunks, ins)
     else:  # wider inputs in blocks of 32: more unrolling only costs compile time
         _linear_backward_weight_wide(grad_y, x, grad_w, scratch, n, chunks, 32, ins % 32 == 0)
+
+
+@ti.kernel
+def _linear_backward_weight_tiled(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
+                                  scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32):
+    outs, ins = grad_w.shape[0], grad_w.shape[1]
+    tiles_j, tiles_k = (outs + 3) // 4, (ins + 3) // 4
+    per = (n + chunks - 1) // chunks
+    for c, bj, bk in ti.ndrange(chunks, tiles_j, tiles_k):
+        acc = ti.Matrix.zero(float, 4, 4)
+        for i in range(c * per, ti.min((c + 1) * per, n)):
+            g = ti.Vector.zero(float, 4)
+            v = ti.Vector.zero(float, 4)
+            for a in ti.static(range(4)):  # past the edge of a layer: a repeated column, never stored
+                g[a] = grad_y[i, ti.min(bj * 4 + a, outs - 1)]
+                v[a] = x[i, ti.min(bk * 4 + a, ins - 1)]
+            for a in ti.static(range(4)):
+                for b in ti.static(range(4)):
+                    acc[a, b] += g[a] * v[b]
+        for a in ti.static(range(4)):
+            for b in ti.static(range(4)):
+                j, k = bj * 4 + a, bk * 4 + b
+                if j < outs and k < ins:
+                    scratch[(j * chunks + c) * ins + k] = acc[a, b]
+    _sum_slices(scratch, grad_w, chunks)
 
 
 @ti.kernel
@@ -173,16 +239,7 @@ def _sum_slices(scratch: ti.template(), grad_w: ti.template(), chunks: ti.i32):
 
 
 @ti.kernel
-def copy_columns(src: ti.types.ndarray(), dst: ti.types.ndarray(), src_col: ti.i32, dst_col: ti.i32,
-                 width: ti.i32, n: ti.i32):
-    """dst[:, dst_col:dst_col + width] = src[:, src_col:src_col + width] (concatenating layer inputs)."""
-    for i, k in ti.ndrange(n, width):
-        dst[i, dst_col + k] = src[i, src_col + k]
-
-
-@ti.kernel
 def transpose(w: ti.types.ndarray(), wt: ti.types.ndarray()):
-    """wt = w^T, so the input gradient dx = dy W runs as linear_forward(dy, W^T) with rows of
-    both operands read contiguously."""
+    """wt = w^T (the copy of a layer's weights that one of its passes reads)."""
     for j, k in ti.ndrange(w.shape[0], w.shape[1]):
         wt[k, j] = w[j, k]

@@ -5,7 +5,8 @@ packed per-sample arrays: sigma (s,), rgb (s, 3), delta (s,), t (s,). With
 alpha_i = 1 - exp(-sigma_i delta_i), T_i = prod_{k<i} (1 - alpha_k) and w_i = T_i alpha_i:
     C = sum_i w_i c_i + T_end bg,   D = sum_i w_i t_i (expected depth),   A = sum_i w_i.
 Marching stops once T < t_stop; samples past that point get no weight and no gradient, in both
-passes alike. The backward walks each ray front to back again and needs no per-sample T:
+passes alike. The backward walks each ray front to back again and needs no per-sample T
+(final = C, the whole colour with the background, as the backward's sum ends there):
     dC/dc_i = w_i,   dC/dsigma_i = delta_i (T_{i+1} c_i - (C - C_{<=i})).
 """
 
@@ -37,18 +38,34 @@ def composite_forward(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta:
 
 
 @ti.kernel
-def composite_backward(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: ti.types.ndarray(),
-                       ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), bg: ti.types.ndarray(),
-                       out_rgb: ti.types.ndarray(), grad_out_rgb: ti.types.ndarray(), grad_sigma: ti.types.ndarray(),
-                       grad_rgb: ti.types.ndarray(), grad_bg: ti.types.ndarray(), n_rays: ti.i32, t_stop: ti.f32):
-    """d loss / d (sigma, rgb, bg) from d loss / d out_rgb (written, not accumulated)."""
+def composite_train(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: ti.types.ndarray(),
+                    ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), bg: ti.types.ndarray(),
+                    target: ti.types.ndarray(), grad_sigma: ti.types.ndarray(), grad_rgb: ti.types.ndarray(),
+                    grad_bg: ti.types.ndarray(), ray_loss: ti.types.ndarray(), n_rays: ti.i32, t_stop: ti.f32):
+    """The training step's rendering in one pass over each ray, its samples read twice and
+    nothing per ray left in memory between: the forward quadrature (C), the loss, the mean over
+    rays and channels of (C - target)^2, whose share ray r writes to ray_loss[r], and the
+    gradients of that loss with respect to sigma, rgb and bg (written, not accumulated)."""
+    scale = 1.0 / (3.0 * n_rays)
     for r in range(n_rays):
-        g = ti.math.vec3(grad_out_rgb[r, 0], grad_out_rgb[r, 1], grad_out_rgb[r, 2])
-        final = ti.math.vec3(out_rgb[r, 0], out_rgb[r, 1], out_rgb[r, 2])
+        start = ray_start[r]
+        end = start + ray_count[r]
+        trans = 1.0
+        final = ti.math.vec3(0.0)
+        for s in range(start, end):
+            if trans < t_stop:
+                break
+            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+            final += trans * alpha * ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
+            trans *= 1.0 - alpha
+        b = ti.math.vec3(bg[r, 0], bg[r, 1], bg[r, 2])
+        final += trans * b
+        diff = final - ti.math.vec3(target[r, 0], target[r, 1], target[r, 2])
+        ray_loss[r] = diff.dot(diff) * scale
+        g = 2.0 * scale * diff
         trans = 1.0
         acc = ti.math.vec3(0.0)
-        start = ray_start[r]
-        for s in range(start, start + ray_count[r]):
+        for s in range(start, end):
             if trans < t_stop:
                 grad_sigma[s] = 0.0
                 for ch in ti.static(range(3)):
@@ -68,23 +85,11 @@ def composite_backward(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta
 
 
 @ti.kernel
-def mse_loss(pred: ti.types.ndarray(), target: ti.types.ndarray(), grad: ti.types.ndarray(), n_rays: ti.i32) -> ti.f64:
-    """Mean squared error over rays and channels; writes its gradient w.r.t. pred."""
-    total = ti.f64(0.0)
-    scale = 1.0 / (3.0 * n_rays)
-    for r, ch in ti.ndrange(n_rays, 3):
-        d = pred[r, ch] - target[r, ch]
-        grad[r, ch] = 2.0 * d * scale
-        total += ti.f64(d * d * scale)
-    return total
-
-
-@ti.kernel
 def distortion_backward(sigma: ti.types.ndarray(), delta: ti.types.ndarray(), t: ti.types.ndarray(),
                         ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), grad_sigma: ti.types.ndarray(),
                         n_rays: ti.i32, t_stop: ti.f32, weight: ti.f32) -> ti.f64:
     """Mip-NeRF 360's distortion loss, weight x its mean over rays, returned; its gradient is
-    added into grad_sigma (after composite_backward wrote the colour's). Per ray, with the
+    added into grad_sigma (after composite_train wrote the colour's). Per ray, with the
     weights w_i of the quadrature above and sample i standing for [t_i - delta_i/2, t_i + delta_i/2]:
         L = sum_ij w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 delta_i.
     It is small where a ray's weight sits in one thin surface and large where it is spread out

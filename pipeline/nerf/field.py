@@ -18,7 +18,7 @@ import numpy as np
 import taichi as ti
 
 from kernels.nerf import activations as act
-from kernels.nerf import hashgrid, mlp, sh
+from kernels.nerf import hashgrid, mlp
 
 GEO_FEATURES = 16
 """Outputs of the density network: the raw density and 15 features for the colour network."""
@@ -64,6 +64,9 @@ class NerfField:
         self.params: dict[str, ti.Ndarray] = {}
         self.grads: dict[str, ti.Ndarray] = {}
         self.transposed: dict[str, ti.Ndarray] = {}
+        """W^T of each layer (kernels/nerf/mlp.py's layouts): on a GPU the forward reads it
+        (refreshed by every forward), on a CPU the input gradient (refreshed by the backward)."""
+        self.major = mlp.input_major()
         for name, shape in shapes.items():
             if name == "table":
                 init = rng.uniform(-1e-4, 1e-4, shape)
@@ -122,27 +125,33 @@ class NerfField:
 
     def forward(self, points: ti.Ndarray, dirs: ti.Ndarray, n: int) -> tuple[ti.Ndarray, ti.Ndarray]:
         """sigma (n,) and rgb (n, 3) of n samples; keeps what the backward needs."""
-        p = self.params
-        hashgrid.encode_forward(points, p["table"], self.resolution, self.enc, n)
-        mlp.linear_forward(self.enc, p["density_w1"], self.d_hidden, n, 1)
-        mlp.linear_forward(self.d_hidden, p["density_w2"], self.geo, n, 0)
-        act.density_forward(self.geo, self.sigma, n)
-        mlp.copy_columns(self.geo, self.color_in, 0, 0, GEO_FEATURES, n)
-        sh.sh_encode(dirs, self.color_in, GEO_FEATURES, n)
-        mlp.linear_forward(self.color_in, p["color_w1"], self.c_hidden1, n, 1)
-        mlp.linear_forward(self.c_hidden1, p["color_w2"], self.c_hidden2, n, 1)
-        mlp.linear_forward(self.c_hidden2, p["color_w3"], self.c_raw, n, 0)
+        w = self._forward_weights(PARAM_NAMES[1:])
+        hashgrid.encode_forward(points, self.params["table"], self.resolution, self.enc, n)
+        mlp.linear_forward(self.enc, w["density_w1"], self.d_hidden, n, 1, self.major)
+        mlp.linear_forward(self.d_hidden, w["density_w2"], self.geo, n, 0, self.major)
+        act.density_and_color_input(self.geo, dirs, self.sigma, self.color_in, n)
+        mlp.linear_forward(self.color_in, w["color_w1"], self.c_hidden1, n, 1, self.major)
+        mlp.linear_forward(self.c_hidden1, w["color_w2"], self.c_hidden2, n, 1, self.major)
+        mlp.linear_forward(self.c_hidden2, w["color_w3"], self.c_raw, n, 0, self.major)
         act.color_forward(self.c_raw, self.rgb, n)
         return self.sigma, self.rgb
 
     def sigma_only(self, points: ti.Ndarray, n: int) -> ti.Ndarray:
         """sigma (n,) without the colour network (occupancy updates, depth rendering)."""
-        p = self.params
-        hashgrid.encode_forward(points, p["table"], self.resolution, self.enc, n)
-        mlp.linear_forward(self.enc, p["density_w1"], self.d_hidden, n, 1)
-        mlp.linear_forward(self.d_hidden, p["density_w2"], self.geo, n, 0)
+        w = self._forward_weights(("density_w1", "density_w2"))
+        hashgrid.encode_forward(points, self.params["table"], self.resolution, self.enc, n)
+        mlp.linear_forward(self.enc, w["density_w1"], self.d_hidden, n, 1, self.major)
+        mlp.linear_forward(self.d_hidden, w["density_w2"], self.geo, n, 0, self.major)
         act.density_forward(self.geo, self.sigma, n)
         return self.sigma
+
+    def _forward_weights(self, names) -> dict[str, ti.Ndarray]:
+        """The matrices the forward reads: W^T of the current weights (input-major), or W."""
+        if not self.major:
+            return self.params
+        for name in names:
+            mlp.transpose(self.params[name], self.transposed[name])
+        return self.transposed
 
     def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
                  density_clamp: float = 15.0) -> None:
@@ -158,8 +167,7 @@ class NerfField:
         mlp.linear_backward_weight(self.g_h1, self.color_in, g["color_w1"], sc, n, chunks)
         self._input_grad(self.g_h1, "color_w1", self.g_color_in, n)
         # The colour network's input starts with the density network's 16 outputs.
-        mlp.copy_columns(self.g_color_in, self.g_geo, 0, 0, GEO_FEATURES, n)
-        act.density_backward(self.geo, grad_sigma, self.g_geo, n, density_clamp)
+        act.density_and_color_input_backward(self.geo, grad_sigma, self.g_color_in, self.g_geo, n, density_clamp)
         mlp.linear_backward_weight(self.g_geo, self.d_hidden, g["density_w2"], sc, n, chunks)
         self._input_grad(self.g_geo, "density_w2", self.g_dh, n, gate=self.d_hidden)
         mlp.linear_backward_weight(self.g_dh, self.enc, g["density_w1"], sc, n, chunks)
@@ -168,8 +176,11 @@ class NerfField:
 
     def _input_grad(self, grad_y: ti.Ndarray, name: str, grad_x: ti.Ndarray, n: int, gate=None) -> None:
         """grad_x = grad_y W (zeroed where `gate`, the ReLU output W read, is clamped)."""
-        mlp.transpose(self.params[name], self.transposed[name])
-        mlp.linear_backward_input(grad_y, self.transposed[name], grad_x, n, gate)
+        m = self.params[name]
+        if not self.major:
+            mlp.transpose(m, self.transposed[name])
+            m = self.transposed[name]
+        mlp.linear_backward_input(grad_y, m, grad_x, n, gate, self.major)
 
     def state(self) -> dict[str, np.ndarray]:
         return {name: a.to_numpy() for name, a in self.params.items()}

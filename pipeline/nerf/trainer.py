@@ -112,11 +112,14 @@ class Trainer:
         self.step_count = 0
         self.last_distortion = 0.0
         """The distortion term of the latest step (weighted), for logging."""
-        self._order: np.ndarray | None = None
+        total = train.images.shape[0] * self.n_pixels
+        if total >= 2 ** 31:
+            raise ValueError(f"{total} training pixels: more than a 32-bit index holds")
+        self.order = ti.ndarray(ti.i32, shape=(max(total, cfg.max_rays),))
         self._cursor = 0
+        self.sample_total = ti.ndarray(ti.i32, shape=(1,))
 
     def _ray_buffers(self, r: int) -> None:
-        self.pixels = ti.ndarray(ti.i32, shape=(r, 2))
         self.origins = _nd(np.zeros((r, 3), np.float32))
         self.dirs = _nd(np.zeros((r, 3), np.float32))
         self.target = _nd(np.zeros((r, 3), np.float32))
@@ -127,7 +130,7 @@ class Trainer:
         self.out_rgb = _nd(np.zeros((r, 3), np.float32))
         self.out_depth = _nd(np.zeros(r, np.float32))
         self.out_opacity = _nd(np.zeros(r, np.float32))
-        self.g_out = _nd(np.zeros((r, 3), np.float32))
+        self.ray_loss = _nd(np.zeros(r, np.float32))
         self.g_bg = _nd(np.zeros((r, 3), np.float32))
 
     # -- training ---------------------------------------------------------------------------
@@ -136,31 +139,31 @@ class Trainer:
         frac = it / max(self.cfg.iterations, 1)
         return self.cfg.lr * (1.0 if frac < 0.6 else 0.33 if frac < 0.85 else 0.1)
 
-    def step(self) -> tuple[float, int]:
-        """One training step on random pixels of random training images; (loss, samples)."""
+    def step(self, want_loss: bool = True) -> tuple[float, int]:
+        """One training step on random pixels of random training images; (loss, samples). The
+        loss costs a copy from the device, so a caller that logs it now and then asks for it
+        only then (`want_loss`; NaN otherwise); a loss that is not finite raises when read."""
         cfg = self.cfg
         self.step_count += 1
         it = self.step_count
         n_rays = self.n_rays
-        pix = self._next_pixels(n_rays)
-        self.pixels.from_numpy(np.pad(pix, ((0, self.cfg.max_rays - n_rays), (0, 0))).astype(np.int32))
-        self.jitter.from_numpy(np.pad(self.rng.random(n_rays), (0, self.cfg.max_rays - n_rays)).astype(np.float32))
-        rays.pixel_rays(self.images, self.c2w, self.intrinsics, self.pixels, self.origins, self.dirs, self.target, n_rays)
+        first = self._next_pixels(n_rays)
+        rays.pixel_rays(self.images, self.c2w, self.intrinsics, self.order, first, self.origins, self.dirs,
+                        self.target, self.jitter, cfg.seed, it, n_rays)
         n_samples = self._march(n_rays)
         f = self.field
         sigma, rgb = f.forward(self.points, self.sdirs, n_samples)
         if self.alpha is None:
             envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
         else:
-            self.bg.from_numpy(self.rng.random((cfg.max_rays, 3), np.float32))
-            rays.composite_target(self.alpha, self.pixels, self.bg, self.target, n_rays)
-        render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg, self.out_rgb,
-                                 self.out_depth, self.out_opacity, n_rays, cfg.t_stop)
-        loss = render.mse_loss(self.out_rgb, self.target, self.g_out, n_rays)
-        if not math.isfinite(loss):
-            raise FloatingPointError(f"the loss is {loss} at step {it}")
-        render.composite_backward(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.out_rgb, self.g_out,
-                                  self.g_sigma, self.g_rgb, self.g_bg, n_rays, cfg.t_stop)
+            rays.composite_target(self.alpha, self.order, first, self.bg, self.target, cfg.seed, it, n_rays)
+        render.composite_train(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.target, self.g_sigma,
+                               self.g_rgb, self.g_bg, self.ray_loss, n_rays, cfg.t_stop)
+        loss = math.nan
+        if want_loss:
+            loss = float(self.ray_loss.to_numpy()[:n_rays].sum(dtype=np.float64))
+            if not math.isfinite(loss):
+                raise FloatingPointError(f"the loss is {loss} at step {it}")
         if cfg.distortion > 0:
             self.last_distortion = render.distortion_backward(sigma, self.delta, self.ts, self.starts, self.counts,
                                                               self.g_sigma, n_rays, cfg.t_stop, cfg.distortion)
@@ -182,27 +185,29 @@ class Trainer:
             self.n_rays = int(np.clip(n_rays * min(max(scale, 0.5), 2.0), 256, cfg.max_rays))
         return loss, n_samples
 
-    def _next_pixels(self, n: int) -> np.ndarray:
-        """(n, 2) (image, pixel) pairs: every training pixel once per epoch, in a fresh random
-        order each epoch (a short training sees more distinct pixels than with replacement)."""
-        if self.cfg.shuffle:
-            total = self.train.images.shape[0] * self.n_pixels
-            if self._order is None or self._cursor + n > total:
-                self._order = self.rng.permutation(total)
-                self._cursor = 0
-            idx = self._order[self._cursor:self._cursor + n]
-            self._cursor += n
-            return np.stack([idx // self.n_pixels, idx % self.n_pixels], 1)
-        n_img = self.train.images.shape[0]
-        return np.stack([self.rng.integers(0, n_img, n), self.rng.integers(0, self.n_pixels, n)], 1)
+    def _next_pixels(self, n: int) -> int:
+        """Where this step's n pixels start in the device's pixel order (flat indices image *
+        pixels + pixel), drawn afresh once an epoch's worth is used: every training pixel once
+        per epoch in a random order, or (shuffle off) as many drawn with replacement. A short
+        training sees more distinct pixels without replacement."""
+        total = self.train.images.shape[0] * self.n_pixels
+        size = self.order.shape[0]  # an epoch, or more where a step's rays outnumber the pixels
+        if self._cursor + n > size or self._cursor == 0:
+            if self.cfg.shuffle:
+                order = np.concatenate([self.rng.permutation(total) for _ in range(-(-size // total))])[:size]
+            else:
+                order = self.rng.integers(0, total, size)
+            self.order.from_numpy(order.astype(np.int32))
+            self._cursor = 0
+        first = self._cursor
+        self._cursor += n
+        return first
 
     def _march(self, n_rays: int) -> int:
-        march.march_count(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy, self.cfg.step_size,
-                          self.jitter, self.counts, n_rays, self.max_per_ray)
-        n = march.exclusive_scan(self.counts, self.starts, n_rays, self.capacity)
-        march.march_write(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy, self.cfg.step_size,
-                          self.jitter, self.starts, self.counts, self.points, self.sdirs, self.delta, self.ts, n_rays)
-        return n
+        return march.march_samples(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy,
+                                   self.cfg.step_size, self.jitter, self.sample_total, self.starts, self.counts,
+                                   self.points, self.sdirs, self.delta, self.ts, n_rays, self.max_per_ray,
+                                   self.capacity)
 
     def update_occupancy(self, warm: bool = False) -> None:
         """Refresh the density estimates from the field and the bitfield: while `warm`, every

@@ -114,7 +114,7 @@ def run(ctx, p: Params) -> None:
     with ctx.progress(p.iterations, "training") as bar:
         for it in range(1, p.iterations + 1):
             try:
-                loss, n = trainer.step()
+                loss, n = trainer.step(want_loss=it % 10 == 0 or it == 1)
             except FloatingPointError as e:
                 raise UserError(f"train: diverged: {e}") from None
             samples_total += n

@@ -1,0 +1,93 @@
+"""The training's ray marcher and ray generator: every ray's samples packed into a range of its
+own, at the steps that fall in occupied cells, in order along the ray; rays cut short when the
+buffers are full; pixels taken from the device's order; the jitter hash uniform and repeatable."""
+
+import numpy as np
+import pytest
+
+ti = pytest.importorskip("taichi")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def taichi_cpu():
+    ti.init(arch=ti.cpu, offline_cache=True, log_level=ti.WARN)
+    yield
+
+
+def nd(values, dtype=None):
+    values = np.asarray(values)
+    dtype = dtype or (ti.f32 if values.dtype.kind == "f" else ti.i32)
+    a = ti.ndarray(dtype, shape=values.shape)
+    a.from_numpy(values.astype(np.float32 if dtype == ti.f32 else np.int32 if dtype == ti.i32 else np.uint8))
+    return a
+
+
+def march(origins, dirs, occ, step, jitter, capacity, max_per_ray=1000):
+    from kernels.nerf import march as m
+
+    r = len(origins)
+    starts, counts = nd(np.zeros(r, np.int32)), nd(np.zeros(r, np.int32))
+    points, sdirs = nd(np.zeros((capacity, 3), np.float32)), nd(np.zeros((capacity, 3), np.float32))
+    delta, ts, total = nd(np.zeros(capacity, np.float32)), nd(np.zeros(capacity, np.float32)), nd(np.zeros(1, np.int32))
+    n = m.march_samples(nd(origins), nd(dirs), ti.math.vec3(0, 0, 0), ti.math.vec3(1, 1, 1), nd(occ, ti.u8), step,
+                        nd(jitter), total, starts, counts, points, sdirs, delta, ts, r, max_per_ray, capacity)
+    return n, starts.to_numpy(), counts.to_numpy(), points.to_numpy(), ts.to_numpy()
+
+
+def test_every_ray_gets_the_steps_in_occupied_cells_in_a_range_of_its_own():
+    rng = np.random.default_rng(0)
+    occ = np.zeros((4, 4, 4), np.uint8)
+    occ[1:3, :, :] = 1  # occupied: 0.25 <= x < 0.75
+    r = 50
+    origins = np.column_stack([np.full(r, -0.5), rng.uniform(0.05, 0.95, (r, 2))])
+    dirs = np.tile([1.0, 0.0, 0.0], (r, 1))
+    dirs[::7] = [-1.0, 0.0, 0.0]  # these miss the box
+    jitter = rng.uniform(size=r)
+    step = 0.01
+    n, starts, counts, points, ts = march(origins, dirs, occ, step, jitter, capacity=10000)
+    t = 0.5 + (jitter[:, None] + np.arange(200)) * step  # every step from the box's entry
+    x = -0.5 + t
+    expected = ((x >= 0.25) & (x < 0.75)).sum(1) * (dirs[:, 0] > 0)
+    assert np.array_equal(counts, expected)
+    assert n == expected.sum()
+    order = np.argsort(starts)  # the ranges tile [0, n) without overlap, in whatever order
+    assert np.array_equal(starts[order], np.concatenate([[0], np.cumsum(counts[order])[:-1]]))
+    for k in np.flatnonzero(counts):
+        seg = slice(starts[k], starts[k] + counts[k])
+        assert np.all(np.diff(ts[seg]) > 0)
+        assert np.all((points[seg, 0] >= 0.25 - 1e-5) & (points[seg, 0] < 0.75 + 1e-5))
+        assert np.allclose(points[seg, 1:], origins[k, 1:])
+
+
+def test_rays_that_do_not_fit_are_cut_short():
+    occ = np.ones((2, 2, 2), np.uint8)
+    r = 8
+    origins = np.column_stack([np.full(r, -0.5), np.linspace(0.1, 0.9, r), np.full(r, 0.5)])
+    dirs = np.tile([1.0, 0.0, 0.0], (r, 1))
+    n, starts, counts, _, _ = march(origins, dirs, occ, 0.01, np.full(r, 0.5), capacity=250)
+    assert n == 250 and counts.sum() == 250  # 8 rays of 100 samples into 250 places
+    assert sorted(counts)[-2:] == [100, 100] and (counts == 0).sum() == 5
+
+
+def test_pixels_come_from_the_order_and_the_jitter_is_a_repeatable_uniform_hash():
+    from kernels.nerf import rays
+
+    rng = np.random.default_rng(1)
+    n_img, h, w, r = 3, 4, 5, 4096
+    images = rng.uniform(size=(n_img, h, w, 3)).astype(np.float32)
+    c2w = np.tile(np.eye(4, dtype=np.float32), (n_img, 1, 1))
+    intr = np.tile(np.float32([2.0, 2.0, 2.5, 2.0]), (n_img, 1))
+    order = rng.integers(0, n_img * h * w, r + 10)
+    origins, dirs, target, jitter = (nd(np.zeros(s, np.float32)) for s in ((r, 3), (r, 3), (r, 3), (r,)))
+
+    def run(seed, step):
+        rays.pixel_rays(nd(images), nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, seed, step, r)
+        return jitter.to_numpy()
+
+    first = run(0, 1)
+    flat = order[10:10 + r]
+    assert np.array_equal(target.to_numpy(), images.reshape(-1, 3)[flat])
+    assert np.array_equal(run(0, 1), first)
+    assert not np.array_equal(run(0, 2), first) and not np.array_equal(run(1, 1), first)
+    assert first.min() >= 0 and first.max() < 1
+    assert np.histogram(first, 8, (0, 1))[0].min() > r / 8 * 0.8  # about uniform
