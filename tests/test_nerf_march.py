@@ -81,7 +81,7 @@ def test_pixels_come_from_the_order_and_the_jitter_is_a_repeatable_uniform_hash(
     origins, dirs, target, jitter = (nd(np.zeros(s, np.float32)) for s in ((r, 3), (r, 3), (r, 3), (r,)))
 
     def run(seed, step):
-        rays.pixel_rays(nd(images), nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, seed, step, r)
+        rays.pixel_rays(nd(images), 1.0, nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, seed, step, r)
         return jitter.to_numpy()
 
     first = run(0, 1)
@@ -91,3 +91,22 @@ def test_pixels_come_from_the_order_and_the_jitter_is_a_repeatable_uniform_hash(
     assert not np.array_equal(run(0, 2), first) and not np.array_equal(run(1, 1), first)
     assert first.min() >= 0 and first.max() < 1
     assert np.histogram(first, 8, (0, 1))[0].min() > r / 8 * 0.8  # about uniform
+    codes = np.round(images * 255)  # 8-bit images: the bytes and their scale
+    rays.pixel_rays(nd(codes, ti.u8), 1 / 255, nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, 0, 1, r)
+    assert np.allclose(target.to_numpy(), codes.reshape(-1, 3)[flat] / 255, atol=1e-7)
+
+
+def test_eight_bit_images_stay_on_the_device_as_bytes():
+    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+
+    rng = np.random.default_rng(2)
+    c2w = np.tile(np.eye(4, dtype=np.float32), (2, 1, 1))
+    intr = np.tile(np.float32([8.0, 8.0, 4.0, 3.0]), (2, 1))
+    box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    cfg, field = TrainConfig(target_samples=1024, max_rays=512), FieldConfig(levels=2, log2_table=8, max_resolution=32)
+    codes = rng.integers(0, 256, (2, 6, 8, 3))
+    eight_bit = Trainer(field, cfg, Views((codes / 255).astype(np.float32), c2w, intr), box)
+    assert eight_bit.images.dtype == ti.u8 and np.array_equal(eight_bit.images.to_numpy(), codes)
+    floats = Trainer(field, cfg, Views(rng.uniform(size=(2, 6, 8, 3)).astype(np.float32), c2w, intr), box)
+    assert floats.images.dtype == ti.f32

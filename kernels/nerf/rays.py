@@ -1,6 +1,7 @@
 """Camera rays for chosen pixels of the training images.
 
-images (n_img, h, w, 3) linear or sRGB values in [0, 1]; c2w (n_img, 4, 4) OpenGL axes;
+images (n_img, h, w, 3): values in [0, 1] once multiplied by `scale` (floats with scale 1, or
+8-bit codes with scale 1/255); c2w (n_img, 4, 4) OpenGL axes;
 intrinsics (n_img, 4) = fx, fy, cx, cy with pixel centres at +0.5. The pixels of a step are
 order[first : first + n_rays], flat indices image * h * w + row * w + col into an order the host
 draws once per epoch and keeps on the device (no per-step upload). Writes unit directions,
@@ -33,7 +34,7 @@ def pixel_of(order: ti.template(), first: ti.i32, r: ti.i32, h: ti.i32, w: ti.i3
 
 
 @ti.kernel
-def pixel_rays(images: ti.types.ndarray(), c2w: ti.types.ndarray(), intrinsics: ti.types.ndarray(),
+def pixel_rays(images: ti.types.ndarray(), scale: ti.f32, c2w: ti.types.ndarray(), intrinsics: ti.types.ndarray(),
                order: ti.types.ndarray(), first: ti.i32, origins: ti.types.ndarray(), dirs: ti.types.ndarray(),
                target: ti.types.ndarray(), jitter: ti.types.ndarray(), seed: ti.i32, step: ti.i32, n_rays: ti.i32):
     h, w = images.shape[1], images.shape[2]
@@ -49,7 +50,7 @@ def pixel_rays(images: ti.types.ndarray(), c2w: ti.types.ndarray(), intrinsics: 
         for k in ti.static(range(3)):
             dirs[r, k] = d[k]
             origins[r, k] = c2w[img, k, 3]
-            target[r, k] = images[img, p[1], p[2], k]
+            target[r, k] = ti.f32(images[img, p[1], p[2], k]) * scale
         jitter[r] = hash_uniform(ti.u32(seed), ti.u32(step), ti.u32(r))
 
 

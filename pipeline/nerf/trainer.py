@@ -83,7 +83,14 @@ class Trainer:
         self.moments = {k: (_nd(np.zeros(p.shape, np.float32)), _nd(np.zeros(p.shape, np.float32)))
                         for k, p in self.params.items()}
         self.train = train
-        self.images = _nd(train.images)
+        # 8-bit images (the codes k/255, as PNGs give) stay on the device as bytes: a quarter of
+        # the memory of floats, which counts for large captures.
+        codes = np.round(train.images * 255.0)
+        if np.all(np.abs(codes / 255.0 - train.images) < 1e-6):
+            self.images, self.image_scale = _nd(codes, ti.u8), 1.0 / 255.0
+        else:
+            self.images, self.image_scale = _nd(train.images), 1.0
+        del codes
         # Cut-out images have no background to learn: each ray gets a random background colour,
         # composited under its target too, so the field cannot paint geometry into the
         # background. Photographs (no alpha) learn the environment map instead.
@@ -148,8 +155,8 @@ class Trainer:
         it = self.step_count
         n_rays = self.n_rays
         first = self._next_pixels(n_rays)
-        rays.pixel_rays(self.images, self.c2w, self.intrinsics, self.order, first, self.origins, self.dirs,
-                        self.target, self.jitter, cfg.seed, it, n_rays)
+        rays.pixel_rays(self.images, self.image_scale, self.c2w, self.intrinsics, self.order, first, self.origins,
+                        self.dirs, self.target, self.jitter, cfg.seed, it, n_rays)
         n_samples = self._march(n_rays)
         f = self.field
         sigma, rgb = f.forward(self.points, self.sdirs, n_samples)
