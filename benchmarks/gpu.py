@@ -21,8 +21,6 @@ packed dataset (benchmarks/pack_dataset.py) on whatever Taichi finds (CUDA there
 Needs only numpy and taichi (and nvidia-smi for memory).
 """
 
-from __future__ import annotations
-
 import argparse
 import json
 import os
@@ -144,6 +142,37 @@ def ceilings() -> dict:
     print(f"ceilings: copy {res['copy_GBps']:.0f} GB/s (1 GiB each way), FP32 FMA {res['fp32_TFLOPs']:.1f} TFLOP/s, "
           f"one kernel launch of 6 arrays {res['launch_us']:.1f} us of host time", flush=True)
     return res
+
+
+def layer_sweep(samples: int, hidden: int) -> None:
+    """The forward layer kernel alone at the network's widths, with 4- and 8-sample register
+    tiles (mlp.TILE_ROWS) in the device's layout."""
+    import taichi as ti
+
+    from kernels.nerf import mlp
+
+    major = mlp.input_major()
+    shapes = [(32, hidden), (hidden, hidden), (hidden, 16)]
+    print(f"\nlayer kernel y = relu(x W^T), {samples} samples, {'input' if major else 'output'}-major weights:")
+    saved = mlp.TILE_ROWS[major]
+    for rows in (4, 8):
+        mlp.TILE_ROWS[major] = rows
+        cells = []
+        for ins, outs in shapes:
+            x, y = ti.ndarray(ti.f32, shape=(samples, ins)), ti.ndarray(ti.f32, shape=(samples, outs))
+            m = ti.ndarray(ti.f32, shape=(ins, outs) if major else (outs, ins))
+            x.fill(0.5)
+            m.fill(0.01)
+            mlp.linear_forward(x, m, y, samples, 1, major)
+            ti.sync()
+            t = time.perf_counter()
+            for _ in range(10):
+                mlp.linear_forward(x, m, y, samples, 1, major)
+            ti.sync()
+            sec = (time.perf_counter() - t) / 10
+            cells.append(f"{ins}->{outs} {1000 * sec:.3f} ms ({2 * samples * ins * outs / sec / 1e12:.2f} TFLOP/s)")
+        print(f"  {rows} samples a tile: " + ", ".join(cells), flush=True)
+    mlp.TILE_ROWS[major] = saved
 
 
 # -- set-up ---------------------------------------------------------------------------------------
@@ -459,6 +488,8 @@ def main() -> None:
     ap.add_argument("--no-startup", action="store_true", help="skip the first-run and warm-start measurement")
     ap.add_argument("--no-ceilings", action="store_true")
     ap.add_argument("--scale", action="store_true", help="only the table of step time against views and resolution")
+    ap.add_argument("--tile-rows", type=int, help="samples per register tile of the layers (mlp.TILE_ROWS)")
+    ap.add_argument("--layer-sweep", action="store_true", help="time the layer kernel with 4 and 8 samples a tile")
     ap.add_argument("--startup", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--cache", help=argparse.SUPPRESS)
     ap.add_argument("--scale-one", type=int, nargs=3, help=argparse.SUPPRESS)
@@ -476,6 +507,12 @@ def main() -> None:
     ti = start_taichi(args)
     print(f"on {ti.lang.impl.current_cfg().arch}, {os.cpu_count()} CPUs", flush=True)
     ceil = {"copy_GBps": float("nan"), "fp32_TFLOPs": float("nan")} if args.no_ceilings else ceilings()
+    from kernels.nerf import mlp
+
+    if args.layer_sweep:
+        layer_sweep(args.samples, field_config(args).hidden)
+    if args.tile_rows:
+        mlp.TILE_ROWS[mlp.input_major()] = args.tile_rows
     from pipeline.nerf.evaluation import expected_z_depth, opaque_depth_errors, psnr
     from pipeline.nerf.trainer import Trainer
 

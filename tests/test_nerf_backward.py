@@ -103,16 +103,19 @@ def test_a_level_too_fine_for_a_dense_table_is_hashed_even_past_int32_vertex_cou
 # others one output per task, unrolled up to 16 inputs, a plain loop beyond: test each.
 # Weight gradients of inputs wider than 32 are summed in blocks of 32 (40: a partial block).
 # The GPU's kernels run on the CPU too: the weight gradient's 4 x 4 tiles (`tiled`, with partial
-# tiles at the edges of 18, 17, 5 and 3) and the input-major weights (`major`).
-@pytest.mark.parametrize("tiled,major", [(False, False), (True, True)])
+# tiles at the edges of 18, 17, 5 and 3), the input-major weights (`major`), and 8-sample tiles
+# of the layers (n = 7 is all tail, n = 19 two tiles and a tail).
+@pytest.mark.parametrize("tiled,major,rows", [(False, False, 4), (True, True, 4), (True, True, 8)])
 @pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17), (24, 20, 8), (40, 36, 4)])
-def test_two_layer_mlp_backward(k, m, j, tiled, major):
+def test_two_layer_mlp_backward(k, m, j, tiled, major, rows, monkeypatch):
     """y = W2 relu(W1 x): the input gradient with the ReLU's backward fused in, and both weight
     gradients."""
     from kernels.nerf import mlp
 
+    monkeypatch.setitem(mlp.TILE_ROWS, major, rows)
+
     rng = np.random.default_rng(1)
-    n = 7
+    n = 19 if rows == 8 else 7
     x, w1, w2, weights = rng.normal(size=(n, k)), rng.normal(size=(m, k)), rng.normal(size=(j, m)), rng.normal(size=(n, j))
     h, y = zeros((n, m)), zeros((n, j))
 

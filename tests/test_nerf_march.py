@@ -59,6 +59,32 @@ def test_every_ray_gets_the_steps_in_occupied_cells_in_a_range_of_its_own():
         assert np.allclose(points[seg, 1:], origins[k, 1:])
 
 
+def test_oblique_rays_skip_empty_cells_yet_keep_every_occupied_step():
+    """Jumping over empty cells lands on the same steps as stepping one by one (brute force in
+    numpy; a step within float rounding of a cell face may fall either side)."""
+    rng = np.random.default_rng(3)
+    occ = (rng.uniform(size=(8, 8, 8)) < 0.3).astype(np.uint8)
+    r, step = 64, 0.007
+    origins = rng.uniform(-0.5, 1.5, (r, 3))
+    dirs = rng.uniform(0.2, 0.8, (r, 3)) - origins
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    jitter = rng.uniform(size=r)
+    n, starts, counts, _, ts = march(origins, dirs, occ, step, jitter, capacity=100000)
+    expected, agree = 0, 0
+    for k in range(r):
+        inv = 1 / dirs[k]
+        a, b = (0 - origins[k]) * inv, (1 - origins[k]) * inv
+        t_in, t_out = max(0.0, np.minimum(a, b).max()), np.maximum(a, b).min()
+        t = t_in + (jitter[k] + np.arange(int((t_out - t_in) / step) + 2)) * step
+        t = t[t < t_out]
+        cells = np.clip(np.floor((origins[k] + t[:, None] * dirs[k]) * 8).astype(int), 0, 7)
+        want = t[occ[cells[:, 0], cells[:, 1], cells[:, 2]] > 0]
+        got = ts[starts[k]:starts[k] + counts[k]]
+        expected += len(want)
+        agree += sum(np.isclose(got, w, atol=1e-5).any() for w in want)
+    assert expected > 500 and n >= expected - 3 and agree >= expected - 3
+
+
 def test_rays_that_do_not_fit_are_cut_short():
     occ = np.ones((2, 2, 2), np.uint8)
     r = 8

@@ -30,6 +30,28 @@ def occupied(occ: ti.template(), p: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.
     return ti.i32(occ[c[0], c[1], c[2]])
 
 
+@ti.func
+def next_step(occ: ti.template(), o: ti.math.vec3, d: ti.math.vec3, t0: ti.f32, i: ti.i32, step: ti.f32,
+              lo: ti.math.vec3, hi: ti.math.vec3):
+    """(whether step i, at t0 + i step, lies in an occupied cell; the next step to look at). In
+    an empty cell the march jumps to the first step past the cell's far side: the same steps
+    as stepping one by one, without visiting each step of empty space."""
+    g = ti.math.ivec3(occ.shape[0], occ.shape[1], occ.shape[2])
+    t = t0 + i * step
+    size = (hi - lo) / g
+    c = ti.math.clamp(ti.floor((o + t * d - lo) / size, ti.i32), 0, g - 1)
+    hit = ti.i32(occ[c[0], c[1], c[2]])
+    nxt = i + 1
+    if hit == 0:
+        t_exit = 1e10
+        for k in ti.static(range(3)):
+            if ti.abs(d[k]) > 1e-12:
+                side = lo[k] + (c[k] + (1 if d[k] > 0 else 0)) * size[k]
+                t_exit = ti.min(t_exit, (side - o[k]) / d[k])
+        nxt = ti.max(nxt, ti.i32(ti.ceil((t_exit - t0) / step)))
+    return hit, nxt
+
+
 @ti.kernel
 def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
                 box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
@@ -53,8 +75,9 @@ def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min
                   total: ti.types.ndarray(), starts: ti.types.ndarray(), counts: ti.types.ndarray(),
                   points: ti.types.ndarray(), sample_dirs: ti.types.ndarray(), delta: ti.types.ndarray(),
                   ts: ti.types.ndarray(), n_rays: ti.i32, max_per_ray: ti.i32, capacity: ti.i32) -> ti.i32:
-    """Each ray marches twice: to count its samples, then, after reserving that many places in
-    the packed arrays with one atomic add on `total` (a one-element counter), to write them. The
+    """Each ray marches twice, jumping over empty cells (next_step): to count its samples, then,
+    after reserving that many places in the packed arrays with one atomic add on `total` (a
+    one-element counter), to write them. The
     rays' ranges come out in whatever order the threads reach the counter; a ray that does not
     fit in `capacity` is cut short. Returns the number of samples written."""
     total[0] = 0  # a top-level statement: runs before the loop (Taichi runs a kernel's parts in order)
@@ -64,27 +87,28 @@ def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min
         span = box_span(o, d, box_min, box_max)
         t0 = span[0] + jitter[r] * step
         n = 0
-        t = t0
-        while t < span[1] and n < max_per_ray:
-            if occupied(occupancy, o + t * d, box_min, box_max) != 0:
-                n += 1
-            t += step
+        i = 0
+        while t0 + i * step < span[1] and n < max_per_ray:
+            hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
+            n += hit
+            i = nxt
         s = ti.atomic_add(total[0], n)
         n = ti.max(0, ti.min(n, capacity - s))
         starts[r] = ti.min(s, capacity)
         counts[r] = n
         end = s + n
-        t = t0
+        i = 0
         extent = box_max - box_min
-        while t < span[1] and s < end:
-            p = o + t * d
-            if occupied(occupancy, p, box_min, box_max) != 0:
-                u = (p - box_min) / extent
+        while t0 + i * step < span[1] and s < end:
+            hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
+            if hit != 0:
+                t = t0 + i * step
+                u = (o + t * d - box_min) / extent
                 for k in ti.static(range(3)):
                     points[s, k] = ti.math.clamp(u[k], 0.0, 1.0)
                     sample_dirs[s, k] = d[k]
                 delta[s] = step
                 ts[s] = t
                 s += 1
-            t += step
+            i = nxt
     return ti.min(total[0], capacity)

@@ -15,6 +15,10 @@ weight are the classic trap of a handwritten MLP backward).
 import taichi as ti
 
 
+TILE_ROWS = {False: 4, True: 4}
+"""Samples per register tile of the blocked layers, by layout (CPU: output-major; GPU: input-major)."""
+
+
 def input_major() -> bool:
     """The layout for the device Taichi runs on: input-major unless it is a CPU."""
     return ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64)
@@ -42,7 +46,7 @@ def linear_backward_input(grad_y, m, grad_x, n: int, gate=None, major: bool = Fa
 def _linear(x, m, y, n, relu, gate, gated, major) -> None:
     ins, outs = m.shape if major else m.shape[::-1]
     if outs % 4 == 0:
-        _linear_blocked(x, m, y, n, relu, gate, gated, major)
+        _linear_blocked(x, m, y, n, relu, gate, gated, major, TILE_ROWS[major])
     elif ins <= 16:
         _linear_narrow(x, m, y, n, relu, gate, gated, ins, major)
     else:
@@ -82,22 +86,26 @@ def _activate(s, i, j, relu: ti.i32, gate: ti.template(), gated: ti.template()):
 
 @ti.kernel
 def _linear_blocked(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
-                    gate: ti.types.ndarray(), gated: ti.template(), major: ti.template()):
+                    gate: ti.types.ndarray(), gated: ti.template(), major: ti.template(), rows: ti.template()):
+    """Tiles of `rows` samples x 4 outputs."""
     ins, outs = _shape(m, major)
-    full = n // 4
+    full = n // rows
     for ib, jb in ti.ndrange(full, outs // 4):
-        acc = ti.Matrix.zero(float, 4, 4)
+        acc = ti.Matrix.zero(float, rows, 4)
         for k in range(ins):
-            for a in ti.static(range(4)):
-                xa = x[ib * 4 + a, k]
-                for t in ti.static(range(4)):
-                    acc[a, t] += _weight(m, k, jb * 4 + t, major) * xa
-        for a in ti.static(range(4)):
+            w = ti.Vector.zero(float, 4)
             for t in ti.static(range(4)):
-                i, j = ib * 4 + a, jb * 4 + t
+                w[t] = _weight(m, k, jb * 4 + t, major)
+            for a in ti.static(range(rows)):
+                xa = x[ib * rows + a, k]
+                for t in ti.static(range(4)):
+                    acc[a, t] += w[t] * xa
+        for a in ti.static(range(rows)):
+            for t in ti.static(range(4)):
+                i, j = ib * rows + a, jb * 4 + t
                 y[i, j] = _activate(acc[a, t], i, j, relu, gate, gated)
-    for r, j in ti.ndrange(n - full * 4, outs):  # the last n % 4 samples
-        i = full * 4 + r
+    for r, j in ti.ndrange(n - full * rows, outs):  # the last n % rows samples
+        i = full * rows + r
         s = 0.0
         for k in range(ins):
             s += _weight(m, k, j, major) * x[i, k]
