@@ -5,7 +5,7 @@ alone and the whole render with the copy back. Needs only numpy and taichi.
     python benchmarks/depth_render.py outputs/dexnerf/train/model.npz [--scene outputs/dexnerf/scene]
         [--arch cpu|cuda] [--repeats 20] [--threshold 15]
 
-benchmarks/gpu_train_probe.py calls `time_depth` on the model it has just trained.
+benchmarks/gpu.py calls `time_depth` on the model it has just trained.
 """
 
 from __future__ import annotations
