@@ -83,6 +83,12 @@ def test_oblique_rays_skip_empty_cells_yet_keep_every_occupied_step():
         expected += len(want)
         agree += sum(np.isclose(got, w, atol=1e-5).any() for w in want)
     assert expected > 500 and n >= expected - 3 and agree >= expected - 3
+    from kernels.nerf import march as m  # the count alone (rendering sizes its batches by it) agrees exactly
+
+    alone = nd(np.zeros(r, np.int32))
+    m.march_count(nd(origins), nd(dirs), ti.math.vec3(0, 0, 0), ti.math.vec3(1, 1, 1), nd(occ, ti.u8), step,
+                  nd(jitter), alone, r, 1000)
+    assert np.array_equal(alone.to_numpy(), counts)
 
 
 def test_rays_that_do_not_fit_are_cut_short():

@@ -56,16 +56,18 @@ def next_step(occ: ti.template(), o: ti.math.vec3, d: ti.math.vec3, t0: ti.f32, 
 def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
                 box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
                 counts: ti.types.ndarray(), n_rays: ti.i32, max_per_ray: ti.i32):
+    """The samples each ray would get from march_samples (the same steps), written to counts."""
     for r in range(n_rays):
         o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
         d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
         span = box_span(o, d, box_min, box_max)
+        t0 = span[0] + jitter[r] * step
         n = 0
-        t = span[0] + jitter[r] * step
-        while t < span[1] and n < max_per_ray:
-            if occupied(occupancy, o + t * d, box_min, box_max) != 0:
-                n += 1
-            t += step
+        i = 0
+        while t0 + i * step < span[1] and n < max_per_ray:
+            hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
+            n += hit
+            i = nxt
         counts[r] = n
 
 
