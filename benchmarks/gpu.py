@@ -245,7 +245,8 @@ KERNEL_CATEGORY = {
     "rays.pixel_rays": "marching", "march.march_samples": "marching", "march.march_count": "marching",
     "hashgrid._encode_forward": "encoding forward", "hashgrid._encode_backward": "encoding backward",
     "hashgrid._encode_backward_per_level": "encoding backward",
-    "render.composite_train": "render forward and backward", "render.distortion_backward": "render forward and backward",
+    "render.composite_train": "render forward and backward",
+    "render.distortion_backward": "render forward and backward",
     "envmap.env_forward": "render forward and backward", "envmap.env_backward": "render forward and backward",
     "rays.composite_target": "render forward and backward",
     "adam._adam_any": "Adam", "adam._adam_table": "Adam",
@@ -368,8 +369,8 @@ def profile(trainer, steps: int, fc, ceil: dict) -> dict:
         print(f"| {cat} | {1000 * sec:.3f} | {100 * sec * 1000 / max(total_ms, 1e-9):.0f} % | {b / 1e6:.1f} | "
               f"{gbs:.0f} | {100 * gbs / ceil['copy_GBps']:.1f} % | {fl / 1e9:.2f} | {tfs:.2f} | "
               f"{100 * tfs / ceil['fp32_TFLOPs']:.1f} % |")
-    print("kernels: " + ", ".join(f"{k} {1000 * v / steps:.3f}" for k, v in sorted(kernels.items(), key=lambda kv: -kv[1])),
-          flush=True)
+    ranked = sorted(kernels.items(), key=lambda kv: -kv[1])
+    print("kernels: " + ", ".join(f"{k} {1000 * v / steps:.3f}" for k, v in ranked), flush=True)
     return table
 
 
@@ -452,8 +453,8 @@ def scale(args) -> None:
             continue
         r = json.loads(out.stdout.strip().splitlines()[-1])
         peak = "-" if mem.base is None else mem.peak - mem.base
-        print(f"| {n} | {w} x {h} | {r['ms']:.2f} | {r['samples'] / r['ms'] / 1e3:.1f} | {r['array_MiB']:.0f} | {peak} |",
-              flush=True)
+        rate = r["samples"] / r["ms"] / 1e3
+        print(f"| {n} | {w} x {h} | {r['ms']:.2f} | {rate:.1f} | {r['array_MiB']:.0f} | {peak} |", flush=True)
 
 
 def main() -> None:
@@ -523,7 +524,8 @@ def main() -> None:
     t = time.perf_counter()
     trainer = Trainer(fcfg, train_config(args), train, d["aabb"])
     ti.sync()
-    print(f"field {asdict(fcfg)}: {trainer.field.n_params / 1e6:.2f} M parameters; set-up {time.perf_counter() - t:.2f} s;"
+    print(f"field {asdict(fcfg)}: {trainer.field.n_params / 1e6:.2f} M parameters; "
+          f"set-up {time.perf_counter() - t:.2f} s;"
           f" {len(train.images)} views of {train.images.shape[2]} x {train.images.shape[1]}", flush=True)
     trainer.step()
     ti.sync()

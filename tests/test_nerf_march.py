@@ -22,19 +22,30 @@ def nd(values, dtype=None):
     return a
 
 
-def march(origins, dirs, occ, step, jitter, capacity, max_per_ray=1000):
+def march(origins, dirs, occ, step, jitter, capacity, max_per_ray=1000, ordered=False):
+    """The GPU's packing (one kernel, an atomic counter) or, `ordered`, the CPU's (count, scan,
+    write)."""
     from kernels.nerf import march as m
 
     r = len(origins)
     starts, counts = nd(np.zeros(r, np.int32)), nd(np.zeros(r, np.int32))
     points, sdirs = nd(np.zeros((capacity, 3), np.float32)), nd(np.zeros((capacity, 3), np.float32))
     delta, ts, total = nd(np.zeros(capacity, np.float32)), nd(np.zeros(capacity, np.float32)), nd(np.zeros(1, np.int32))
-    n = m.march_samples(nd(origins), nd(dirs), ti.math.vec3(0, 0, 0), ti.math.vec3(1, 1, 1), nd(occ, ti.u8), step,
-                        nd(jitter), total, starts, counts, points, sdirs, delta, ts, r, max_per_ray, capacity)
+    lo, hi = ti.math.vec3(0, 0, 0), ti.math.vec3(1, 1, 1)
+    o, d, occ, jit = nd(origins), nd(dirs), nd(occ, ti.u8), nd(jitter)
+    if ordered:
+        m.march_count(o, d, lo, hi, occ, step, jit, counts, r, max_per_ray)
+        n = m.exclusive_scan(counts, starts, r, capacity)
+        m.march_write(o, d, lo, hi, occ, step, jit, starts, counts, points, sdirs, delta, ts, r)
+        assert np.array_equal(starts.to_numpy(), np.concatenate([[0], np.cumsum(counts.to_numpy())[:-1]]))
+    else:
+        n = m.march_samples(o, d, lo, hi, occ, step, jit, total, starts, counts, points, sdirs, delta, ts, r,
+                            max_per_ray, capacity)
     return n, starts.to_numpy(), counts.to_numpy(), points.to_numpy(), ts.to_numpy()
 
 
-def test_every_ray_gets_the_steps_in_occupied_cells_in_a_range_of_its_own():
+@pytest.mark.parametrize("ordered", [False, True])
+def test_every_ray_gets_the_steps_in_occupied_cells_in_a_range_of_its_own(ordered):
     rng = np.random.default_rng(0)
     occ = np.zeros((4, 4, 4), np.uint8)
     occ[1:3, :, :] = 1  # occupied: 0.25 <= x < 0.75
@@ -44,7 +55,7 @@ def test_every_ray_gets_the_steps_in_occupied_cells_in_a_range_of_its_own():
     dirs[::7] = [-1.0, 0.0, 0.0]  # these miss the box
     jitter = rng.uniform(size=r)
     step = 0.01
-    n, starts, counts, points, ts = march(origins, dirs, occ, step, jitter, capacity=10000)
+    n, starts, counts, points, ts = march(origins, dirs, occ, step, jitter, capacity=10000, ordered=ordered)
     t = 0.5 + (jitter[:, None] + np.arange(200)) * step  # every step from the box's entry
     x = -0.5 + t
     expected = ((x >= 0.25) & (x < 0.75)).sum(1) * (dirs[:, 0] > 0)
@@ -59,7 +70,8 @@ def test_every_ray_gets_the_steps_in_occupied_cells_in_a_range_of_its_own():
         assert np.allclose(points[seg, 1:], origins[k, 1:])
 
 
-def test_oblique_rays_skip_empty_cells_yet_keep_every_occupied_step():
+@pytest.mark.parametrize("ordered", [False, True])
+def test_oblique_rays_skip_empty_cells_yet_keep_every_occupied_step(ordered):
     """Jumping over empty cells lands on the same steps as stepping one by one (brute force in
     numpy; a step within float rounding of a cell face may fall either side)."""
     rng = np.random.default_rng(3)
@@ -69,7 +81,7 @@ def test_oblique_rays_skip_empty_cells_yet_keep_every_occupied_step():
     dirs = rng.uniform(0.2, 0.8, (r, 3)) - origins
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     jitter = rng.uniform(size=r)
-    n, starts, counts, _, ts = march(origins, dirs, occ, step, jitter, capacity=100000)
+    n, starts, counts, _, ts = march(origins, dirs, occ, step, jitter, capacity=100000, ordered=ordered)
     expected, agree = 0, 0
     for k in range(r):
         inv = 1 / dirs[k]
@@ -91,12 +103,13 @@ def test_oblique_rays_skip_empty_cells_yet_keep_every_occupied_step():
     assert np.array_equal(alone.to_numpy(), counts)
 
 
-def test_rays_that_do_not_fit_are_cut_short():
+@pytest.mark.parametrize("ordered", [False, True])
+def test_rays_that_do_not_fit_are_cut_short(ordered):
     occ = np.ones((2, 2, 2), np.uint8)
     r = 8
     origins = np.column_stack([np.full(r, -0.5), np.linspace(0.1, 0.9, r), np.full(r, 0.5)])
     dirs = np.tile([1.0, 0.0, 0.0], (r, 1))
-    n, starts, counts, _, _ = march(origins, dirs, occ, 0.01, np.full(r, 0.5), capacity=250)
+    n, starts, counts, _, _ = march(origins, dirs, occ, 0.01, np.full(r, 0.5), capacity=250, ordered=ordered)
     assert n == 250 and counts.sum() == 250  # 8 rays of 100 samples into 250 places
     assert sorted(counts)[-2:] == [100, 100] and (counts == 0).sum() == 5
 

@@ -1,6 +1,10 @@
 """Ray marching through the scene box with an occupancy grid: fixed steps (jittered per ray),
-samples only where the grid is occupied. Each ray counts its samples, reserves their
-places in the packed arrays with one atomic add, then writes them (march_samples).
+samples only where the grid is occupied, empty cells jumped over. Two ways to pack the rays'
+samples: on a GPU one kernel in which each ray counts its samples, reserves their places with
+one atomic add and writes them (march_samples); on a CPU in ray order, by count, a serial scan
+and a write (march_count, exclusive_scan, march_write). The atomic packing trained the CPU's
+default scene to 0.2-0.4 dB less held-out PSNR in four runs out of four, the ordered one not (see
+benchmarks/RESULTS.md): the cause is not understood, so the CPU keeps the order.
 
 Box: [box_min, box_max] in world units; samples carry box-normalised positions in [0, 1]^3 (the
 field's input), the world-space step `delta` and distance `t`. occupancy (gx, gy, gz) uint8 over
@@ -72,6 +76,56 @@ def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: 
 
 
 @ti.kernel
+def exclusive_scan(counts: ti.types.ndarray(), starts: ti.types.ndarray(), n_rays: ti.i32, capacity: ti.i32) -> ti.i32:
+    """starts = exclusive prefix sum of counts (serial: cheap on a CPU, 0.8 ms a step on a GPU);
+    rays that do not fit in `capacity` are cut short. Returns the number of samples."""
+    total = 0
+    ti.loop_config(serialize=True)
+    for r in range(n_rays):
+        starts[r] = total
+        c = ti.min(counts[r], capacity - total)
+        counts[r] = c
+        total += c
+    return total
+
+
+@ti.kernel
+def march_write(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
+                box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
+                starts: ti.types.ndarray(), counts: ti.types.ndarray(), points: ti.types.ndarray(),
+                sample_dirs: ti.types.ndarray(), delta: ti.types.ndarray(), ts: ti.types.ndarray(), n_rays: ti.i32):
+    """The samples of each ray at starts[r], counts[r] of them (march_count, then exclusive_scan)."""
+    for r in range(n_rays):
+        o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
+        d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
+        span = box_span(o, d, box_min, box_max)
+        t0 = span[0] + jitter[r] * step
+        s = starts[r]
+        write_samples(occupancy, o, d, t0, span[1], step, box_min, box_max, s, s + counts[r], points,
+                      sample_dirs, delta, ts)
+
+
+@ti.func
+def write_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_max, s, end, points: ti.template(),
+                  sample_dirs: ti.template(), delta: ti.template(), ts: ti.template()):
+    """Samples s .. end - 1 of a ray: its occupied steps from t0, in order."""
+    i = 0
+    extent = box_max - box_min
+    while t0 + i * step < t_end and s < end:
+        hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
+        if hit != 0:
+            t = t0 + i * step
+            u = (o + t * d - box_min) / extent
+            for k in ti.static(range(3)):
+                points[s, k] = ti.math.clamp(u[k], 0.0, 1.0)
+                sample_dirs[s, k] = d[k]
+            delta[s] = step
+            ts[s] = t
+            s += 1
+        i = nxt
+
+
+@ti.kernel
 def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
                   box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
                   total: ti.types.ndarray(), starts: ti.types.ndarray(), counts: ti.types.ndarray(),
@@ -98,19 +152,6 @@ def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min
         n = ti.max(0, ti.min(n, capacity - s))
         starts[r] = ti.min(s, capacity)
         counts[r] = n
-        end = s + n
-        i = 0
-        extent = box_max - box_min
-        while t0 + i * step < span[1] and s < end:
-            hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
-            if hit != 0:
-                t = t0 + i * step
-                u = (o + t * d - box_min) / extent
-                for k in ti.static(range(3)):
-                    points[s, k] = ti.math.clamp(u[k], 0.0, 1.0)
-                    sample_dirs[s, k] = d[k]
-                delta[s] = step
-                ts[s] = t
-                s += 1
-            i = nxt
+        write_samples(occupancy, o, d, t0, span[1], step, box_min, box_max, s, s + n, points, sample_dirs, delta,
+                      ts)
     return ti.min(total[0], capacity)

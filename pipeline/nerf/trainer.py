@@ -211,6 +211,16 @@ class Trainer:
         return first
 
     def _march(self, n_rays: int) -> int:
+        """The rays' samples, packed in ray order on a CPU, by one atomic counter on a GPU
+        (kernels/nerf/march.py says why the two)."""
+        if ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64):
+            march.march_count(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy, self.cfg.step_size,
+                              self.jitter, self.counts, n_rays, self.max_per_ray)
+            n = march.exclusive_scan(self.counts, self.starts, n_rays, self.capacity)
+            march.march_write(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy,
+                              self.cfg.step_size, self.jitter, self.starts, self.counts, self.points, self.sdirs,
+                              self.delta, self.ts, n_rays)
+            return n
         return march.march_samples(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy,
                                    self.cfg.step_size, self.jitter, self.sample_total, self.starts, self.counts,
                                    self.points, self.sdirs, self.delta, self.ts, n_rays, self.max_per_ray,
