@@ -107,29 +107,24 @@ def ceilings() -> dict:
         for i in range(n):
             a[i] = b[i] + c[i] + d[i] + e[i] + f[i]
 
+    def fastest(run, times: int) -> float:  # seconds of the fastest of `times` synced runs, after one warm-up
+        run()
+        ti.sync()
+        best = float("inf")
+        for _ in range(times):
+            t = time.perf_counter()
+            run()
+            ti.sync()
+            best = min(best, time.perf_counter() - t)
+        return best
+
     a, b = ti.ndarray(ti.f32, shape=(n,)), ti.ndarray(ti.f32, shape=(n,))
     a.fill(1.0)
-    copy(a, b)
-    ti.sync()
-    runs = []
-    for _ in range(5):
-        t = time.perf_counter()
-        copy(a, b)
-        ti.sync()
-        runs.append(time.perf_counter() - t)
-    bandwidth = 2 * 4 * n / min(runs)
+    bandwidth = 2 * 4 * n / fastest(lambda: copy(a, b), 5)
     del a, b
     threads, iters = 1 << 22, 2048
     out = ti.ndarray(ti.f32, shape=(threads,))
-    fma(out, 16)
-    ti.sync()
-    runs = []
-    for _ in range(3):
-        t = time.perf_counter()
-        fma(out, iters)
-        ti.sync()
-        runs.append(time.perf_counter() - t)
-    flops = 2 * 8 * iters * threads / min(runs)
+    flops = 2 * 8 * iters * threads / fastest(lambda: fma(out, iters), 3)
     small = [ti.ndarray(ti.f32, shape=(1024,)) for _ in range(6)]
     launch(*small, 1024)
     ti.sync()

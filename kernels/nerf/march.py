@@ -56,6 +56,18 @@ def next_step(occ: ti.template(), o: ti.math.vec3, d: ti.math.vec3, t0: ti.f32, 
     return hit, nxt
 
 
+@ti.func
+def count_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_max, max_per_ray):
+    """The occupied steps of a ray from t0 to t_end, at most max_per_ray."""
+    n = 0
+    i = 0
+    while t0 + i * step < t_end and n < max_per_ray:
+        hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
+        n += hit
+        i = nxt
+    return n
+
+
 @ti.kernel
 def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
                 box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
@@ -66,12 +78,7 @@ def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: 
         d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
         span = box_span(o, d, box_min, box_max)
         t0 = span[0] + jitter[r] * step
-        n = 0
-        i = 0
-        while t0 + i * step < span[1] and n < max_per_ray:
-            hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
-            n += hit
-            i = nxt
+        n = count_samples(occupancy, o, d, t0, span[1], step, box_min, box_max, max_per_ray)
         counts[r] = n
 
 
@@ -142,12 +149,7 @@ def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min
         d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
         span = box_span(o, d, box_min, box_max)
         t0 = span[0] + jitter[r] * step
-        n = 0
-        i = 0
-        while t0 + i * step < span[1] and n < max_per_ray:
-            hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
-            n += hit
-            i = nxt
+        n = count_samples(occupancy, o, d, t0, span[1], step, box_min, box_max, max_per_ray)
         s = ti.atomic_add(total[0], n)
         n = ti.max(0, ti.min(n, capacity - s))
         starts[r] = ti.min(s, capacity)
