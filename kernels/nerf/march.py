@@ -57,6 +57,15 @@ def next_step(occ: ti.template(), o: ti.math.vec3, d: ti.math.vec3, t0: ti.f32, 
 
 
 @ti.func
+def ray_span(origins: ti.template(), dirs: ti.template(), jitter: ti.template(), r, step, box_min, box_max):
+    """Ray r's origin, direction, first step (jittered) and where it leaves the box."""
+    o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
+    d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
+    span = box_span(o, d, box_min, box_max)
+    return o, d, span[0] + jitter[r] * step, span[1]
+
+
+@ti.func
 def count_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_max, max_per_ray):
     """The occupied steps of a ray from t0 to t_end, at most max_per_ray."""
     n = 0
@@ -74,11 +83,8 @@ def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: 
                 counts: ti.types.ndarray(), n_rays: ti.i32, max_per_ray: ti.i32):
     """The samples each ray would get from march_samples (the same steps), written to counts."""
     for r in range(n_rays):
-        o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
-        d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
-        span = box_span(o, d, box_min, box_max)
-        t0 = span[0] + jitter[r] * step
-        n = count_samples(occupancy, o, d, t0, span[1], step, box_min, box_max, max_per_ray)
+        o, d, t0, t_end = ray_span(origins, dirs, jitter, r, step, box_min, box_max)
+        n = count_samples(occupancy, o, d, t0, t_end, step, box_min, box_max, max_per_ray)
         counts[r] = n
 
 
@@ -103,12 +109,9 @@ def march_write(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: 
                 sample_dirs: ti.types.ndarray(), delta: ti.types.ndarray(), ts: ti.types.ndarray(), n_rays: ti.i32):
     """The samples of each ray at starts[r], counts[r] of them (march_count, then exclusive_scan)."""
     for r in range(n_rays):
-        o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
-        d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
-        span = box_span(o, d, box_min, box_max)
-        t0 = span[0] + jitter[r] * step
+        o, d, t0, t_end = ray_span(origins, dirs, jitter, r, step, box_min, box_max)
         s = starts[r]
-        write_samples(occupancy, o, d, t0, span[1], step, box_min, box_max, s, s + counts[r], points,
+        write_samples(occupancy, o, d, t0, t_end, step, box_min, box_max, s, s + counts[r], points,
                       sample_dirs, delta, ts)
 
 
@@ -145,15 +148,12 @@ def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min
     fit in `capacity` is cut short. Returns the number of samples written."""
     total[0] = 0  # a top-level statement: runs before the loop (Taichi runs a kernel's parts in order)
     for r in range(n_rays):
-        o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
-        d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
-        span = box_span(o, d, box_min, box_max)
-        t0 = span[0] + jitter[r] * step
-        n = count_samples(occupancy, o, d, t0, span[1], step, box_min, box_max, max_per_ray)
+        o, d, t0, t_end = ray_span(origins, dirs, jitter, r, step, box_min, box_max)
+        n = count_samples(occupancy, o, d, t0, t_end, step, box_min, box_max, max_per_ray)
         s = ti.atomic_add(total[0], n)
         n = ti.max(0, ti.min(n, capacity - s))
         starts[r] = ti.min(s, capacity)
         counts[r] = n
-        write_samples(occupancy, o, d, t0, span[1], step, box_min, box_max, s, s + n, points, sample_dirs, delta,
+        write_samples(occupancy, o, d, t0, t_end, step, box_min, box_max, s, s + n, points, sample_dirs, delta,
                       ts)
     return ti.min(total[0], capacity)
