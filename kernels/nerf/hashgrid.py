@@ -11,6 +11,8 @@ parallel loop (unrolling them multiplies compile time for no gain).
 
 import taichi as ti
 
+from kernels.nerf.device import on_cpu
+
 
 @ti.func
 def vertex_index(c: ti.math.ivec3, res: ti.i32, size: ti.i32) -> ti.i32:
@@ -50,7 +52,7 @@ def encode_backward(points, grad_features, resolution, grad_table, n: int, per_l
     `per_level`) each level is one task that owns its slice of the table and adds without
     atomics: 1.7x faster on 2 x64 cores, and the sums come out in a fixed order."""
     if per_level is None:
-        per_level = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
+        per_level = on_cpu()
     kernel = _encode_backward_per_level if per_level else _encode_backward
     kernel(points, grad_features, resolution, grad_table, n, grad_table.shape[2])
 

@@ -27,10 +27,16 @@ def box_span(o: ti.math.vec3, d: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec
 
 
 @ti.func
-def occupied(occ: ti.template(), p: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec3) -> ti.i32:
+def cell_of(occ: ti.template(), p: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec3) -> ti.math.ivec3:
+    """The occupancy cell holding world point p (clamped into the grid)."""
     g = ti.math.ivec3(occ.shape[0], occ.shape[1], occ.shape[2])
     u = (p - lo) / (hi - lo)
-    c = ti.math.clamp(ti.floor(u * g, ti.i32), 0, g - 1)
+    return ti.math.clamp(ti.floor(u * g, ti.i32), 0, g - 1)
+
+
+@ti.func
+def occupied(occ: ti.template(), p: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec3) -> ti.i32:
+    c = cell_of(occ, p, lo, hi)
     return ti.i32(occ[c[0], c[1], c[2]])
 
 
@@ -40,13 +46,11 @@ def next_step(occ: ti.template(), o: ti.math.vec3, d: ti.math.vec3, t0: ti.f32, 
     """(whether step i, at t0 + i step, lies in an occupied cell; the next step to look at). In
     an empty cell the march jumps to the first step past the cell's far side: the same steps
     as stepping one by one, without visiting each step of empty space."""
-    g = ti.math.ivec3(occ.shape[0], occ.shape[1], occ.shape[2])
-    t = t0 + i * step
-    size = (hi - lo) / g
-    c = ti.math.clamp(ti.floor((o + t * d - lo) / size, ti.i32), 0, g - 1)
+    c = cell_of(occ, o + (t0 + i * step) * d, lo, hi)
     hit = ti.i32(occ[c[0], c[1], c[2]])
     nxt = i + 1
     if hit == 0:
+        size = (hi - lo) / ti.math.ivec3(occ.shape[0], occ.shape[1], occ.shape[2])
         t_exit = 1e10
         for k in ti.static(range(3)):
             if ti.abs(d[k]) > 1e-12:

@@ -14,6 +14,8 @@ weight are the classic trap of a handwritten MLP backward).
 
 import taichi as ti
 
+from kernels.nerf.device import on_cpu
+
 
 TILE_ROWS = {False: 4, True: 4}
 """Samples per register tile of the blocked layers, by layout (CPU: output-major; GPU: input-major)."""
@@ -21,7 +23,7 @@ TILE_ROWS = {False: 4, True: 4}
 
 def input_major() -> bool:
     """The layout for the device Taichi runs on: input-major unless it is a CPU."""
-    return ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64)
+    return not on_cpu()
 
 
 def linear_forward(x, m, y, n: int, relu: int, major: bool = False) -> None:
@@ -153,7 +155,7 @@ def linear_backward_weight(grad_y, x, grad_w, scratch, n: int, chunks: int, tile
     next to each other share a slice, so a warp reads the same rows of grad_y and x at once.
     """
     if tiled is None:
-        tiled = ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64)
+        tiled = not on_cpu()
     ins = grad_w.shape[1]
     if tiled:
         _linear_backward_weight_tiled(grad_y, x, grad_w, scratch, n, chunks)

@@ -19,6 +19,7 @@ import taichi as ti
 
 from kernels.nerf import activations as act
 from kernels.nerf import hashgrid, mlp
+from kernels.nerf.device import on_cpu
 
 GEO_FEATURES = 16
 """Outputs of the density network: the raw density and 15 features for the colour network."""
@@ -103,7 +104,7 @@ class NerfField:
         self.g_enc = self._array((n, enc))
         # Slices of samples the weight gradients sum in parallel: 64 keep 2 CPU cores busy; a GPU
         # wants thousands of threads (outputs x slices).
-        self.chunks = 64 if ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64) else 1024
+        self.chunks = 64 if on_cpu() else 1024
         widest = max(enc, GEO_FEATURES + SH_COEFFS, h)
         self.scratch = self._array((max(h, GEO_FEATURES) * self.chunks * widest,))
 

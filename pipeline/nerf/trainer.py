@@ -14,6 +14,7 @@ import numpy as np
 import taichi as ti
 
 from kernels.nerf import adam, envmap, march, occupancy, rays, render
+from kernels.nerf.device import on_cpu
 from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import FieldConfig, NerfField
 
@@ -123,7 +124,7 @@ class Trainer:
         if total >= 2 ** 31:
             raise ValueError(f"{total} training pixels: more than a 32-bit index holds")
         self.order = ti.ndarray(ti.i32, shape=(max(total, cfg.max_rays),))
-        self._cursor = 0
+        self._cursor = self.order.shape[0]  # used up: the first step draws the first epoch
         self.sample_total = ti.ndarray(ti.i32, shape=(1,))
 
     def _ray_buffers(self, r: int) -> None:
@@ -199,7 +200,7 @@ class Trainer:
         training sees more distinct pixels without replacement."""
         total = self.train.images.shape[0] * self.n_pixels
         size = self.order.shape[0]  # an epoch, or more where a step's rays outnumber the pixels
-        if self._cursor + n > size or self._cursor == 0:
+        if self._cursor + n > size:
             if self.cfg.shuffle:
                 order = np.concatenate([self.rng.permutation(total) for _ in range(-(-size // total))])[:size]
             else:
@@ -213,7 +214,7 @@ class Trainer:
     def _march(self, n_rays: int) -> int:
         """The rays' samples, packed in ray order on a CPU, by one atomic counter on a GPU
         (kernels/nerf/march.py says why the two)."""
-        if ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64):
+        if on_cpu():
             march.march_count(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy, self.cfg.step_size,
                               self.jitter, self.counts, n_rays, self.max_per_ray)
             n = march.exclusive_scan(self.counts, self.starts, n_rays, self.capacity)
