@@ -81,6 +81,21 @@ class GpuMemory:
         return f"{self.peak - self.base} MiB above the {self.base} MiB in use before"
 
 
+def fastest(run, times: int) -> float:
+    """Seconds of the fastest of `times` synced runs of `run`, after one warm-up run."""
+    import taichi as ti
+
+    run()
+    ti.sync()
+    best = float("inf")
+    for _ in range(times):
+        t = time.perf_counter()
+        run()
+        ti.sync()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
 def ceilings() -> dict:
     """The card's copy bandwidth, FP32 rate and the host's cost of one kernel launch."""
     import taichi as ti
@@ -107,21 +122,12 @@ def ceilings() -> dict:
         for i in range(n):
             a[i] = b[i] + c[i] + d[i] + e[i] + f[i]
 
-    def fastest(run, times: int) -> float:  # seconds of the fastest of `times` synced runs, after one warm-up
-        run()
-        ti.sync()
-        best = float("inf")
-        for _ in range(times):
-            t = time.perf_counter()
-            run()
-            ti.sync()
-            best = min(best, time.perf_counter() - t)
-        return best
+    def copy_bandwidth() -> float:  # its 2 GiB freed on return
+        a, b = ti.ndarray(ti.f32, shape=(n,)), ti.ndarray(ti.f32, shape=(n,))
+        a.fill(1.0)
+        return 2 * 4 * n / fastest(lambda: copy(a, b), 5)
 
-    a, b = ti.ndarray(ti.f32, shape=(n,)), ti.ndarray(ti.f32, shape=(n,))
-    a.fill(1.0)
-    bandwidth = 2 * 4 * n / fastest(lambda: copy(a, b), 5)
-    del a, b
+    bandwidth = copy_bandwidth()
     threads, iters = 1 << 22, 2048
     out = ti.ndarray(ti.f32, shape=(threads,))
     flops = 2 * 8 * iters * threads / fastest(lambda: fma(out, iters), 3)
@@ -141,7 +147,7 @@ def ceilings() -> dict:
 
 def layer_sweep(samples: int, hidden: int) -> None:
     """The forward layer kernel alone at the network's widths, with 4- and 8-sample register
-    tiles (mlp.TILE_ROWS) in the device's layout."""
+    tiles (mlp.TILE_ROWS) in the device's layout: the fastest of 10 runs."""
     import taichi as ti
 
     from kernels.nerf import mlp
@@ -158,13 +164,7 @@ def layer_sweep(samples: int, hidden: int) -> None:
             m = ti.ndarray(ti.f32, shape=(ins, outs) if major else (outs, ins))
             x.fill(0.5)
             m.fill(0.01)
-            mlp.linear_forward(x, m, y, samples, 1, major)
-            ti.sync()
-            t = time.perf_counter()
-            for _ in range(10):
-                mlp.linear_forward(x, m, y, samples, 1, major)
-            ti.sync()
-            sec = (time.perf_counter() - t) / 10
+            sec = fastest(lambda: mlp.linear_forward(x, m, y, samples, 1, major), 10)
             cells.append(f"{ins}->{outs} {1000 * sec:.3f} ms ({2 * samples * ins * outs / sec / 1e12:.2f} TFLOP/s)")
         print(f"  {rows} samples a tile: " + ", ".join(cells), flush=True)
     mlp.TILE_ROWS[major] = saved
@@ -474,7 +474,7 @@ def main() -> None:
     ap.add_argument("--no-shuffle", action="store_true", help="pixels drawn with replacement")
     ap.add_argument("--distortion", type=float, default=0.0, help="weight of the distortion loss")
     ap.add_argument("--train-views", type=int, default=3, help="training views scored at the end")
-    ap.add_argument("--depth-repeats", type=int, default=20, help="timed depth renders after training")
+    ap.add_argument("--depth-repeats", type=int, default=20, help="timed depth renders after training (0: none)")
     ap.add_argument("--depth-at", type=float, nargs="*", default=[],
                     help="seconds of training at which to write the sensor camera's threshold and vanilla depth "
                          "into --depth-dir/depth_<S>s_<method>.npy, for the grasp stage on the CPU")
@@ -502,11 +502,8 @@ def main() -> None:
     memory = GpuMemory()
     ti = start_taichi(args)
     print(f"on {ti.lang.impl.current_cfg().arch}, {os.cpu_count()} CPUs", flush=True)
-    ceil = {"copy_GBps": float("nan"), "fp32_TFLOPs": float("nan")} if args.no_ceilings else ceilings()
     from kernels.nerf import mlp
 
-    if args.layer_sweep:
-        layer_sweep(args.samples, field_config(args).hidden)
     if args.tile_rows:
         mlp.TILE_ROWS[mlp.input_major()] = args.tile_rows
     from pipeline.nerf.evaluation import expected_z_depth, opaque_depth_errors, psnr
@@ -606,10 +603,14 @@ def main() -> None:
         fit.append(psnr(rgb, train.images[k]))
     if fit:
         print(f"training views {len(fit)}: PSNR {np.mean(fit):5.2f} dB", flush=True)
+    # Memory before the ceilings and the layer sweep, whose buffers (2 GiB for the copy) would count.
+    print(f"\nGPU memory: {memory.stop()}; the trainer's arrays {array_bytes(trainer) / 2**20:.0f} MiB", flush=True)
+    ceil = {"copy_GBps": float("nan"), "fp32_TFLOPs": float("nan")} if args.no_ceilings else ceilings()
+    if args.layer_sweep:
+        layer_sweep(args.samples, fcfg.hidden)
     if args.profile_steps:
         profile(trainer, args.profile_steps, fcfg, ceil)
-    print(f"\nGPU memory: {memory.stop()}; the trainer's arrays {array_bytes(trainer) / 2**20:.0f} MiB", flush=True)
-    if "sensor_camera" in d:  # the depth camera's view of the trained field, timed and scored
+    if "sensor_camera" in d and args.depth_repeats:  # the depth camera's view of the trained field, timed and scored
         camera, truth = sensor()
         time_depth(density_model(), camera, truth, args.depth_repeats)
 
