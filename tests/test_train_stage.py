@@ -137,6 +137,20 @@ def test_divergence_stops_training_naming_the_step(project):
     assert not (project.root / "outputs" / "t" / "train").exists()
 
 
+def test_a_capture_too_large_to_index_is_refused_in_one_line(project, monkeypatch):
+    """More training pixels than the 32-bit pixel order holds (here the bound lowered below the
+    test scene's fourteen 64 x 48 views): a one-line error naming the dataset, and no train
+    folder left."""
+    from pipeline.nerf import trainer
+
+    monkeypatch.setattr(trainer, "MAX_PIXELS", 1000)
+    project.stages(STAGES)
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 1 and "Traceback" not in err
+    assert "transforms_train.json" in err and "more than a 32-bit index holds" in err
+    assert not (project.root / "outputs" / "t" / "train").exists()
+
+
 def test_a_negative_distortion_weight_is_refused(project):
     project.stages(STAGES.replace("iterations = 300", "iterations = 300\ndistortion = -0.1"))
     code, _, err = project.cli("run", "--rerun", "off")

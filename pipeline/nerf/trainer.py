@@ -19,6 +19,10 @@ from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import FieldConfig, NerfField
 
 
+MAX_PIXELS = 2 ** 31 - 1
+"""Training pixels a capture may hold: the device's pixel order indexes them in 32 bits."""
+
+
 @dataclass
 class TrainConfig:
     iterations: int = 1000
@@ -121,8 +125,8 @@ class Trainer:
         self.last_distortion = 0.0
         """The distortion term of the latest step (weighted), for logging."""
         total = train.images.shape[0] * self.n_pixels
-        if total >= 2 ** 31:
-            raise ValueError(f"{total} training pixels: more than a 32-bit index holds")
+        if total > MAX_PIXELS:
+            raise OverflowError(f"{total} training pixels: more than a 32-bit index holds")
         self.order = ti.ndarray(ti.i32, shape=(max(total, cfg.max_rays),))
         self._cursor = self.order.shape[0]  # used up: the first step draws the first epoch
         self.sample_total = ti.ndarray(ti.i32, shape=(1,))

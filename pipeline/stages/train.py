@@ -106,7 +106,10 @@ def run(ctx, p: Params) -> None:
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
                        occupancy_warmup=p.occupancy_warmup, distortion=p.distortion, seed=ctx.seed)
     started = time.perf_counter()
-    trainer = Trainer(fcfg, tcfg, train, box)
+    try:
+        trainer = Trainer(fcfg, tcfg, train, box)
+    except OverflowError as e:  # a capture too large to index
+        raise UserError(f"train: {data / 'transforms_train.json'}: {e}") from None
     setup = time.perf_counter() - started
     (ctx.out / "checkpoints").mkdir()
     curve, samples_total = [], 0
