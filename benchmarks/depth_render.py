@@ -1,6 +1,7 @@
 """Time one depth image of a trained NeRF (all three methods, one fused kernel) and score it
 against the scene's truth: the first run (compile, or Taichi's offline cache), then the kernel
-alone and the whole render with the copy back. Needs only numpy and taichi.
+alone, the threshold-only kernel (each ray stops at its first crossing) and the whole render
+with the copy back. Needs only numpy and taichi.
 
     python benchmarks/depth_render.py outputs/dexnerf/train/model.npz [--scene outputs/dexnerf/scene]
         [--arch cpu|cuda] [--repeats 20] [--threshold 15]
@@ -41,24 +42,32 @@ def time_depth(model, camera, truth: dict | None = None, repeats: int = 20, thre
     out = renderer.render(camera)
     first = time.perf_counter() - t
     buffer = ti.ndarray(ti.f32, shape=(4, camera.width * camera.height))
-    kernel, whole = [], []
+    renderer.launch(camera, buffer, threshold_only=True)  # compiled before it is timed
+    kernel, only, whole = [], [], []
     for _ in range(repeats):
-        ti.sync()
-        t = time.perf_counter()
-        renderer.launch(camera, buffer)
-        ti.sync()
-        kernel.append(time.perf_counter() - t)
+        for times, threshold_only in ((kernel, False), (only, True)):
+            ti.sync()
+            t = time.perf_counter()
+            renderer.launch(camera, buffer, threshold_only)
+            ti.sync()
+            times.append(time.perf_counter() - t)
         t = time.perf_counter()
         out = renderer.render(camera)
         whole.append(time.perf_counter() - t)
+    only_out = renderer.render(camera, threshold_only=True)["threshold"]
+    same = np.array_equal(np.isnan(only_out), np.isnan(out["threshold"])) and \
+        float(np.nanmax(np.abs(only_out - out["threshold"]), initial=0.0)) < 1e-6
     res = {"occupancy_grid_s": grid, "first_render_s": first, "kernel_s_median": float(np.median(kernel)),
-           "kernel_s_min": float(np.min(kernel)), "render_s_median": float(np.median(whole)),
+           "kernel_s_min": float(np.min(kernel)), "threshold_only_s_median": float(np.median(only)),
+           "threshold_only_s_min": float(np.min(only)), "render_s_median": float(np.median(whole)),
            "occupied_fraction": renderer.occupied_fraction}
     print(f"depth {camera.width} x {camera.height} (m = {threshold:g}/m, step {renderer.cfg.step * 1000:g} mm) on "
           f"{ti.lang.impl.current_cfg().arch}: occupancy grid {grid:.3f} s ({renderer.occupied_fraction:.3f} "
-          f"occupied), first render {first:.2f} s, kernel {1000 * res['kernel_s_median']:.2f} ms median "
-          f"({1000 * res['kernel_s_min']:.2f} min), with the copy back {1000 * res['render_s_median']:.2f} ms",
-          flush=True)
+          f"occupied), first render {first:.2f} s, kernel (all three depths) {1000 * res['kernel_s_median']:.2f} ms "
+          f"median ({1000 * res['kernel_s_min']:.2f} min), threshold only "
+          f"{1000 * res['threshold_only_s_median']:.2f} ms ({1000 * res['threshold_only_s_min']:.2f} min; "
+          f"{'the same' if same else 'NOT the same'} threshold depth), all three with the copy back "
+          f"{1000 * res['render_s_median']:.2f} ms", flush=True)
     if truth is not None:
         for method in ("vanilla", "threshold", "median"):
             e = depth_errors(out[method], truth["first"], truth["opaque"])

@@ -480,6 +480,7 @@ def main() -> None:
                          "into --depth-dir/depth_<S>s_<method>.npy, for the grasp stage on the CPU")
     ap.add_argument("--depth-final", action="store_true", help="also write the depth maps at the end of training")
     ap.add_argument("--depth-dir", default=".")
+    ap.add_argument("--save-model", help="write the trained field here at the end (model.npz's format)")
     ap.add_argument("--profile-steps", type=int, default=50)
     ap.add_argument("--no-startup", action="store_true", help="skip the first-run and warm-start measurement")
     ap.add_argument("--no-ceilings", action="store_true")
@@ -603,6 +604,10 @@ def main() -> None:
         fit.append(psnr(rgb, train.images[k]))
     if fit:
         print(f"training views {len(fit)}: PSNR {np.mean(fit):5.2f} dB", flush=True)
+    if args.save_model:
+        state = trainer.state()
+        state["config"] = np.array(json.dumps({"field": asdict(fcfg), "metres_per_unit": 1.0, "iteration": steps}))
+        np.savez(args.save_model, **state)
     # Memory before the ceilings and the layer sweep, whose buffers (2 GiB for the copy) would count.
     print(f"\nGPU memory: {memory.stop()}; the trainer's arrays {array_bytes(trainer) / 2**20:.0f} MiB", flush=True)
     ceil = {"copy_GBps": float("nan"), "fp32_TFLOPs": float("nan")} if args.no_ceilings else ceilings()

@@ -203,3 +203,30 @@ def test_bad_models_and_settings_are_refused():
     for bad in ({"step": 0.003}, {"threshold": 0.0}, {"min_opacity": 0.0}, {"refine": -1}):
         with pytest.raises(ValueError):
             DepthConfig(**bad).check()
+
+
+def test_threshold_only_pass_gives_the_full_pass_threshold():
+    """The threshold-only kernel stops each ray at its first crossing; the crossing is the
+    same as the full pass finds, through jumped-over empty cells (a sparse grid) or not."""
+    from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer
+
+    centre, radius = np.array([0.01, -0.02, 0.07]), 0.04
+
+    def raw(points):  # a sphere's shell above m over a floor of density below it
+        return math.log(M) + 400.0 * (radius - np.linalg.norm(points - centre, axis=1))
+
+    dims = (20, 20, 20)
+    grid = np.zeros(dims, np.float32)
+    lo = ((centre - radius - BOX[0]) / 0.01).astype(int)
+    hi = ((centre + radius - BOX[0]) / 0.01).astype(int) + 1
+    grid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = 10 * M  # the sphere's cells only: the rest jumped
+    cam = camera((0.12, 0.1, 0.3), centre)
+    for grids in ({}, {"occupancy": np.zeros(dims, np.uint8), "density_grid": grid}):
+        renderer = DepthRenderer(DensityModel.from_state(analytic_model(raw, grids=grids)), DepthConfig(), cell=0.01)
+        full = renderer.render(cam)
+        only = renderer.render(cam, threshold_only=True)
+        assert set(only) == {"threshold"}
+        assert np.isfinite(full["threshold"]).mean() > 0.3
+        np.testing.assert_array_equal(np.isnan(only["threshold"]), np.isnan(full["threshold"]))
+        np.testing.assert_allclose(only["threshold"], full["threshold"], atol=1e-6, equal_nan=True)
+    assert renderer.occupied_fraction < 0.1

@@ -18,7 +18,10 @@ T_i = prod_{k<i} (1 - alpha_k), w_i = T_i alpha_i and t_i the sample's distance 
              bisections of that bracket and a final linear step in log sigma place the crossing
              independently of the step size.
 
-Every result is the z-depth along the optical axis, NaN where the method found nothing.
+Every result is the z-depth along the optical axis, NaN where the method found nothing. With
+`vanilla` off only the threshold depth is made (vanilla, median and opacity are NaN), and a ray
+stops at its first crossing instead of marching on until it is opaque. Steps lie at
+t0 + i step; empty cells are jumped over to the same steps (march.next_step).
 Shapes: table (L, T, F), resolution (L,), w1 (H, L*F), w2 (>=1, H), occupancy (gx, gy, gz) uint8
 over the box; out (4, h*w): vanilla, median, threshold, opacity.
 """
@@ -26,7 +29,7 @@ over the box; out (4, h*w): vanilla, median, threshold, opacity.
 import taichi as ti
 
 from kernels.nerf.hashgrid import corner_offset, corner_weight, vertex_index
-from kernels.nerf.march import box_span, occupied
+from kernels.nerf.march import box_span, next_step
 
 
 @ti.func
@@ -67,7 +70,8 @@ def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy
                  height: ti.i32, box_min: ti.math.vec3, box_max: ti.math.vec3, occupancy: ti.types.ndarray(),
                  table: ti.types.ndarray(), resolution: ti.types.ndarray(), w1: ti.types.ndarray(),
                  w2: ti.types.ndarray(), step: ti.f32, log_threshold: ti.f32, refine: ti.i32, min_opacity: ti.f32,
-                 t_stop: ti.f32, out: ti.types.ndarray(), features: ti.template(), hidden: ti.template()):
+                 t_stop: ti.f32, out: ti.types.ndarray(), features: ti.template(), hidden: ti.template(),
+                 vanilla: ti.template()):
     nan = ti.math.nan
     for r in range(width * height):
         row, col = r // width, r % width
@@ -82,9 +86,12 @@ def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy
         span = box_span(o, d, box_min, box_max)
         trans, acc, acc_t = 1.0, 0.0, 0.0
         median, first = -1.0, -1.0
-        t = span[0] + 0.5 * step
-        while t < span[1]:
-            if occupied(occupancy, o + t * d, box_min, box_max) != 0:
+        t0 = span[0] + 0.5 * step
+        i = 0
+        while t0 + i * step < span[1]:
+            t = t0 + i * step
+            hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
+            if hit != 0:
                 raw = raw_at(o, d, t, box_min, box_max, table, resolution, w1, w2, features, hidden)
                 if first < 0.0 and raw > log_threshold:
                     lo, hi = ti.max(t - step, span[0]), t
@@ -102,21 +109,25 @@ def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy
                     first = lo
                     if raw_lo < log_threshold:  # below at lo, above at hi: a linear step in log sigma
                         first = lo + (hi - lo) * ti.min((log_threshold - raw_lo) / (raw_hi - raw_lo), 1.0)
-                if trans >= t_stop:
-                    alpha = 1.0 - ti.exp(-ti.exp(raw) * step)
-                    w = trans * alpha
-                    if median < 0.0 and acc + w >= 0.5:
-                        median = t - 0.5 * step + step * (0.5 - acc) / w
-                    acc += w
-                    acc_t += w * t
-                    trans *= 1.0 - alpha
-                elif first >= 0.0:
-                    break
-            t += step
-        out[0, r] = acc_t / acc / norm if acc >= min_opacity and acc > 0.0 else nan
-        out[1, r] = median / norm if median >= 0.0 else nan
+                    if ti.static(not vanilla):
+                        break
+                if ti.static(vanilla):
+                    if trans >= t_stop:
+                        alpha = 1.0 - ti.exp(-ti.exp(raw) * step)
+                        w = trans * alpha
+                        if median < 0.0 and acc + w >= 0.5:
+                            median = t - 0.5 * step + step * (0.5 - acc) / w
+                        acc += w
+                        acc_t += w * t
+                        trans *= 1.0 - alpha
+                    elif first >= 0.0:
+                        break
+            i = nxt
+        if ti.static(vanilla):
+            out[0, r] = acc_t / acc / norm if acc >= min_opacity and acc > 0.0 else nan
+            out[1, r] = median / norm if median >= 0.0 else nan
+            out[3, r] = acc
         out[2, r] = first / norm if first >= 0.0 else nan
-        out[3, r] = acc
 
 
 @ti.kernel

@@ -172,25 +172,29 @@ class DepthRenderer:
             raw = np.max([np.take(raw, np.arange(o, o + s * g, s), axis=axis) for o in range(s + 1)], axis=0)
         return raw
 
-    def render(self, camera: Camera) -> dict[str, np.ndarray]:
+    def render(self, camera: Camera, threshold_only: bool = False) -> dict[str, np.ndarray]:
         """{'vanilla', 'median', 'threshold': (h, w) float32 z-depth in metres (NaN: none),
-        'opacity': (h, w)} for a camera (its pose in world units)."""
+        'opacity': (h, w)} for a camera (its pose in world units). With `threshold_only`, just
+        {'threshold'}: each ray stops at its first crossing of m instead of marching on until
+        it is opaque."""
         n = camera.width * camera.height
         out = self._out.get(n)
         if out is None:
             out = self._out[n] = ti.ndarray(ti.f32, shape=(4, n))
-        self.launch(camera, out)
+        self.launch(camera, out, threshold_only)
+        if threshold_only:
+            return {"threshold": (out.to_numpy()[2] * self.model.metres_per_unit).reshape(camera.height, camera.width)}
         res = out.to_numpy().reshape(4, camera.height, camera.width)
         res[:3] *= self.model.metres_per_unit
         return {"vanilla": res[0], "median": res[1], "threshold": res[2], "opacity": res[3]}
 
-    def launch(self, camera: Camera, out: ti.Ndarray) -> None:
+    def launch(self, camera: Camera, out: ti.Ndarray, threshold_only: bool = False) -> None:
         """The kernel alone, results left on the device (for timing)."""
         c = self.cfg
         kernels.render_depth(np.asarray(camera.c2w, np.float32), camera.fx, camera.fy, camera.cx, camera.cy,
                              camera.width, camera.height, self.box_min, self.box_max, self.occupancy, self.table,
                              self.resolution, self.w1, self.w2, self.step, self.log_threshold, c.refine,
-                             c.min_opacity, c.t_stop, out, self.features, self.hidden)
+                             c.min_opacity, c.t_stop, out, self.features, self.hidden, not threshold_only)
 
 
 def dilate(grid: np.ndarray) -> np.ndarray:
