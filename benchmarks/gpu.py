@@ -305,7 +305,8 @@ def profile(trainer, steps: int, fc, ceil: dict) -> dict:
                     else:
                         cat = KERNEL_CATEGORY.get(_key, "MLPs backward" if phase[-1] == "backward" else "MLPs forward")
                     spent[cat] = spent.get(cat, 0.0) + dt
-                    kernels[_key] = kernels.get(_key, 0.0) + dt
+                    label = f"{_key} ({phase[-1]})" if phase[-1] != "forward" else _key
+                    kernels[label] = kernels.get(label, 0.0) + dt
                     return out
                 originals.append((mod, name, f))
                 setattr(mod, name, timed)
