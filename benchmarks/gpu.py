@@ -190,6 +190,19 @@ def train_config(args):
                        distortion=args.distortion)
 
 
+def choose_mlp(trainer, args):
+    """--mlp: the field's networks layer by layer or per sample."""
+    if args.mlp:
+        trainer.field.fused = args.mlp == "fused"
+    return trainer
+
+
+def passed_on(args) -> list[str]:
+    """The options a child process must share with its parent."""
+    return ["--arch", args.arch, "--field", args.field, "--samples", str(args.samples)] + \
+        (["--mlp", args.mlp] if args.mlp else [])
+
+
 def start_taichi(args, cache: str | None = None):
     import taichi as ti
 
@@ -283,13 +296,13 @@ def profile(trainer, steps: int, fc, ceil: dict) -> dict:
     syncs cost a little; their sum is set beside the step's own time)."""
     import taichi as ti
 
-    from kernels.nerf import activations, adam, envmap, hashgrid, march, mlp, occupancy, rays, render, sh
+    from kernels.nerf import activations, adam, envmap, hashgrid, march, mlp, mlp_fused, occupancy, rays, render, sh
 
     spent: dict[str, float] = {}
     kernels: dict[str, float] = {}
     phase = ["forward"]
     originals = []
-    for mod in (activations, adam, envmap, hashgrid, march, mlp, occupancy, rays, render, sh):
+    for mod in (activations, adam, envmap, hashgrid, march, mlp, mlp_fused, occupancy, rays, render, sh):
         for name in dir(mod):
             f = getattr(mod, name)
             if hasattr(f, "_primal"):  # a Taichi kernel
@@ -381,7 +394,7 @@ def startup(args) -> None:
 
     d = np.load(args.data)
     t = time.perf_counter()
-    trainer = Trainer(field_config(args), train_config(args), views(d), d["aabb"])
+    trainer = choose_mlp(Trainer(field_config(args), train_config(args), views(d), d["aabb"]), args)
     ti.sync()
     t_setup = time.perf_counter() - t
     t = time.perf_counter()
@@ -395,8 +408,7 @@ def startup(args) -> None:
 
 def measure_startup(args) -> None:
     cache = tempfile.mkdtemp(prefix="ti_cache_")
-    child = [sys.executable, __file__, args.data, "--startup", "--cache", cache, "--arch", args.arch,
-             "--field", args.field, "--samples", str(args.samples)]
+    child = [sys.executable, __file__, args.data, "--startup", "--cache", cache] + passed_on(args)
     for label in ("first run (empty offline cache)", "warm start (second process)"):
         t = time.perf_counter()
         out = subprocess.run(child, capture_output=True, text=True)
@@ -418,7 +430,7 @@ def scale_one(args) -> None:
 
     n, w, h = args.scale_one
     d = np.load(args.data)
-    trainer = Trainer(field_config(args), train_config(args), views(d, n, (w, h)), d["aabb"])
+    trainer = choose_mlp(Trainer(field_config(args), train_config(args), views(d, n, (w, h)), d["aabb"]), args)
     for _ in range(args.warmup + 50):  # past the warm-up, the occupancy grid settled
         trainer.step(want_loss=False)
     ti.sync()
@@ -440,9 +452,8 @@ def scale(args) -> None:
     print("|---|---|---|---|---|---|")
     for n, w, h in grid:
         mem = GpuMemory()
-        out = subprocess.run([sys.executable, __file__, args.data, "--scale-one", str(n), str(w), str(h),
-                              "--arch", args.arch, "--field", args.field, "--samples", str(args.samples)],
-                             capture_output=True, text=True)
+        out = subprocess.run([sys.executable, __file__, args.data, "--scale-one", str(n), str(w), str(h)]
+                             + passed_on(args), capture_output=True, text=True)
         mem.stop()
         if out.returncode != 0:
             print(f"| {n} | {w} x {h} | failed: {out.stderr.strip().splitlines()[-1][:200]} | | | |", flush=True)
@@ -486,6 +497,8 @@ def main() -> None:
     ap.add_argument("--no-startup", action="store_true", help="skip the first-run and warm-start measurement")
     ap.add_argument("--no-ceilings", action="store_true")
     ap.add_argument("--scale", action="store_true", help="only the table of step time against views and resolution")
+    ap.add_argument("--mlp", choices=("layers", "fused"), help="the networks layer by layer (mlp.py) or per sample "
+                    "(mlp_fused.py); default: the field's own choice for the device")
     ap.add_argument("--tile-rows", type=int, help="samples per register tile of the layers (mlp.TILE_ROWS)")
     ap.add_argument("--layer-sweep", action="store_true", help="time the layer kernel with 4 and 8 samples a tile")
     ap.add_argument("--startup", action="store_true", help=argparse.SUPPRESS)
@@ -516,9 +529,9 @@ def main() -> None:
     test_images = d["test_images"].astype(np.float32) / 255
     fcfg = field_config(args)
     t = time.perf_counter()
-    trainer = Trainer(fcfg, train_config(args), train, d["aabb"])
+    trainer = choose_mlp(Trainer(fcfg, train_config(args), train, d["aabb"]), args)
     ti.sync()
-    print(f"field {asdict(fcfg)}: {trainer.field.n_params / 1e6:.2f} M parameters; "
+    print(f"field {asdict(fcfg)}, networks {'per sample' if trainer.field.fused else 'layer by layer'}: {trainer.field.n_params / 1e6:.2f} M parameters; "
           f"set-up {time.perf_counter() - t:.2f} s;"
           f" {len(train.images)} views of {train.images.shape[2]} x {train.images.shape[1]}", flush=True)
     trainer.step()

@@ -241,8 +241,10 @@ def test_distortion_loss_backward(t_stop):
         assert (g.to_numpy() == 0.25).any()  # some samples lie past the stopping point
 
 
-@pytest.mark.parametrize("hidden,major", [(4, False), (20, False), (20, True)])  # narrow and wide layers; both layouts
-def test_full_loss_backward_through_field_and_renderer(hidden, major):
+@pytest.mark.parametrize("hidden,major,fused", [(4, False, False), (20, False, False), (20, True, False),
+                                                (4, False, True), (20, False, True)])
+def test_full_loss_backward_through_field_and_renderer(hidden, major, fused):
+    # narrow and wide layers; both layouts; layer by layer and per sample (mlp_fused)
     """Pixels from a whole field (hash grid, both MLPs, activations) through volume rendering
     and the MSE loss, differentiated with respect to every parameter."""
     from kernels.nerf import render
@@ -255,6 +257,7 @@ def test_full_loss_backward_through_field_and_renderer(hidden, major):
     s, r = 7, 2
     field = NerfField(cfg, max_samples=s, dtype=ti.f64, seed=5)
     field.major = major  # the GPU's layout of the weights, on the CPU
+    field.fused = fused
     # Bigger parameters than the initial ones, so every path carries gradient.
     for name in PARAM_NAMES:
         shape = field.params[name].shape

@@ -18,7 +18,7 @@ import numpy as np
 import taichi as ti
 
 from kernels.nerf import activations as act
-from kernels.nerf import hashgrid, mlp
+from kernels.nerf import hashgrid, mlp, mlp_fused
 from kernels.nerf.device import on_cpu
 
 GEO_FEATURES = 16
@@ -68,6 +68,9 @@ class NerfField:
         """W^T of each layer (kernels/nerf/mlp.py's layouts): on a GPU the forward reads it
         (refreshed by every forward), on a CPU the input gradient (refreshed by the backward)."""
         self.major = mlp.input_major()
+        self.fused = False
+        """Both networks per sample in one kernel each way (kernels/nerf/mlp_fused.py) instead
+        of layer by layer; the weight gradients are the same kernels either way."""
         for name, shape in shapes.items():
             if name == "table":
                 init = rng.uniform(-1e-4, 1e-4, shape)
@@ -126,8 +129,14 @@ class NerfField:
 
     def forward(self, points: ti.Ndarray, dirs: ti.Ndarray, n: int) -> tuple[ti.Ndarray, ti.Ndarray]:
         """sigma (n,) and rgb (n, 3) of n samples; keeps what the backward needs."""
-        w = self._forward_weights(PARAM_NAMES[1:])
         hashgrid.encode_forward(points, self.params["table"], self.resolution, self.enc, n)
+        if self.fused:
+            p = self.params
+            mlp_fused.forward(self.enc, dirs, p["density_w1"], p["density_w2"], p["color_w1"], p["color_w2"],
+                              p["color_w3"], self.d_hidden, self.geo, self.color_in, self.c_hidden1, self.c_hidden2,
+                              self.sigma, self.rgb, n, self.enc.shape[1], self.cfg.hidden)
+            return self.sigma, self.rgb
+        w = self._forward_weights(PARAM_NAMES[1:])
         mlp.linear_forward(self.enc, w["density_w1"], self.d_hidden, n, 1, self.major)
         mlp.linear_forward(self.d_hidden, w["density_w2"], self.geo, n, 0, self.major)
         act.density_and_color_input(self.geo, dirs, self.sigma, self.color_in, n)
@@ -160,6 +169,18 @@ class NerfField:
         g = self.grads
         chunks = max(1, min(self.chunks, n))
         sc = self.scratch
+        if self.fused:
+            p = self.params
+            mlp_fused.backward_inputs(self.rgb, grad_rgb, self.geo, grad_sigma, self.d_hidden, self.c_hidden1,
+                                      self.c_hidden2, p["density_w1"], p["density_w2"], p["color_w1"], p["color_w2"],
+                                      p["color_w3"], self.g_raw3, self.g_h2, self.g_h1, self.g_geo, self.g_dh,
+                                      self.g_enc, n, density_clamp, self.enc.shape[1], self.cfg.hidden)
+            for name, grad_y, x in (("color_w3", self.g_raw3, self.c_hidden2), ("color_w2", self.g_h2, self.c_hidden1),
+                                    ("color_w1", self.g_h1, self.color_in), ("density_w2", self.g_geo, self.d_hidden),
+                                    ("density_w1", self.g_dh, self.enc)):
+                mlp.linear_backward_weight(grad_y, x, g[name], sc, n, chunks)
+            hashgrid.encode_backward(points, self.g_enc, self.resolution, g["table"], n)
+            return
         act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)
         mlp.linear_backward_weight(self.g_raw3, self.c_hidden2, g["color_w3"], sc, n, chunks)
         self._input_grad(self.g_raw3, "color_w3", self.g_h2, n, gate=self.c_hidden2)
