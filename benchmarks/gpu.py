@@ -578,7 +578,7 @@ def main() -> None:
                   f", false surfaces {num(e['false_surface_fraction_transparent'])}", flush=True)
 
     snapshots = sorted(args.depth_at)
-    goals = {25.0: None, 28.0: None, 30.0: None}
+    goals = {24.0: None, 25.0: None, 26.0: None, 28.0: None, 30.0: None}
     trained, steps, samples, next_eval, best = 0.0, 1, 0, args.eval_every, 0.0
     step_times = []
     print("\n| seconds trained | steps | ms/step | M samples/s | held-out PSNR | opaque depth error |", flush=True)
