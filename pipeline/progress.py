@@ -75,8 +75,9 @@ class RunProgress:
     def __init__(self, live: bool | None = None):
         self.live = sys.stderr.isatty() if live is None else live
         self._progress: Any = None
-        self._stage_task: Any = None
-        self._started = 0.0
+        self._stage_tasks: dict[str, Any] = {}
+        self._started: dict[str, float] = {}
+        """Per running stage: stages may run side by side (`--executor ray`)."""
 
     def __enter__(self) -> "RunProgress":
         if self.live:
@@ -107,17 +108,17 @@ class RunProgress:
             print(message, file=sys.stderr, flush=True)
 
     def stage_started(self, name: str, index: int, total: int, why: str = "") -> None:
-        self._started = time.monotonic()
+        self._started[name] = time.monotonic()
         label = f"[{index}/{total}] {name}"
         self.say(f"{label} ..." + (f" ({why})" if why else ""))
         if self._progress is not None:
-            self._stage_task = self._progress.add_task(label, total=None)
+            self._stage_tasks[name] = self._progress.add_task(label, total=None)
 
     def stage_finished(self, name: str, index: int, total: int, outcome: str) -> float:
-        seconds = time.monotonic() - self._started
-        if self._progress is not None and self._stage_task is not None:
-            self._progress.remove_task(self._stage_task)
-            self._stage_task = None
+        seconds = time.monotonic() - self._started.pop(name, time.monotonic())
+        task = self._stage_tasks.pop(name, None)
+        if self._progress is not None and task is not None:
+            self._progress.remove_task(task)
         self.say(f"[{index}/{total}] {name} {outcome} in {seconds:.1f} s")
         return seconds
 

@@ -3,14 +3,22 @@ promoted into the cache only when the stage returns.
 
 A failing stage is recorded as failed and its dependants are skipped; independent branches
 go on, and everything that succeeded stays cached.
+
+Where a stage runs is the executor's business: `LocalExecutor` (the default) runs each in this
+process as soon as it is reached; `pipeline.ray_executor.RayExecutor` runs every stage whose
+inputs are ready as a Ray task, side by side. Either way this process decides what is stale,
+promotes the finished folders and keeps the cache's pointers.
 """
 
 from __future__ import annotations
 
+import importlib
 import socket
 import time
 import traceback
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 from pipeline.cache import MANIFEST, Store
 from pipeline.errors import UserError
@@ -55,14 +63,95 @@ class RunReport:
     skipped: list[str] = field(default_factory=list)
 
 
+@dataclass
+class StageTask:
+    """What one stage instance needs to run in any process: picklable (a Ray task's argument)."""
+
+    name: str
+    kind: str
+    module: str
+    """The kind's module name, imported where the stage runs."""
+    params: Any
+    root: Path
+    seed: int
+    device: str
+    labels: dict[str, Any]
+    inputs: dict[str, list[Any]]
+    """ref -> [InputArtifact]"""
+
+
+def run_stage(task: StageTask, out: Path, log, progress) -> dict[str, float]:
+    """Run one stage into the folder `out`; its timings. Raises whatever the stage raises."""
+    from pipeline.context import StageContext
+
+    module = importlib.import_module(task.module)
+    ctx = StageContext(name=task.name, kind=task.kind, out=out, root=task.root, seed=task.seed, device=task.device,
+                       log=log, labels=task.labels, _inputs=task.inputs, _progress=progress)
+    module.run(ctx, task.params)
+    if (out / MANIFEST).exists():
+        raise UserError(f"a stage may not write {MANIFEST} into its artifact folder; the engine owns that name")
+    return ctx.timings
+
+
+@dataclass
+class Outcome:
+    """How a stage's run ended."""
+
+    out: Path | None
+    """The finished artifact folder to promote; None if the stage failed."""
+    timings: dict[str, float] = field(default_factory=dict)
+    error: str | None = None
+    """The failure in a line or a few (a UserError's message, else 'Type: message')."""
+    trace: str | None = None
+    """The traceback to print with it (none for a UserError)."""
+    note: str | None = None
+    """Said when the stage ends (e.g. that it was retried)."""
+    scratch: Path | None = None
+    """A folder to remove once `out` is promoted (a Ray task's attempts)."""
+
+
+def failure(e: BaseException) -> Outcome:
+    if isinstance(e, UserError):  # the stage found a problem with what it was given
+        return Outcome(None, error=str(e))
+    return Outcome(None, error=f"{type(e).__name__}: {e}".strip(), trace=traceback.format_exc().rstrip())
+
+
+class LocalExecutor:
+    """Each stage in this process, one after another, as soon as it is reached (the default)."""
+
+    def start(self, task: StageTask, resources: dict[str, float], store: Store, recording: Recording,
+              progress: RunProgress) -> Outcome:
+        log = recording.stage(task.name)
+        tmp = store.new_tmp(task.name)
+        try:
+            return Outcome(tmp, run_stage(task, tmp, log, progress))
+        except KeyboardInterrupt:
+            store.discard(tmp)
+            raise
+        except BaseException as e:  # noqa: BLE001 - a stage's failure is reported, not fatal
+            store.discard(tmp)
+            return failure(e)
+
+    def close(self) -> None:
+        pass
+
+
+def stage_resources(stage, device: str) -> dict[str, float]:
+    """What a stage asks of the machine it runs on: its kind's `resources(params, device)` if it
+    has one, else one CPU."""
+    declare = getattr(stage.module, "resources", None)
+    return dict(declare(stage.params, device)) if declare else {"num_cpus": 1}
+
+
 class Runner:
     def __init__(self, graph: Graph, store: Store, planner: Planner, progress: RunProgress,
-                 recording: Recording):
+                 recording: Recording, executor=None):
         self.graph = graph
         self.store = store
         self.planner = planner
         self.progress = progress
         self.recording = recording
+        self.executor = executor or LocalExecutor()
 
     def run(self, selected: set[str], forced: set[str]) -> RunReport:
         report = RunReport()
@@ -70,8 +159,8 @@ class Runner:
         todo = [n for n in self.graph.stages if n in selected and survey[n].state != "fresh"]
         outputs: dict[str, str | None] = {}
         states: dict[str, str] = {}
-        index = 0
-        for name, stage in self.graph.stages.items():
+        waiting: list[str] = []
+        for name in self.graph.stages:
             if name not in selected:
                 key = self.store.pointer(self.graph.name, name)
                 outputs[name] = self.planner.output_of(key) if key and self.store.entry(key) else None
@@ -79,78 +168,98 @@ class Runner:
                     states[name] = "not selected and has never been built"
                 elif survey[name].state != "fresh":
                     self.progress.say(f"note: {name} is not selected and is stale; using its last artifact")
-                continue
-            a = self.planner.assess(stage, outputs, forced=name in forced, upstream_states=states)
-            if a.state == "pending":
-                outputs[name], states[name] = None, "skipped"
-                report.skipped.append(name)
-                self.progress.say(f"skip {name}: " + "; ".join(a.reasons))
-                continue
-            if a.state == "fresh":
-                if a.restored:
-                    self.store.set_pointer(self.graph.name, name, a.key)  # type: ignore[arg-type]
-                outputs[name] = self.planner.output_of(a.key)
-                if name in todo:
-                    index += 1
-                    report.cut_off.append(name)
-                    self.progress.say(f"[{index}/{len(todo)}] {name} fresh: its inputs' outputs did not change")
-                else:
-                    report.fresh.append(name)
-                continue
-            index += 1
-            outputs[name] = self._execute(a, index, len(todo))
-            if outputs[name] is None:
-                states[name] = "failed"
-                report.failed.append(name)
             else:
-                report.ran.append(name)
+                waiting.append(name)
+        running: dict[str, tuple[Assessment, int, float, Any]] = {}
+        index = 0
+        while waiting or running:
+            for name in list(waiting):  # in the graph's order: every stage whose inputs are settled
+                stage = self.graph.stages[name]
+                if any(u in running or u in waiting for u in stage.upstream):
+                    continue
+                waiting.remove(name)
+                a = self.planner.assess(stage, outputs, forced=name in forced, upstream_states=states)
+                if a.state == "pending":
+                    outputs[name], states[name] = None, "skipped"
+                    report.skipped.append(name)
+                    self.progress.say(f"skip {name}: " + "; ".join(a.reasons))
+                    continue
+                if a.state == "fresh":
+                    if a.restored:
+                        self.store.set_pointer(self.graph.name, name, a.key)  # type: ignore[arg-type]
+                    outputs[name] = self.planner.output_of(a.key)
+                    if name in todo:
+                        index += 1
+                        report.cut_off.append(name)
+                        self.progress.say(f"[{index}/{len(todo)}] {name} fresh: its inputs' outputs did not change")
+                    else:
+                        report.fresh.append(name)
+                    continue
+                index += 1
+                started = time.time()
+                self.progress.stage_started(name, index, len(todo), "; ".join(a.reasons))
+                handle = self.executor.start(self._task(a), stage_resources(stage, self.graph.device), self.store,
+                                             self.recording, self.progress)
+                if isinstance(handle, Outcome):
+                    self._settle(a, index, len(todo), started, handle, outputs, states, report)
+                else:
+                    running[name] = (a, index, started, handle)
+            if running:
+                name, outcome = self.executor.wait({n: r[3] for n, r in running.items()})
+                a, i, started, _ = running.pop(name)
+                self._settle(a, i, len(todo), started, outcome, outputs, states, report)
         return report
 
-    def _execute(self, a: Assessment, index: int, total: int) -> str | None:
-        """Run one stage; return its output digest, or None if it failed."""
-        from pipeline.context import InputArtifact, StageContext
+    def _task(self, a: Assessment) -> StageTask:
+        from pipeline.context import InputArtifact
 
-        stage, key = a.stage, a.key
-        assert key is not None and a.components is not None
+        stage = a.stage
         inputs = {}
         for slot in stage.inputs:
             inputs[slot.ref] = [InputArtifact(n, self.store.entry(self.store.pointer(self.graph.name, n)),
                                               self.graph.stages[n].labels) for n in slot.instances]
-        log = self.recording.stage(stage.name)
-        tmp = self.store.new_tmp(stage.name)
-        self.progress.stage_started(stage.name, index, total, "; ".join(a.reasons))
-        ctx = StageContext(name=stage.name, kind=stage.kind, out=tmp, root=self.graph.root,
-                           seed=self.graph.seed, device=self.graph.device, log=log, labels=stage.labels,
-                           _inputs=inputs, _progress=self.progress)
-        started = time.time()
-        try:
-            stage.module.run(ctx, stage.params)
-            if (tmp / MANIFEST).exists():
-                raise UserError(f"a stage may not write {MANIFEST} into its artifact folder; the engine owns that name")
-        except KeyboardInterrupt:
-            self.store.discard(tmp)
-            raise
-        except BaseException as e:  # noqa: BLE001 - a stage's failure is reported, not fatal
-            self.store.discard(tmp)
-            if isinstance(e, UserError):  # the stage found a problem with what it was given
-                error = str(e)
-                self.progress.say(f"stage {stage.name} failed: {error}")
+        return StageTask(stage.name, stage.kind, stage.module.__name__, stage.params, self.graph.root,
+                         self.graph.seed, self.graph.device, stage.labels, inputs)
+
+    def _settle(self, a: Assessment, index: int, total: int, started: float, outcome: Outcome, outputs, states,
+                report: RunReport) -> None:
+        name = a.stage.name
+        outputs[name] = self._finish(a, index, total, started, outcome)
+        if outputs[name] is None:
+            states[name] = "failed"
+            report.failed.append(name)
+        else:
+            report.ran.append(name)
+
+    def _finish(self, a: Assessment, index: int, total: int, started: float, outcome: Outcome) -> str | None:
+        """Promote a finished stage's folder, or record its failure; its output digest or None."""
+        stage, key = a.stage, a.key
+        assert key is not None and a.components is not None
+        if outcome.note:
+            self.progress.say(f"{stage.name}: {outcome.note}")
+        if outcome.out is None:
+            if outcome.trace:
+                self.progress.say(f"stage {stage.name} failed:\n" + outcome.trace)
             else:
-                error = f"{type(e).__name__}: {e}".strip()
-                self.progress.say(f"stage {stage.name} failed:\n" + traceback.format_exc().rstrip())
+                self.progress.say(f"stage {stage.name} failed: {outcome.error}")
             seconds = self.progress.stage_finished(stage.name, index, total, "FAILED")
             self.store.set_state(self.graph.name, stage.name, status="failed", key=key,
-                                 error=error.splitlines()[0][:300], seconds=seconds)
+                                 error=(outcome.error or "failed").splitlines()[0][:300], seconds=seconds)
+            if outcome.scratch is not None:
+                self.store.discard(outcome.scratch)
             return None
         seconds = time.time() - started
         manifest = {"schema": a.components["schema"], "stage": stage.name, "kind": stage.kind,
                     "labels": stage.labels, "components": a.components, "started": started,
-                    "seconds": seconds, "timings": ctx.timings, "host": socket.gethostname()}
+                    "seconds": seconds, "timings": outcome.timings, "host": socket.gethostname()}
         try:
-            _, manifest = self.store.promote(tmp, key, manifest)
+            _, manifest = self.store.promote(outcome.out, key, manifest)
         except BaseException:  # e.g. Ctrl-C while hashing: nothing was promoted
-            self.store.discard(tmp)
+            self.store.discard(outcome.out)
             raise
+        finally:
+            if outcome.scratch is not None:
+                self.store.discard(outcome.scratch)
         self.store.set_pointer(self.graph.name, stage.name, key)
         self.store.set_state(self.graph.name, stage.name, status="ok", key=key, seconds=seconds)
         self.progress.stage_finished(stage.name, index, total, "done")
