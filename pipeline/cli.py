@@ -35,6 +35,12 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--rerun", default=None, metavar="MODE",
                      help="Rerun recording: save (default: OUTPUTS/<name>.rrd), save=FILE, spawn, "
                           "connect[=URL] or off")
+    run.add_argument("--executor", choices=("local", "ray"), default="local",
+                     help="local: each stage in this process, one after another (default); ray: every stage "
+                          "whose inputs are ready as a Ray task (pip install -e \".[ray]\")")
+    run.add_argument("--address", metavar="ADDRESS",
+                     help="with --executor ray: the Ray cluster to join (default: start a local instance; "
+                          "on a cluster the outputs folder must be a shared filesystem)")
     run.add_argument("--lock-timeout", type=float, default=600.0, metavar="SECONDS",
                      help="how long to wait for another run holding the outputs folder (default 600)")
 
@@ -113,6 +119,8 @@ def cmd_run(args) -> int:
         _print_plan(graph, survey, selected)
         digests.close()
         return 0
+    if args.address and args.executor != "ray":
+        raise UserError("--address is for --executor ray")
     recording = Recording(mode, graph.name, graph.outputs / f"{graph.name}.rrd")
     graph.outputs.mkdir(parents=True, exist_ok=True)
     lock = OutputsLock(graph.outputs)
@@ -120,13 +128,22 @@ def cmd_run(args) -> int:
     try:
         store.clear_tmp()
         started = time.monotonic()
+        executor = None
+        if args.executor == "ray":
+            from pipeline.ray_executor import RayExecutor
+
+            executor = RayExecutor(args.address, recording)
         with RunProgress() as progress:
-            runner = Runner(graph, store, planner, progress, recording)
+            runner = Runner(graph, store, planner, progress, recording, executor)
             try:
                 report = runner.run(selected, forced)
             finally:
-                recording.close()
-                digests.close()
+                try:
+                    if executor is not None:
+                        executor.close()
+                finally:
+                    recording.close()
+                    digests.close()
         seconds = time.monotonic() - started
     finally:
         lock.release()

@@ -1,0 +1,149 @@
+"""`pipeline run --executor ray` on a local Ray instance of 2 CPUs: the same cache keys and
+artifacts as the local executor, a killed worker retried once in a fresh folder, a worker
+that dies twice reported as failed with nothing of it cached."""
+
+import os
+import shutil
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from pipeline.cache import MANIFEST  # noqa: E402
+from test_engine import MATRIX  # noqa: E402
+
+DIES = '''
+"""Test kind: writes a partial file, then its worker is killed unless DIED_ONCE exists (always,
+with always = true)."""
+import os
+import signal
+from dataclasses import dataclass
+
+
+@dataclass
+class Params:
+    always: bool = False
+    """Die on every attempt."""
+
+
+def run(ctx, p):
+    (ctx.out / "partial.txt").write_text("half-written")
+    marker = os.environ["DIED_ONCE"]
+    if p.always or not os.path.exists(marker):
+        open(marker, "w").close()
+        os.kill(os.getpid(), signal.SIGKILL)
+    os.remove(ctx.out / "partial.txt")
+    (ctx.out / "value.txt").write_text("7")
+'''
+
+RAISES = '''
+"""Test kind: fails with a UserError."""
+from dataclasses import dataclass
+
+from pipeline.errors import UserError
+
+
+@dataclass
+class Params:
+    pass
+
+
+def run(ctx, p):
+    raise UserError("this stage refuses its input")
+'''
+
+
+@pytest.fixture
+def local_ray(project):
+    """A local Ray instance of 2 CPUs whose workers see this test's environment."""
+    env = {k: os.environ[k] for k in ("COUNT_LOG", "DIED_ONCE") if k in os.environ}
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+    yield
+    ray.shutdown()
+
+
+def pointers(project) -> dict:
+    """stage instance -> (its cache key, its value)."""
+    pipeline = project.root / "outputs" / "t"
+    return {name: (os.path.basename(os.readlink(pipeline / name)), project.value(name))
+            for name in sorted(os.listdir(pipeline)) if not name.startswith(".")}
+
+
+@pytest.fixture
+def died_once(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIED_ONCE", str(tmp_path / "died_once"))
+    return tmp_path / "died_once"
+
+
+def test_matrix_sweep_on_ray_gives_the_local_keys_and_artifacts(project):
+    project.stages(MATRIX)
+    local = project.run()
+    expected = pointers(project)
+    assert len(expected) == 12
+    shutil.rmtree(project.root / "outputs")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"COUNT_LOG": os.environ["COUNT_LOG"]}})
+    try:
+        ran = project.run("--executor", "ray")
+        assert sorted(ran) == sorted(local)
+        assert pointers(project) == expected  # the same cache keys and the same values
+        assert project.run("--executor", "ray") == []  # and then fresh
+    finally:
+        ray.shutdown()
+
+
+def test_killed_worker_is_retried_once_and_no_partial_entry_is_cached(project, died_once, local_ray):
+    project.write("kinds/dies.py", DIES)
+    project.stages("""
+[pipeline]
+name = "t"
+
+[stages.dies]
+kind = "kinds.dies"
+
+[stages.after]
+kind = "kinds.counter"
+inputs = ["dies"]
+""")
+    project.log.write_text("")
+    code, out, err = project.cli("run", "--rerun", "off", "--executor", "ray")
+    assert code == 0, err
+    assert died_once.exists()  # the first attempt was killed
+    assert "its first Ray worker died; attempt 2 ran it" in err
+    entry = project.root / "outputs" / "t" / "dies"
+    assert sorted(os.listdir(entry)) == sorted([MANIFEST, "value.txt"])  # nothing of the killed attempt
+    assert project.value("after") == 7 + 2
+    assert not any((project.root / "outputs" / "tmp").iterdir())  # the attempts' scratch is gone
+
+
+def test_worker_dying_twice_fails_the_stage_and_caches_nothing(project, died_once, local_ray):
+    project.write("kinds/dies.py", DIES)
+    project.write("kinds/raises.py", RAISES)
+    project.stages("""
+[pipeline]
+name = "t"
+
+[stages.dies]
+kind = "kinds.dies"
+always = true
+
+[stages.after]
+kind = "kinds.counter"
+inputs = ["dies"]
+
+[stages.refuses]
+kind = "kinds.raises"
+
+[stages.side]
+kind = "kinds.counter"
+""")
+    project.log.write_text("")
+    code, out, err = project.cli("run", "--rerun", "off", "--executor", "ray")
+    assert code == 1
+    assert "stage dies failed: its Ray worker died on both tries" in err
+    assert "stage refuses failed: this stage refuses its input" in err  # a stage's error is not retried
+    assert "skip after" in err
+    assert project.value("side") == 2  # the independent branch ran
+    assert not (project.root / "outputs" / "t" / "dies").exists()
+    assert len(list((project.root / "outputs" / "objects").iterdir())) == 1  # side's entry only
+    assert not any((project.root / "outputs" / "tmp").iterdir())
