@@ -156,9 +156,10 @@ class RayExecutor:
         parts = sorted(p for s in self._parts for p in s.parent.glob(f"{s.name}-*.rrd"))
         if not parts:
             return
+        opened = self._recording.file is not None  # this process logged too (else the file is an older run's)
         main = self._recording.file or self._recording.default_file
         self._recording.close()
-        inputs = ([str(main)] if main.exists() else []) + [str(p) for p in parts]
+        inputs = ([str(main)] if opened and main.exists() else []) + [str(p) for p in parts]
         merged = main.with_name(main.stem + ".merging.rrd")
         cmd = [sys.executable, "-m", "rerun", "rrd", "merge", "-o", str(merged), *inputs]
         r = subprocess.run(cmd, capture_output=True, text=True)
@@ -171,5 +172,6 @@ class RayExecutor:
                   f"in {keep}/ (same recording id: open them with `rerun {main} {keep}/*.rrd`)", file=sys.stderr)
             return
         os.replace(merged, main)
+        self._recording.file = main
         for p in parts:
             p.unlink(missing_ok=True)

@@ -147,3 +147,32 @@ kind = "kinds.counter"
     assert not (project.root / "outputs" / "t" / "dies").exists()
     assert len(list((project.root / "outputs" / "objects").iterdir())) == 1  # side's entry only
     assert not any((project.root / "outputs" / "tmp").iterdir())
+
+
+def test_tasks_log_into_the_runs_one_recording(project, local_ray):
+    """Each Ray task logs with the run's recording id into a file of its own; the run merges
+    them into outputs/<name>.rrd: one recording, every stage's entities and timelines."""
+    from rerun.chunk import RrdReader
+    from test_rerun import LOGGER, STAGES, _chunks
+
+    project.write("kinds/logger.py", LOGGER)
+    project.stages(STAGES)
+    code, out, err = project.cli("run", "--executor", "ray")
+    assert code == 0, err
+    rrd = project.root / "outputs" / "viz.rrd"
+    assert "rerun recording: outputs/viz.rrd" in err
+    entries = RrdReader(rrd).recordings()
+    assert len(entries) == 1 and entries[0].application_id == "viz"
+    chunks = _chunks(rrd)
+    assert [row for c in chunks["/train/loss"] for row in c["iteration"]] == [0, 1, 2]
+    assert [row for c in chunks["/execute/loss"] for row in c["trial"]] == [0, 1]
+    assert r"/sweep\@steps\=1/loss" in chunks
+    assert not any((project.root / "outputs" / "tmp").iterdir())  # the tasks' files merged away
+    # A second run's recording is its own, not merged into the first's.
+    project.edit("stages.toml", "steps = 2", "steps = 3")
+    code, out, err = project.cli("run", "--executor", "ray")
+    assert code == 0, err
+    again = RrdReader(rrd).recordings()
+    assert len(again) == 1 and again[0].recording_id != entries[0].recording_id
+    chunks = _chunks(rrd)
+    assert "/train/loss" not in chunks and [row for c in chunks["/execute/loss"] for row in c["trial"]] == [0, 1, 2]
