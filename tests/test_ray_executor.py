@@ -176,3 +176,19 @@ def test_tasks_log_into_the_runs_one_recording(project, local_ray):
     assert len(again) == 1 and again[0].recording_id != entries[0].recording_id
     chunks = _chunks(rrd)
     assert "/train/loss" not in chunks and [row for c in chunks["/execute/loss"] for row in c["trial"]] == [0, 1, 2]
+
+
+def test_train_and_depth_ask_for_a_gpu_only_on_cuda():
+    from pipeline.graph import load_kind
+    from pipeline.runner import stage_resources
+
+    class Stage:  # what stage_resources reads of a graph's stage
+        def __init__(self, kind):
+            self.module = load_kind(kind)
+            self.params = self.module.Params()
+
+    for kind in ("train", "depth"):
+        assert stage_resources(Stage(kind), "cuda") == {"num_cpus": 1, "num_gpus": 1}
+        assert stage_resources(Stage(kind), "cpu") == {"num_cpus": 1}
+        assert stage_resources(Stage(kind), "auto") == {"num_cpus": 1}
+    assert stage_resources(Stage("grasp"), "cuda") == {"num_cpus": 1}

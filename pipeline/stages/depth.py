@@ -68,6 +68,12 @@ class Params:
     """The render camera (default: the PhoXi S looking down from 0.7 m)."""
 
 
+def resources(p: Params, device: str) -> dict[str, float]:
+    """What a task of this stage asks a Ray cluster for (`--executor ray`): a GPU when the
+    pipeline's device is cuda (ray marching on it), else one CPU."""
+    return {"num_cpus": 1, "num_gpus": 1} if device == "cuda" else {"num_cpus": 1}
+
+
 def run(ctx, p: Params) -> None:
     from pipeline.cameras import Camera, look_at
     from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer, ModelError

@@ -71,6 +71,12 @@ DEVICE_DEFAULTS = {
 }
 
 
+def resources(p: Params, device: str) -> dict[str, float]:
+    """What a task of this stage asks a Ray cluster for (`--executor ray`): a GPU when the
+    pipeline's device is cuda (training on it), else one CPU."""
+    return {"num_cpus": 1, "num_gpus": 1} if device == "cuda" else {"num_cpus": 1}
+
+
 def run(ctx, p: Params) -> None:
     from pipeline.nerf.field import FieldConfig
     from pipeline.nerf.taichi_device import init_taichi
