@@ -50,6 +50,17 @@ def _dense_transposed(w: ti.template(), g, outs: ti.template(), ins: ti.template
     return x
 
 
+@ti.func
+def _relu_gate(g, relu_out: ti.template(), grad_out: ti.template(), i, width: ti.template()):
+    """The ReLU's backward: g zeroed where the forward's output (row i of relu_out) was
+    clamped; stored into row i of grad_out and returned."""
+    for k in range(width):
+        if relu_out[i, k] <= 0.0:
+            g[k] = 0.0
+        grad_out[i, k] = g[k]
+    return g
+
+
 @ti.kernel
 def forward(enc: ti.types.ndarray(), dirs: ti.types.ndarray(), w1: ti.types.ndarray(), w2: ti.types.ndarray(),
             c1: ti.types.ndarray(), c2: ti.types.ndarray(), c3: ti.types.ndarray(), d_hidden: ti.types.ndarray(),
@@ -103,15 +114,9 @@ def backward_inputs(rgb: ti.types.ndarray(), grad_rgb: ti.types.ndarray(), geo: 
             g3[c] = grad_rgb[i, c] * v * (1.0 - v)
             g_raw3[i, c] = g3[c]
         gq = _dense_transposed(c3, g3, 3, hidden)
-        for k in range(hidden):
-            if c_hidden2[i, k] <= 0.0:
-                gq[k] = 0.0
-            g_h2[i, k] = gq[k]
+        gq = _relu_gate(gq, c_hidden2, g_h2, i, hidden)
         gp = _dense_transposed(c2, gq, hidden, hidden)
-        for k in range(hidden):
-            if c_hidden1[i, k] <= 0.0:
-                gp[k] = 0.0
-            g_h1[i, k] = gp[k]
+        gp = _relu_gate(gp, c_hidden1, g_h1, i, hidden)
         gg = ti.Vector.zero(float, GEO)  # the colour input's gradient, its geo half only
         for j in range(hidden):
             gj = gp[j]
@@ -121,10 +126,7 @@ def backward_inputs(rgb: ti.types.ndarray(), grad_rgb: ti.types.ndarray(), geo: 
         for k in range(GEO):
             g_geo[i, k] = gg[k]
         ga = _dense_transposed(w2, gg, GEO, hidden)
-        for k in range(hidden):
-            if d_hidden[i, k] <= 0.0:
-                ga[k] = 0.0
-            g_dh[i, k] = ga[k]
+        ga = _relu_gate(ga, d_hidden, g_dh, i, hidden)
         gx = _dense_transposed(w1, ga, hidden, width)
         for k in range(width):
             g_enc[i, k] = gx[k]
