@@ -2,6 +2,7 @@
 artifacts as the local executor, a killed worker retried once in a fresh folder, a worker
 that dies twice reported as failed with nothing of it cached."""
 
+import json
 import os
 import shutil
 
@@ -63,9 +64,10 @@ def local_ray(project):
 
 
 def pointers(project) -> dict:
-    """stage instance -> (its cache key, its value)."""
+    """stage instance -> (its cache key, its artifact's content digest, its value)."""
     pipeline = project.root / "outputs" / "t"
-    return {name: (os.path.basename(os.readlink(pipeline / name)), project.value(name))
+    return {name: (os.path.basename(os.readlink(pipeline / name)),
+                   json.loads((pipeline / name / MANIFEST).read_text())["output"], project.value(name))
             for name in sorted(os.listdir(pipeline)) if not name.startswith(".")}
 
 
