@@ -194,3 +194,13 @@ def test_train_and_depth_ask_for_a_gpu_only_on_cuda():
         assert stage_resources(Stage(kind), "cpu") == {"num_cpus": 1}
         assert stage_resources(Stage(kind), "auto") == {"num_cpus": 1}
     assert stage_resources(Stage("grasp"), "cuda") == {"num_cpus": 1}
+
+
+def test_executor_options_are_checked(project, monkeypatch):
+    project.stages(MATRIX)
+    code, out, err = project.cli("run", "--rerun", "off", "--address", "auto")
+    assert code == 2 and "--address is for --executor ray" in err
+    monkeypatch.setitem(__import__("sys").modules, "ray", None)  # as if Ray were not installed
+    code, out, err = project.cli("run", "--rerun", "off", "--executor", "ray")
+    assert code == 2 and 'pip install -e ".[ray]"' in err
+    assert not (project.root / "outputs" / "t").exists()  # nothing ran
