@@ -6,6 +6,7 @@
 #   .gpudata/base/ (optional) an older tree to time its depth kernel against this one's:
 #                  mkdir -p .gpudata/base && git archive REV benchmarks kernels pipeline | tar -x -C .gpudata/base
 # Usage: bash benchmarks/gpu_call.sh [quick]   (quick: the layer and per-sample networks only)
+# Then, back on the CPU: python benchmarks/gpu_depth_grasps.py FILES_AT/small/depth_5s_threshold.npy
 set -u
 OUT=${OUT:-/tmp/gpu_out}
 mkdir -p "$OUT"

@@ -1,0 +1,107 @@
+"""Grasps planned and tried on the CPU from depth maps a GPU run returned (`gpu.py --depth-at S
+--depth-dir DIR` writes DIR/depth_<S>s_<method>.npy for the scene's depth camera): issue 10's
+"9/10 lifts after at most 5 s of training", judged by the same grasp and execute stages as the
+default pipeline.
+
+    python benchmarks/gpu_depth_grasps.py DIR/depth_5s_threshold.npy [more.npy ...]
+
+Writes a stages file into a scratch folder whose outputs are the repository's outputs/ (the
+default scene's stage is then cached, not rendered again), with one grasp stage per depth map
+and one execute stage over them all; prints each map's lifts.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import tempfile
+import tomllib
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+COPY_KIND = '''
+"""The depth map of a GPU run and the scene's depth camera, as an artifact a grasp stage reads."""
+import shutil
+from dataclasses import dataclass
+
+from pipeline.errors import UserError
+from pipeline.params import InputPath
+
+
+@dataclass
+class Params:
+    depth: InputPath | None = None
+    """(h, w) float32 z-depth in metres of the scene's depth camera."""
+    camera: InputPath | None = None
+    """That camera."""
+
+
+def run(ctx, p):
+    if p.depth is None or p.camera is None:
+        raise UserError("gpu_depth: give depth and camera")
+    shutil.copy(p.depth, ctx.out / "depth.npy")
+    shutil.copy(p.camera, ctx.out / "camera.json")
+'''
+
+
+def toml_table(name: str, table: dict) -> str:
+    lines = [f"[stages.{name}]"]
+    for k, v in table.items():
+        lines.append(f"{k} = {json.dumps(v)}")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    maps = [Path(a).resolve() for a in sys.argv[1:]]
+    if not maps:
+        raise SystemExit(__doc__)
+    for m in maps:
+        if not m.is_file():
+            raise SystemExit(f"{m}: no such depth map")
+    default = tomllib.loads((REPO / "stages.toml").read_text())
+    scene = default["stages"]["scene"]
+    camera = REPO / "outputs" / "dexnerf" / "scene" / "sensor" / "camera.json"
+    if not camera.is_file():
+        raise SystemExit(f"{camera} is missing: run `pipeline run stages.toml --only scene` first")
+    folder = Path(tempfile.mkdtemp(prefix="gpu_depth_grasps_"))
+    (folder / "gpu_kinds").mkdir()
+    (folder / "gpu_kinds" / "__init__.py").write_text("")
+    (folder / "gpu_kinds" / "gpu_depth.py").write_text(COPY_KIND)
+    names = [re.sub(r"[^a-z0-9_]", "_", m.stem.lower()) for m in maps]
+    parts = [f'[pipeline]\nname = "gpudepth"\noutputs = "{REPO / "outputs"}"\nseed = 0\n',
+             _scene_tables(scene)]
+    for name, m in zip(names, maps):
+        parts.append(f'[stages.map_{name}]\nkind = "gpu_kinds.gpu_depth"\ndepth = "{m}"\ncamera = "{camera}"\n')
+        parts.append(f'[stages.grasp_{name}]\nkind = "grasp"\ninputs = ["map_{name}"]\ndepth = "depth.npy"\n'
+                     f'camera = "camera.json"\n')
+    grasps = ", ".join(f'"grasp_{n}"' for n in names)
+    parts.append(f'[stages.execute]\nkind = "execute"\ninputs = ["scene", {grasps}]\n')
+    stages = folder / "stages.toml"
+    stages.write_text("\n".join(parts))
+    env = {**__import__("os").environ, "PYTHONPATH": f"{folder}:{REPO}"}
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(stages), "--rerun", "off"], cwd=folder, env=env)
+    if r.returncode != 0:
+        raise SystemExit(f"the grasp run failed (stages file {stages})")
+    metrics = json.loads((REPO / "outputs" / "gpudepth" / "execute" / "metrics.json").read_text())
+    for name, m in zip(names, maps):
+        o = metrics["outcomes"][f"grasp_{name}"]
+        tried = sum(o.values())
+        others = ", ".join(f"{k} {v}" for k, v in o.items() if v and k != "lifted")
+        print(f"{m}: {o['lifted']}/{tried} lifted" + (f" ({others})" if others else ""))
+
+
+def _scene_tables(scene: dict) -> str:
+    """The default stages file's scene stage, nested tables included, so its cache entry is used."""
+    flat = {k: v for k, v in scene.items() if not isinstance(v, dict)}
+    out = [toml_table("scene", flat)]
+    for k, v in scene.items():
+        if isinstance(v, dict):
+            out.append(toml_table(f"scene.{k}", v))
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    main()
