@@ -166,35 +166,28 @@ class NerfField:
     def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
                  density_clamp: float = 15.0) -> None:
         """Accumulate d loss / d params into self.grads, after forward() on the same samples."""
-        g = self.grads
-        chunks = max(1, min(self.chunks, n))
-        sc = self.scratch
         if self.fused:
             p = self.params
             mlp_fused.backward_inputs(self.rgb, grad_rgb, self.geo, grad_sigma, self.d_hidden, self.c_hidden1,
                                       self.c_hidden2, p["density_w1"], p["density_w2"], p["color_w1"], p["color_w2"],
                                       p["color_w3"], self.g_raw3, self.g_h2, self.g_h1, self.g_geo, self.g_dh,
                                       self.g_enc, n, density_clamp, self.enc.shape[1], self.cfg.hidden)
-            for name, grad_y, x in (("color_w3", self.g_raw3, self.c_hidden2), ("color_w2", self.g_h2, self.c_hidden1),
-                                    ("color_w1", self.g_h1, self.color_in), ("density_w2", self.g_geo, self.d_hidden),
-                                    ("density_w1", self.g_dh, self.enc)):
-                mlp.linear_backward_weight(grad_y, x, g[name], sc, n, chunks)
-            hashgrid.encode_backward(points, self.g_enc, self.resolution, g["table"], n)
-            return
-        act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)
-        mlp.linear_backward_weight(self.g_raw3, self.c_hidden2, g["color_w3"], sc, n, chunks)
-        self._input_grad(self.g_raw3, "color_w3", self.g_h2, n, gate=self.c_hidden2)
-        mlp.linear_backward_weight(self.g_h2, self.c_hidden1, g["color_w2"], sc, n, chunks)
-        self._input_grad(self.g_h2, "color_w2", self.g_h1, n, gate=self.c_hidden1)
-        mlp.linear_backward_weight(self.g_h1, self.color_in, g["color_w1"], sc, n, chunks)
-        self._input_grad(self.g_h1, "color_w1", self.g_color_in, n)
-        # The colour network's input starts with the density network's 16 outputs.
-        act.density_and_color_input_backward(self.geo, grad_sigma, self.g_color_in, self.g_geo, n, density_clamp)
-        mlp.linear_backward_weight(self.g_geo, self.d_hidden, g["density_w2"], sc, n, chunks)
-        self._input_grad(self.g_geo, "density_w2", self.g_dh, n, gate=self.d_hidden)
-        mlp.linear_backward_weight(self.g_dh, self.enc, g["density_w1"], sc, n, chunks)
-        self._input_grad(self.g_dh, "density_w1", self.g_enc, n)
-        hashgrid.encode_backward(points, self.g_enc, self.resolution, g["table"], n)
+        else:
+            act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)
+            self._input_grad(self.g_raw3, "color_w3", self.g_h2, n, gate=self.c_hidden2)
+            self._input_grad(self.g_h2, "color_w2", self.g_h1, n, gate=self.c_hidden1)
+            self._input_grad(self.g_h1, "color_w1", self.g_color_in, n)
+            # The colour network's input starts with the density network's 16 outputs.
+            act.density_and_color_input_backward(self.geo, grad_sigma, self.g_color_in, self.g_geo, n, density_clamp)
+            self._input_grad(self.g_geo, "density_w2", self.g_dh, n, gate=self.d_hidden)
+            self._input_grad(self.g_dh, "density_w1", self.g_enc, n)
+        # Each layer's weight gradient from the gradient at its output and the input it read.
+        chunks = max(1, min(self.chunks, n))
+        for name, grad_y, x in (("color_w3", self.g_raw3, self.c_hidden2), ("color_w2", self.g_h2, self.c_hidden1),
+                                ("color_w1", self.g_h1, self.color_in), ("density_w2", self.g_geo, self.d_hidden),
+                                ("density_w1", self.g_dh, self.enc)):
+            mlp.linear_backward_weight(grad_y, x, self.grads[name], self.scratch, n, chunks)
+        hashgrid.encode_backward(points, self.g_enc, self.resolution, self.grads["table"], n)
 
     def _input_grad(self, grad_y: ti.Ndarray, name: str, grad_x: ti.Ndarray, n: int, gate=None) -> None:
         """grad_x = grad_y W (zeroed where `gate`, the ReLU output W read, is clamped)."""
