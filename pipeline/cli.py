@@ -139,8 +139,7 @@ def cmd_run(args) -> int:
                 report = runner.run(selected, forced)
             finally:
                 try:
-                    if executor is not None:
-                        executor.close()
+                    runner.executor.close()
                 finally:
                     recording.close()
                     digests.close()

@@ -58,11 +58,10 @@ def _run_task(root: str, payload: bytes, scratch: str, rerun: dict | None) -> di
     out, attempt = _attempt_folder(Path(scratch))
     recording = None
     try:
-        if rerun is not None:
-            mode = RerunMode(rerun["kind"], rerun["arg"])
-            if mode.kind == "save":
-                mode = RerunMode("save", str(Path(scratch).parent / f"{Path(scratch).name}-{attempt}.rrd"))
-            recording = Recording(mode, rerun["application_id"], Path(rerun["file"]), rerun["recording_id"])
+        if rerun is not None:  # save mode: this attempt's own file beside the scratch folder, merged later
+            part = Path(scratch).parent / f"{Path(scratch).name}-{attempt}.rrd"
+            recording = Recording(RerunMode(rerun["kind"], rerun["arg"]), rerun["application_id"], part,
+                                  rerun["recording_id"])
             log = recording.stage(task.name)
         else:
             from pipeline.viz import StageLog
@@ -80,7 +79,7 @@ def _run_task(root: str, payload: bytes, scratch: str, rerun: dict | None) -> di
 
 
 class RayExecutor:
-    def __init__(self, address: str | None = None, recording=None, num_cpus: int | None = None):
+    def __init__(self, address: str | None = None, recording=None):
         try:
             import ray
         except ImportError:
@@ -91,8 +90,6 @@ class RayExecutor:
             kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
             if address:
                 kw["address"] = address
-            elif num_cpus:
-                kw["num_cpus"] = num_cpus
             try:
                 ray.init(**kw)
             except Exception as e:  # noqa: BLE001 - a cluster that cannot be reached is the user's to fix
@@ -106,13 +103,12 @@ class RayExecutor:
         if recording is not None and recording.mode.kind != "off":
             self._rerun = {"kind": "connect" if recording.mode.kind == "spawn" else recording.mode.kind,
                            "arg": recording.mode.arg if recording.mode.kind == "connect" else None,
-                           "application_id": recording.application_id, "recording_id": recording.recording_id,
-                           "file": str(recording.default_file)}
+                           "application_id": recording.application_id, "recording_id": recording.recording_id}
         self._scratch: dict[Any, Path] = {}
 
     def start(self, task: StageTask, resources: dict[str, float], store, recording, progress):
         """Submit the stage; its handle for wait()."""
-        if self._rerun is not None and self._rerun["kind"] in ("connect",):
+        if self._rerun is not None and self._rerun["kind"] == "connect":
             recording._open()  # the viewer must be up (spawn) before a task connects to it
         scratch = store.new_tmp(task.name)
         if self._rerun is not None and self._rerun["kind"] == "save":
@@ -157,7 +153,7 @@ class RayExecutor:
         if not parts:
             return
         opened = self._recording.file is not None  # this process logged too (else the file is an older run's)
-        main = self._recording.file or self._recording.default_file
+        main = self._recording.save_file
         self._recording.close()
         inputs = ([str(main)] if opened and main.exists() else []) + [str(p) for p in parts]
         merged = main.with_name(main.stem + ".merging.rrd")

@@ -59,6 +59,11 @@ class Recording:
             if importlib.util.find_spec("rerun") is None:
                 raise UserError(f"--rerun {mode.kind}: rerun-sdk is not installed; install it or pass --rerun off")
 
+    @property
+    def save_file(self) -> Path:
+        """Where `save` mode writes: save=FILE's file, else the run's default."""
+        return Path(self.mode.arg) if self.mode.arg else self.default_file
+
     def _open(self) -> Any:
         if self._opened:
             return self._stream
@@ -73,7 +78,7 @@ class Recording:
             return None
         stream = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
         if self.mode.kind == "save":
-            self.file = Path(self.mode.arg) if self.mode.arg else self.default_file
+            self.file = self.save_file
             self.file.parent.mkdir(parents=True, exist_ok=True)
             stream.save(str(self.file))
         elif self.mode.kind == "spawn":

@@ -178,6 +178,12 @@ def test_tasks_log_into_the_runs_one_recording(project, local_ray):
     assert len(again) == 1 and again[0].recording_id != entries[0].recording_id
     chunks = _chunks(rrd)
     assert "/train/loss" not in chunks and [row for c in chunks["/execute/loss"] for row in c["trial"]] == [0, 1, 2]
+    # save=FILE: the tasks' recordings merge into that file.
+    project.edit("stages.toml", "steps = 3", "steps = 4")
+    code, out, err = project.cli("run", "--executor", "ray", "--rerun", "save=elsewhere.rrd")
+    assert code == 0, err
+    chunks = _chunks(project.root / "elsewhere.rrd")
+    assert [row for c in chunks["/execute/loss"] for row in c["trial"]] == [0, 1, 2, 3]
 
 
 def test_train_and_depth_ask_for_a_gpu_only_on_cuda():
