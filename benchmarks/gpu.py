@@ -40,8 +40,8 @@ sys.path.insert(0, str(HERE.parent))
 from depth_render import num, time_depth  # noqa: E402  (benchmarks/ is the script's own folder)
 
 FIELDS = {  # levels, log2 table, finest resolution, hidden width
-    "ngp": (16, 19, 2048, 64),  # Instant-NGP's sizes, the train stage's CUDA default
-    "small": (8, 16, 1024, 32),  # the train stage's CPU default
+    "ngp": (16, 19, 2048, 64),  # Instant-NGP's sizes (the train stage's CUDA default until session 11)
+    "small": (8, 16, 1024, 32),  # the train stage's default, on the CPU and CUDA
 }
 CATEGORIES = ("marching", "encoding forward", "MLPs forward", "render forward and backward", "MLPs backward",
               "encoding backward", "Adam", "occupancy update")
@@ -468,7 +468,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("data")
     ap.add_argument("--arch", default="cuda")
-    ap.add_argument("--field", choices=sorted(FIELDS), default="ngp")
+    ap.add_argument("--field", choices=sorted(FIELDS), default="small")
     ap.add_argument("--levels", type=int)
     ap.add_argument("--log2-table", type=int)
     ap.add_argument("--max-res", type=int)

@@ -21,7 +21,9 @@ T_i = prod_{k<i} (1 - alpha_k), w_i = T_i alpha_i and t_i the sample's distance 
 Every result is the z-depth along the optical axis, NaN where the method found nothing. With
 `vanilla` off only the threshold depth is made (vanilla, median and opacity are NaN), and a ray
 stops at its first crossing instead of marching on until it is opaque. Steps lie at
-t0 + i step; empty cells are jumped over to the same steps (march.next_step).
+t0 + i step, every one looked up in the occupancy grid: jumping over empty cells to the same
+steps (march.next_step, as training marches) made this kernel 30-45 % slower on an H200
+(benchmarks/RESULTS.md), its steps being few and its density evaluations most of the work.
 Shapes: table (L, T, F), resolution (L,), w1 (H, L*F), w2 (>=1, H), occupancy (gx, gy, gz) uint8
 over the box; out (4, h*w): vanilla, median, threshold, opacity.
 """
@@ -29,7 +31,7 @@ over the box; out (4, h*w): vanilla, median, threshold, opacity.
 import taichi as ti
 
 from kernels.nerf.hashgrid import corner_offset, corner_weight, vertex_index
-from kernels.nerf.march import box_span, next_step
+from kernels.nerf.march import box_span, occupied
 
 
 @ti.func
@@ -90,8 +92,8 @@ def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy
         i = 0
         while t0 + i * step < span[1]:
             t = t0 + i * step
-            hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
-            if hit != 0:
+            i += 1
+            if occupied(occupancy, o + t * d, box_min, box_max) != 0:
                 raw = raw_at(o, d, t, box_min, box_max, table, resolution, w1, w2, features, hidden)
                 if first < 0.0 and raw > log_threshold:
                     lo, hi = ti.max(t - step, span[0]), t
@@ -122,7 +124,6 @@ def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy
                         trans *= 1.0 - alpha
                     elif first >= 0.0:
                         break
-            i = nxt
         if ti.static(vanilla):
             out[0, r] = acc_t / acc / norm if acc >= min_opacity and acc > 0.0 else nan
             out[1, r] = median / norm if median >= 0.0 else nan

@@ -32,16 +32,17 @@ class Params:
     step_size: float = 0.0015
     """Ray-marching step in world units (metres): fine enough for millimetre depth."""
     levels: int | None = None
-    """Hash-grid levels. Unset: 8 on the CPU, 16 on CUDA (Instant-NGP's)."""
+    """Hash-grid levels. Unset: 8 (on CUDA too; Instant-NGP's 16 levels of 2^19 entries
+    overfit a capture of the default scene's size, see DEVICE_DEFAULTS)."""
     log2_table: int | None = None
-    """log2 of the hash-table entries per level. Unset: 16 on the CPU, 19 on CUDA."""
+    """log2 of the hash-table entries per level. Unset: 16."""
     base_resolution: int = 16
     """Coarsest grid resolution."""
     max_resolution: int | None = None
-    """Finest grid resolution over the scene box. Unset: 1024 on the CPU (0.8 mm cells over the
-    default 0.8 m table), 2048 on CUDA."""
+    """Finest grid resolution over the scene box. Unset: 1024 (0.8 mm cells over the default
+    0.8 m table)."""
     hidden: int | None = None
-    """Hidden-layer width of both networks. Unset: 32 on the CPU, 64 on CUDA."""
+    """Hidden-layer width of both networks. Unset: 32."""
     occupancy_cell: float = 0.006
     """Edge of an occupancy-grid cell in metres (each axis of the scene box gets as many cells
     as fit, at most 512)."""
@@ -65,9 +66,16 @@ class Params:
 
 
 DEVICE_DEFAULTS = {
-    # Measured on 2 CPU cores (benchmarks/RESULTS.md); Instant-NGP's sizes on CUDA.
+    # Measured on 2 CPU cores (benchmarks/RESULTS.md). CUDA takes the same field with 16 times
+    # the samples a step: Instant-NGP's sizes (16 levels of 2^19 entries, up to 2048 cells,
+    # hidden 64: 16.8 M parameters against the default capture's 3.2 M pixels) overfit it, held-out
+    # PSNR falling from 24.1 dB after 3 s to 22.7 dB after 20 s on an H200 while the training
+    # views reached 29.3 dB; this field at 2^18 samples a step (the same steps, run on the CPU) held
+    # 26.1 dB held-out and on the training views after 1527 steps, and its threshold depth gave
+    # 10/10 lifts after 477 (RESULTS.md, "GPU speed (issue 10, session 11)"). A capture of many
+    # more pixels can ask for the larger sizes through the parameters above.
     "cpu": {"target_samples": 16384, "levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32},
-    "cuda": {"target_samples": 1 << 18, "levels": 16, "log2_table": 19, "max_resolution": 2048, "hidden": 64},
+    "cuda": {"target_samples": 1 << 18, "levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32},
 }
 
 
