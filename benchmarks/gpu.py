@@ -112,8 +112,11 @@ def ceilings() -> dict:
         for i in range(out.shape[0]):
             x = ti.Vector([ti.f32(i) * 1e-9 + k for k in range(8)])
             for _ in range(iters):
+                # Each chain multiplies by its neighbour: x * a + b with a constant a let the
+                # compiler fold steps together under fast math (191 TFLOP/s on an H200, three
+                # times its FP32 rate).
                 for k in ti.static(range(8)):
-                    x[k] = x[k] * 0.9999 + 0.0001
+                    x[k] = x[k] * x[(k + 1) % 8] + 0.0001
             out[i] = x.sum()
 
     @ti.kernel
