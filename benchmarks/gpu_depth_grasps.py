@@ -13,6 +13,7 @@ and one execute stage over them all; prints each map's lifts.
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -81,7 +82,7 @@ def main() -> None:
     parts.append(f'[stages.execute]\nkind = "execute"\ninputs = ["scene", {grasps}]\n')
     stages = folder / "stages.toml"
     stages.write_text("\n".join(parts))
-    env = {**__import__("os").environ, "PYTHONPATH": f"{folder}:{REPO}"}
+    env = {**os.environ, "PYTHONPATH": f"{folder}:{REPO}"}
     r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(stages), "--rerun", "off"], cwd=folder, env=env)
     if r.returncode != 0:
         raise SystemExit(f"the grasp run failed (stages file {stages})")
