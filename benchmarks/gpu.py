@@ -100,6 +100,8 @@ def ceilings() -> dict:
     """The card's copy bandwidth, FP32 rate and the host's cost of one kernel launch."""
     import taichi as ti
 
+    from kernels import launch
+
     n = 1 << 28  # 1 GiB of float32 each way
 
     @ti.kernel
@@ -119,9 +121,8 @@ def ceilings() -> dict:
                     x[k] = x[k] * x[(k + 1) % 8] + 0.0001
             out[i] = x.sum()
 
-    @ti.kernel
-    def launch(a: ti.types.ndarray(), b: ti.types.ndarray(), c: ti.types.ndarray(), d: ti.types.ndarray(),
-               e: ti.types.ndarray(), f: ti.types.ndarray(), n: ti.i32):
+    def six(a: ti.types.ndarray(), b: ti.types.ndarray(), c: ti.types.ndarray(), d: ti.types.ndarray(),
+            e: ti.types.ndarray(), f: ti.types.ndarray(), n: ti.i32):
         for i in range(n):
             a[i] = b[i] + c[i] + d[i] + e[i] + f[i]
 
@@ -135,17 +136,41 @@ def ceilings() -> dict:
     out = ti.ndarray(ti.f32, shape=(threads,))
     flops = 2 * 8 * iters * threads / fastest(lambda: fma(out, iters), 3)
     small = [ti.ndarray(ti.f32, shape=(1024,)) for _ in range(6)]
-    launch(*small, 1024)
-    ti.sync()
-    t = time.perf_counter()
-    for _ in range(2000):
-        launch(*small, 1024)
-    host = (time.perf_counter() - t) / 2000
-    ti.sync()
-    res = {"copy_GBps": bandwidth / 1e9, "fp32_TFLOPs": flops / 1e12, "launch_us": 1e6 * host}
+    res = {"copy_GBps": bandwidth / 1e9, "fp32_TFLOPs": flops / 1e12}
+    for name, k in (("launch_us", ti.kernel(six)), ("short_launch_us", launch.kernel(six))):
+        k(*small, 1024)
+        k(*small, 1024)
+        ti.sync()
+        t = time.perf_counter()
+        for _ in range(2000):
+            k(*small, 1024)
+        res[name] = 1e6 * (time.perf_counter() - t) / 2000
+        ti.sync()
     print(f"ceilings: copy {res['copy_GBps']:.0f} GB/s (1 GiB each way), FP32 FMA {res['fp32_TFLOPs']:.1f} TFLOP/s, "
-          f"one kernel launch of 6 arrays {res['launch_us']:.1f} us of host time", flush=True)
+          f"one kernel launch of 6 arrays {res['launch_us']:.1f} us of host time through Taichi's path, "
+          f"{res['short_launch_us']:.1f} us through kernels/launch.py's", flush=True)
     return res
+
+
+def host_share(trainer, steps: int = 100) -> None:
+    """How much of a step the host spends launching: step() returns once its kernels are queued
+    (it syncs once, on the march's sample count), so with no sync between steps the card falls
+    behind only where its kernels take longer than their launches."""
+    import taichi as ti
+
+    from kernels import launch
+
+    ti.sync()
+    host = 0.0
+    t = time.perf_counter()
+    for _ in range(steps):
+        a = time.perf_counter()
+        trainer.step(want_loss=False)
+        host += time.perf_counter() - a
+    ti.sync()
+    whole = time.perf_counter() - t
+    print(f"host: step() takes {1000 * host / steps:.2f} ms of {1000 * whole / steps:.2f} ms a step with no sync "
+          f"between steps (short launch path {'on' if launch.ENABLED else 'off'})", flush=True)
 
 
 def layer_sweep(samples: int, hidden: int) -> None:
@@ -303,6 +328,7 @@ def profile(trainer, steps: int, fc, ceil: dict) -> dict:
 
     spent: dict[str, float] = {}
     kernels: dict[str, float] = {}
+    launches = [0]
     phase = ["forward"]
     originals = []
     for mod in (activations, adam, envmap, hashgrid, march, mlp, mlp_fused, occupancy, rays, render, sh):
@@ -312,6 +338,7 @@ def profile(trainer, steps: int, fc, ceil: dict) -> dict:
                 key = f"{mod.__name__.split('.')[-1]}.{name}"
 
                 def timed(*a, _f=f, _key=key, **k):
+                    launches[0] += 1
                     t = time.perf_counter()
                     out = _f(*a, **k)
                     ti.sync()
@@ -366,7 +393,8 @@ def profile(trainer, steps: int, fc, ceil: dict) -> dict:
     model = cost_model(fc, s, r, steps_per_ray, table_entries, mlp_params, occ_samples[0] / steps)
     total_ms = 1000 * sum(spent.values()) / steps
     print(f"\nper-kernel time over {steps} steps: {s / 1e3:.0f} k samples and {r:.0f} rays a step; "
-          f"{1000 * whole / steps:.2f} ms a step with a sync after every kernel, the kernels {total_ms:.2f} ms",
+          f"{1000 * whole / steps:.2f} ms a step with a sync after every kernel, the kernels {total_ms:.2f} ms, "
+          f"{launches[0] / steps:.1f} launches a step",
           flush=True)
     print(f"| part | ms/step | share | MB/step (model) | GB/s | of {ceil['copy_GBps']:.0f} GB/s | GFLOP/step "
           f"(model) | TFLOP/s | of {ceil['fp32_TFLOPs']:.0f} TFLOP/s |")
@@ -630,6 +658,7 @@ def main() -> None:
     ceil = {"copy_GBps": float("nan"), "fp32_TFLOPs": float("nan")} if args.no_ceilings else ceilings()
     if args.layer_sweep:
         layer_sweep(args.samples, fcfg.hidden)
+    host_share(trainer)
     if args.profile_steps:
         profile(trainer, args.profile_steps, fcfg, ceil)
     if "sensor_camera" in d and args.depth_repeats:  # the depth camera's view of the trained field, timed and scored

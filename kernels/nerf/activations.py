@@ -4,17 +4,18 @@ trunc_exp for stability) and colour = sigmoid(raw)."""
 
 import taichi as ti
 
+from kernels.launch import kernel
 from kernels.nerf.sh import sh_basis
 
 
-@ti.kernel
+@kernel
 def density_forward(raw: ti.types.ndarray(), sigma: ti.types.ndarray(), n: ti.i32):
     """raw: (n, k), density from column 0."""
     for i in range(n):
         sigma[i] = ti.exp(raw[i, 0])
 
 
-@ti.kernel
+@kernel
 def density_and_color_input(raw: ti.types.ndarray(), dirs: ti.types.ndarray(), sigma: ti.types.ndarray(),
                             color_in: ti.types.ndarray(), n: ti.i32):
     """The density network's outputs raw (n, k) into sigma = exp(raw[:, 0]) and, with the view
@@ -30,7 +31,7 @@ def density_and_color_input(raw: ti.types.ndarray(), dirs: ti.types.ndarray(), s
             color_in[i, k + c] = basis[c]
 
 
-@ti.kernel
+@kernel
 def density_and_color_input_backward(raw: ti.types.ndarray(), grad_sigma: ti.types.ndarray(),
                                      grad_color_in: ti.types.ndarray(), grad_raw: ti.types.ndarray(), n: ti.i32,
                                      clamp: ti.f32):
@@ -43,13 +44,13 @@ def density_and_color_input_backward(raw: ti.types.ndarray(), grad_sigma: ti.typ
         grad_raw[i, c] = g
 
 
-@ti.kernel
+@kernel
 def color_forward(raw: ti.types.ndarray(), rgb: ti.types.ndarray(), n: ti.i32):
     for i, ch in ti.ndrange(n, 3):
         rgb[i, ch] = 1.0 / (1.0 + ti.exp(-raw[i, ch]))
 
 
-@ti.kernel
+@kernel
 def color_backward(rgb: ti.types.ndarray(), grad_rgb: ti.types.ndarray(), grad_raw: ti.types.ndarray(), n: ti.i32):
     for i, ch in ti.ndrange(n, 3):
         c = rgb[i, ch]

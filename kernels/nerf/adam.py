@@ -12,6 +12,8 @@ the rest are never read and are skipped.
 
 import taichi as ti
 
+from kernels.launch import kernel
+
 
 def adam_step(param, grad, m, v, lr: float, beta1: float, beta2: float, eps: float, step: int, l2: float,
               skip_zero: bool, rows=None) -> None:
@@ -31,7 +33,7 @@ def _update(p, g, m, v, lr, beta1, beta2, eps, c1, c2, l2):
     return p - lr * (m / c1) / (ti.sqrt(v / c2) + eps), m, v
 
 
-@ti.kernel
+@kernel
 def _adam_any(param: ti.types.ndarray(), grad: ti.types.ndarray(), m: ti.types.ndarray(), v: ti.types.ndarray(),
               lr: ti.f32, beta1: ti.f32, beta2: ti.f32, eps: ti.f32, c1: ti.f32, c2: ti.f32, l2: ti.f32,
               skip_zero: ti.i32):
@@ -42,7 +44,7 @@ def _adam_any(param: ti.types.ndarray(), grad: ti.types.ndarray(), m: ti.types.n
             grad[i] = 0.0
 
 
-@ti.kernel
+@kernel
 def _adam_table(param: ti.types.ndarray(), grad: ti.types.ndarray(), m: ti.types.ndarray(), v: ti.types.ndarray(),
                 rows: ti.types.ndarray(), lr: ti.f32, beta1: ti.f32, beta2: ti.f32, eps: ti.f32, c1: ti.f32, c2: ti.f32, l2: ti.f32,
                 skip_zero: ti.i32, width: ti.template()):

@@ -30,6 +30,7 @@ over the box; out (4, h*w): vanilla, median, threshold, opacity.
 
 import taichi as ti
 
+from kernels.launch import kernel
 from kernels.nerf.hashgrid import corner_offset, corner_weight, vertex_index
 from kernels.nerf.march import box_span, occupied
 
@@ -67,7 +68,7 @@ def raw_at(o, d, t, box_min, box_max, table: ti.template(), resolution: ti.templ
     return density_raw(u, table, resolution, w1, w2, features, hidden)
 
 
-@ti.kernel
+@kernel
 def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, width: ti.i32,
                  height: ti.i32, box_min: ti.math.vec3, box_max: ti.math.vec3, occupancy: ti.types.ndarray(),
                  table: ti.types.ndarray(), resolution: ti.types.ndarray(), w1: ti.types.ndarray(),
@@ -131,7 +132,7 @@ def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy
         out[2, r] = first / norm if first >= 0.0 else nan
 
 
-@ti.kernel
+@kernel
 def lattice_density(table: ti.types.ndarray(), resolution: ti.types.ndarray(), w1: ti.types.ndarray(),
                     w2: ti.types.ndarray(), out: ti.types.ndarray(), features: ti.template(), hidden: ti.template()):
     """out[i, j, k] = log sigma at box-normalised (i, j, k) / (shape - 1): a lattice over the box,

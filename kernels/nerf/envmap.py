@@ -6,6 +6,8 @@ import math
 
 import taichi as ti
 
+from kernels.launch import kernel
+
 
 @ti.func
 def texel_coords(dx: ti.f32, dy: ti.f32, dz: ti.f32, h: ti.i32, w: ti.i32):
@@ -19,7 +21,7 @@ def texel_coords(dx: ti.f32, dy: ti.f32, dz: ti.f32, h: ti.i32, w: ti.i32):
     return a, (a + 1) % w, ti.i32(v0), u - u0, v - v0
 
 
-@ti.kernel
+@kernel
 def env_forward(dirs: ti.types.ndarray(), tex: ti.types.ndarray(), out: ti.types.ndarray(), n: ti.i32):
     h, w = tex.shape[0], tex.shape[1]
     for r in range(n):
@@ -30,7 +32,7 @@ def env_forward(dirs: ti.types.ndarray(), tex: ti.types.ndarray(), out: ti.types
             out[r, ch] = (1.0 - fv) * top + fv * bot
 
 
-@ti.kernel
+@kernel
 def env_backward(dirs: ti.types.ndarray(), grad_out: ti.types.ndarray(), grad_tex: ti.types.ndarray(), n: ti.i32):
     """grad_tex += d loss / d tex."""
     h, w = grad_tex.shape[0], grad_tex.shape[1]

@@ -11,6 +11,7 @@ parallel loop (unrolling them multiplies compile time for no gain).
 
 import taichi as ti
 
+from kernels.launch import kernel
 from kernels.nerf.device import on_cpu
 
 
@@ -65,7 +66,7 @@ def level_cell(points: ti.template(), i, res):
     return base, p - base
 
 
-@ti.kernel
+@kernel
 def _encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resolution: ti.types.ndarray(),
                     features: ti.types.ndarray(), n: ti.i32, width: ti.template()):
     levels, size = table.shape[0], table.shape[1]
@@ -104,7 +105,7 @@ def scatter_sample(points: ti.template(), grad_features: ti.template(), grad_tab
                     grad_table[l, idx, f] = grad_table[l, idx, f] + w * g[f]
 
 
-@ti.kernel
+@kernel
 def _encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray(), resolution: ti.types.ndarray(),
                      grad_table: ti.types.ndarray(), n: ti.i32, width: ti.template()):
     levels, size = grad_table.shape[0], grad_table.shape[1]
@@ -112,7 +113,7 @@ def _encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray
         scatter_sample(points, grad_features, grad_table, i, l, resolution[l], size, width, True)
 
 
-@ti.kernel
+@kernel
 def _encode_backward_per_level(points: ti.types.ndarray(), grad_features: ti.types.ndarray(),
                                resolution: ti.types.ndarray(), grad_table: ti.types.ndarray(), n: ti.i32,
                                width: ti.template()):

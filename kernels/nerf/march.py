@@ -13,6 +13,8 @@ the box. A ray gets at most `max_per_ray` samples; the packed arrays hold `capac
 
 import taichi as ti
 
+from kernels.launch import kernel
+
 
 @ti.func
 def box_span(o: ti.math.vec3, d: ti.math.vec3, lo: ti.math.vec3, hi: ti.math.vec3) -> ti.math.vec2:
@@ -81,7 +83,7 @@ def count_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_
     return n
 
 
-@ti.kernel
+@kernel
 def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
                 box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
                 counts: ti.types.ndarray(), n_rays: ti.i32, max_per_ray: ti.i32):
@@ -92,7 +94,7 @@ def march_count(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: 
         counts[r] = n
 
 
-@ti.kernel
+@kernel
 def exclusive_scan(counts: ti.types.ndarray(), starts: ti.types.ndarray(), n_rays: ti.i32, capacity: ti.i32) -> ti.i32:
     """starts = exclusive prefix sum of counts (serial: cheap on a CPU, 0.8 ms a step on a GPU);
     rays that do not fit in `capacity` are cut short. Returns the number of samples."""
@@ -106,7 +108,7 @@ def exclusive_scan(counts: ti.types.ndarray(), starts: ti.types.ndarray(), n_ray
     return total
 
 
-@ti.kernel
+@kernel
 def march_write(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
                 box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
                 starts: ti.types.ndarray(), counts: ti.types.ndarray(), points: ti.types.ndarray(),
@@ -139,7 +141,7 @@ def write_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_
         i = nxt
 
 
-@ti.kernel
+@kernel
 def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
                   box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
                   total: ti.types.ndarray(), starts: ti.types.ndarray(), counts: ti.types.ndarray(),

@@ -14,6 +14,7 @@ weight are the classic trap of a handwritten MLP backward).
 
 import taichi as ti
 
+from kernels.launch import kernel
 from kernels.nerf.device import on_cpu
 
 
@@ -86,7 +87,7 @@ def _activate(s, i, j, relu: ti.i32, gate: ti.template(), gated: ti.template()):
     return s
 
 
-@ti.kernel
+@kernel
 def _linear_blocked(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
                     gate: ti.types.ndarray(), gated: ti.template(), major: ti.template(), rows: ti.template()):
     """Tiles of `rows` samples x 4 outputs."""
@@ -114,7 +115,7 @@ def _linear_blocked(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.nd
         y[i, j] = _activate(s, i, j, relu, gate, gated)
 
 
-@ti.kernel
+@kernel
 def _linear_wide(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
                  gate: ti.types.ndarray(), gated: ti.template(), major: ti.template()):
     ins, outs = _shape(m, major)
@@ -125,7 +126,7 @@ def _linear_wide(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.ndarr
         y[i, j] = _activate(s, i, j, relu, gate, gated)
 
 
-@ti.kernel
+@kernel
 def _linear_narrow(x: ti.types.ndarray(), m: ti.types.ndarray(), y: ti.types.ndarray(), n: ti.i32, relu: ti.i32,
                    gate: ti.types.ndarray(), gated: ti.template(), ins: ti.template(), major: ti.template()):
     outs = _shape(m, major)[1]
@@ -165,7 +166,7 @@ def linear_backward_weight(grad_y, x, grad_w, scratch, n: int, chunks: int, tile
         _linear_backward_weight_wide(grad_y, x, grad_w, scratch, n, chunks, 32, ins % 32 == 0)
 
 
-@ti.kernel
+@kernel
 def _linear_backward_weight_tiled(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
                                   scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32):
     outs, ins = grad_w.shape[0], grad_w.shape[1]
@@ -190,7 +191,7 @@ def _linear_backward_weight_tiled(grad_y: ti.types.ndarray(), x: ti.types.ndarra
     _sum_slices(scratch, grad_w, chunks)
 
 
-@ti.kernel
+@kernel
 def _linear_backward_weight(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
                             scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32, ins: ti.template()):
     outs = grad_w.shape[0]
@@ -208,7 +209,7 @@ def _linear_backward_weight(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), g
     _sum_slices(scratch, grad_w, chunks)
 
 
-@ti.kernel
+@kernel
 def _linear_backward_weight_wide(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
                                  scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32, width: ti.template(),
                                  exact: ti.template()):
@@ -248,8 +249,56 @@ def _sum_slices(scratch: ti.template(), grad_w: ti.template(), chunks: ti.i32):
         grad_w[j, k] = grad_w[j, k] + s
 
 
-@ti.kernel
+@kernel
 def transpose(w: ti.types.ndarray(), wt: ti.types.ndarray()):
     """wt = w^T (the copy of a layer's weights that one of its passes reads)."""
     for j, k in ti.ndrange(w.shape[0], w.shape[1]):
         wt[k, j] = w[j, k]
+
+
+def transpose_all(weights: list, transposed: list) -> None:
+    """transposed[i] = weights[i]^T for every layer, five layers a launch: the copies a GPU's
+    forward reads, refreshed before every forward, take one launch instead of one a layer."""
+    for first in range(0, len(weights), 5):
+        w, t = list(weights[first:first + 5]), list(transposed[first:first + 5])
+        count = len(w)
+        pad = 5 - count  # unused slots repeat the first layer and are never touched
+        _transpose_five(*(w + [w[0]] * pad), *(t + [t[0]] * pad), count)
+
+
+@kernel
+def _transpose_five(w0: ti.types.ndarray(), w1: ti.types.ndarray(), w2: ti.types.ndarray(),
+                    w3: ti.types.ndarray(), w4: ti.types.ndarray(), t0: ti.types.ndarray(),
+                    t1: ti.types.ndarray(), t2: ti.types.ndarray(), t3: ti.types.ndarray(),
+                    t4: ti.types.ndarray(), count: ti.template()):
+    """The first `count` pairs, in one loop over all their entries (one task on a GPU)."""
+    total = w0.shape[0] * w0.shape[1]
+    if ti.static(count > 1):
+        total += w1.shape[0] * w1.shape[1]
+    if ti.static(count > 2):
+        total += w2.shape[0] * w2.shape[1]
+    if ti.static(count > 3):
+        total += w3.shape[0] * w3.shape[1]
+    if ti.static(count > 4):
+        total += w4.shape[0] * w4.shape[1]
+    for e in range(total):
+        first = _transpose_entry(w0, t0, e, 0)
+        if ti.static(count > 1):
+            first = _transpose_entry(w1, t1, e, first)
+        if ti.static(count > 2):
+            first = _transpose_entry(w2, t2, e, first)
+        if ti.static(count > 3):
+            first = _transpose_entry(w3, t3, e, first)
+        if ti.static(count > 4):
+            first = _transpose_entry(w4, t4, e, first)
+
+
+@ti.func
+def _transpose_entry(w: ti.template(), t: ti.template(), e, first):
+    """t[k, j] = w[j, k] where entry e of all the layers falls in this one (its entries
+    numbered from `first`); returns the first entry of the next layer."""
+    size = w.shape[0] * w.shape[1]
+    if first <= e < first + size:
+        j, k = (e - first) // w.shape[1], (e - first) % w.shape[1]
+        t[k, j] = w[j, k]
+    return first + size

@@ -19,6 +19,7 @@ compile at hidden 32 on the CPU (these kernels: under 1 s).
 
 import taichi as ti
 
+from kernels.launch import kernel
 from kernels.nerf.sh import sh_basis
 
 GEO = 16
@@ -61,7 +62,7 @@ def _relu_gate(g, relu_out: ti.template(), grad_out: ti.template(), i, width: ti
     return g
 
 
-@ti.kernel
+@kernel
 def forward(enc: ti.types.ndarray(), dirs: ti.types.ndarray(), w1: ti.types.ndarray(), w2: ti.types.ndarray(),
             c1: ti.types.ndarray(), c2: ti.types.ndarray(), c3: ti.types.ndarray(), d_hidden: ti.types.ndarray(),
             geo: ti.types.ndarray(), color_in: ti.types.ndarray(), c_hidden1: ti.types.ndarray(),
@@ -97,7 +98,7 @@ def forward(enc: ti.types.ndarray(), dirs: ti.types.ndarray(), w1: ti.types.ndar
             rgb[i, k] = 1.0 / (1.0 + ti.exp(-r[k]))
 
 
-@ti.kernel
+@kernel
 def backward_inputs(rgb: ti.types.ndarray(), grad_rgb: ti.types.ndarray(), geo: ti.types.ndarray(),
                     grad_sigma: ti.types.ndarray(), d_hidden: ti.types.ndarray(), c_hidden1: ti.types.ndarray(),
                     c_hidden2: ti.types.ndarray(), w1: ti.types.ndarray(), w2: ti.types.ndarray(),

@@ -9,6 +9,8 @@ and each estimate becomes max(decayed estimate, sampled density).
 
 import taichi as ti
 
+from kernels.launch import kernel
+
 
 @ti.func
 def cell_coords(c: ti.i32, gy: ti.i32, gz: ti.i32) -> ti.math.ivec3:
@@ -16,7 +18,7 @@ def cell_coords(c: ti.i32, gy: ti.i32, gz: ti.i32) -> ti.math.ivec3:
     return ti.math.ivec3(c // (gy * gz), (c // gz) % gy, c % gz)
 
 
-@ti.kernel
+@kernel
 def cell_points(cells: ti.types.ndarray(), offsets: ti.types.ndarray(), count: ti.i32, density: ti.types.ndarray(),
                 points: ti.types.ndarray()):
     """points[i] = box-normalised position of cell cells[i] (flat index) at its random offset
@@ -29,13 +31,13 @@ def cell_points(cells: ti.types.ndarray(), offsets: ti.types.ndarray(), count: t
         points[i, 2] = (c[2] + offsets[i, 2]) / gz
 
 
-@ti.kernel
+@kernel
 def decay(density: ti.types.ndarray(), factor: ti.f32):
     for I in ti.grouped(density):
         density[I] *= factor
 
 
-@ti.kernel
+@kernel
 def splat_max(density: ti.types.ndarray(), cells: ti.types.ndarray(), sigma: ti.types.ndarray(), count: ti.i32):
     """density[cells[i]] = max(density[cells[i]], sigma[i]); a cell may appear twice in a list."""
     gy, gz = density.shape[1], density.shape[2]
@@ -44,7 +46,7 @@ def splat_max(density: ti.types.ndarray(), cells: ti.types.ndarray(), sigma: ti.
         ti.atomic_max(density[c[0], c[1], c[2]], sigma[i])
 
 
-@ti.kernel
+@kernel
 def binarize(density: ti.types.ndarray(), occupancy: ti.types.ndarray(), threshold: ti.f32) -> ti.i32:
     """occupancy = density > threshold; returns the number of occupied cells."""
     n = 0
@@ -55,7 +57,7 @@ def binarize(density: ti.types.ndarray(), occupancy: ti.types.ndarray(), thresho
     return n
 
 
-@ti.kernel
+@kernel
 def grid_mean(density: ti.types.ndarray()) -> ti.f32:
     total = 0.0
     for I in ti.grouped(density):

@@ -11,6 +11,8 @@ ray): the same on every device and thread count, and nothing to upload.
 
 import taichi as ti
 
+from kernels.launch import kernel
+
 
 @ti.func
 def hash_uniform(a: ti.u32, b: ti.u32, c: ti.u32) -> ti.f32:
@@ -33,7 +35,7 @@ def pixel_of(order: ti.template(), first: ti.i32, r: ti.i32, h: ti.i32, w: ti.i3
     return ti.math.ivec3(flat // (h * w), px // w, px % w)
 
 
-@ti.kernel
+@kernel
 def pixel_rays(images: ti.types.ndarray(), scale: ti.f32, c2w: ti.types.ndarray(), intrinsics: ti.types.ndarray(),
                order: ti.types.ndarray(), first: ti.i32, origins: ti.types.ndarray(), dirs: ti.types.ndarray(),
                target: ti.types.ndarray(), jitter: ti.types.ndarray(), seed: ti.i32, step: ti.i32, n_rays: ti.i32):
@@ -54,7 +56,7 @@ def pixel_rays(images: ti.types.ndarray(), scale: ti.f32, c2w: ti.types.ndarray(
         jitter[r] = hash_uniform(ti.u32(seed), ti.u32(step), ti.u32(r))
 
 
-@ti.kernel
+@kernel
 def composite_target(alpha: ti.types.ndarray(), order: ti.types.ndarray(), first: ti.i32, bg: ti.types.ndarray(),
                      target: ti.types.ndarray(), seed: ti.i32, step: ti.i32, n_rays: ti.i32):
     """For cut-out images with alpha (n_img, h, w): a random background colour per ray (bg, a

@@ -12,8 +12,10 @@ passes alike. The backward walks each ray front to back again and needs no per-s
 
 import taichi as ti
 
+from kernels.launch import kernel
 
-@ti.kernel
+
+@kernel
 def composite_forward(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: ti.types.ndarray(),
                       t: ti.types.ndarray(), ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(),
                       bg: ti.types.ndarray(), out_rgb: ti.types.ndarray(), out_depth: ti.types.ndarray(),
@@ -37,7 +39,7 @@ def composite_forward(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta:
         out_opacity[r] = 1.0 - trans
 
 
-@ti.kernel
+@kernel
 def composite_train(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: ti.types.ndarray(),
                     ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), bg: ti.types.ndarray(),
                     target: ti.types.ndarray(), grad_sigma: ti.types.ndarray(), grad_rgb: ti.types.ndarray(),
@@ -84,7 +86,7 @@ def composite_train(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: t
             grad_bg[r, ch] = trans * g[ch]
 
 
-@ti.kernel
+@kernel
 def distortion_backward(sigma: ti.types.ndarray(), delta: ti.types.ndarray(), t: ti.types.ndarray(),
                         ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), grad_sigma: ti.types.ndarray(),
                         n_rays: ti.i32, t_stop: ti.f32, weight: ti.f32) -> ti.f64:

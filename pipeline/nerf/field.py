@@ -159,8 +159,7 @@ class NerfField:
         """The matrices the forward reads: W^T of the current weights (input-major), or W."""
         if not self.major:
             return self.params
-        for name in names:
-            mlp.transpose(self.params[name], self.transposed[name])
+        mlp.transpose_all([self.params[n] for n in names], [self.transposed[n] for n in names])
         return self.transposed
 
     def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
