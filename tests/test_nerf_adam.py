@@ -53,3 +53,29 @@ def test_adam_matches_reference(shape, skip_zero):
     if skip_zero:
         untouched = g == 0
         np.testing.assert_array_equal(arrays[0].to_numpy()[untouched], p[untouched])
+
+
+def test_adam_over_several_matrices_in_one_launch():
+    """adam_matrices: seven matrices of different shapes (two launches, the second with unused
+    slots) each stepped exactly as adam_step steps it alone."""
+    from kernels.nerf import adam
+
+    rng = np.random.default_rng(1)
+    shapes = [(4, 6), (6, 4), (3, 5), (1, 9), (7, 7), (2, 3), (5, 1)]
+    host, arrays = [], []
+    for shape in shapes:
+        values = (rng.normal(size=shape), rng.normal(size=shape), rng.normal(size=shape) * 0.1,
+                  rng.random(shape) * 0.1)
+        host.append(values)
+        nds = []
+        for a in values:
+            nd = ti.ndarray(ti.f64, shape=shape)
+            nd.from_numpy(a)
+            nds.append(nd)
+        arrays.append(nds)
+    adam.adam_matrices(*([a[k] for a in arrays] for k in range(4)), 0.01, 0.9, 0.99, 1e-15, 3, 1e-3)
+    for (p, g, m, v), nds in zip(host, arrays):
+        expected = adam_reference(p, g, m, v, 0.01, 0.9, 0.99, 1e-15, 3, 1e-3, False)
+        for got, want in zip((nds[0], nds[2], nds[3]), expected):
+            np.testing.assert_allclose(got.to_numpy(), want, rtol=1e-10, atol=1e-14)
+        assert not nds[1].to_numpy().any()

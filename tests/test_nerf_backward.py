@@ -137,6 +137,26 @@ def test_two_layer_mlp_backward(k, m, j, tiled, major, rows, monkeypatch):
     assert rel_error(gw2.to_numpy(), finite_difference(lambda v: loss(x, w1, v), w2.copy())) < TOL
 
 
+@pytest.mark.parametrize("count", [5, 7])
+def test_weight_gradients_of_several_layers_in_one_launch(count):
+    """mlp.linear_backward_weights (the GPU's five layers a launch) adds each layer's
+    grad_y^T x to its gradient, as linear_backward_weight does alone: layers with partial tiles
+    (3, 17, 18 wide), more slices than samples in a slice, seven layers in two launches."""
+    from kernels.nerf import mlp
+
+    rng = np.random.default_rng(4)
+    n, chunks = 37, 5
+    shapes = [(3, 32), (17, 18), (16, 4), (8, 5), (32, 16), (1, 9), (4, 4)][:count]
+    layers, want = [], []
+    for outs, ins in shapes:
+        gy, x, start = rng.normal(size=(n, outs)), rng.normal(size=(n, ins)), rng.normal(size=(outs, ins))
+        layers.append((nd(gy), nd(x), nd(start)))
+        want.append(start + gy.T @ x)
+    mlp.linear_backward_weights(layers, zeros((sum(o * i for o, i in shapes) * chunks,)), n, chunks)
+    for (_, _, got), expected in zip(layers, want):
+        np.testing.assert_allclose(got.to_numpy(), expected, rtol=1e-12, atol=1e-12)
+
+
 def test_activations_backward():
     """sigma = exp(raw[:, 0]) and the colour input [raw, SH(dir)] in one pass, and its backward
     (the colour input's gradient plus the density's); colour = sigmoid."""

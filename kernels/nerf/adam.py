@@ -25,6 +25,21 @@ def adam_step(param, grad, m, v, lr: float, beta1: float, beta2: float, eps: flo
         _adam_any(param, grad, m, v, lr, beta1, beta2, eps, c1, c2, l2, int(skip_zero))
 
 
+def adam_matrices(params: list, grads: list, ms: list, vs: list, lr: float, beta1: float, beta2: float,
+                  eps: float, step: int, l2: float) -> None:
+    """Adam (no skipping) over several 2-D arrays, five a launch: the networks' weights take one
+    launch a step instead of one each (a step is bound by its launches on a GPU)."""
+    c1 = 1.0 - beta1 ** step
+    c2 = 1.0 - beta2 ** step
+    for first in range(0, len(params), 5):
+        groups = [list(a[first:first + 5]) for a in (params, grads, ms, vs)]
+        count = len(groups[0])
+        flat = []
+        for g in groups:  # unused slots repeat the first array and are never touched
+            flat += g + [g[0]] * (5 - count)
+        _adam_five(*flat, lr, beta1, beta2, eps, c1, c2, l2, count)
+
+
 @ti.func
 def _update(p, g, m, v, lr, beta1, beta2, eps, c1, c2, l2):
     g += l2 * p
@@ -59,3 +74,46 @@ def _adam_table(param: ti.types.ndarray(), grad: ti.types.ndarray(), m: ti.types
             m[l, t, f] = ti.select(keep, m[l, t, f], mi)
             v[l, t, f] = ti.select(keep, v[l, t, f], vi)
             grad[l, t, f] = 0.0
+
+
+@kernel
+def _adam_five(p0: ti.types.ndarray(), p1: ti.types.ndarray(), p2: ti.types.ndarray(), p3: ti.types.ndarray(),
+               p4: ti.types.ndarray(), g0: ti.types.ndarray(), g1: ti.types.ndarray(), g2: ti.types.ndarray(),
+               g3: ti.types.ndarray(), g4: ti.types.ndarray(), m0: ti.types.ndarray(), m1: ti.types.ndarray(),
+               m2: ti.types.ndarray(), m3: ti.types.ndarray(), m4: ti.types.ndarray(), v0: ti.types.ndarray(),
+               v1: ti.types.ndarray(), v2: ti.types.ndarray(), v3: ti.types.ndarray(), v4: ti.types.ndarray(),
+               lr: ti.f32, beta1: ti.f32, beta2: ti.f32, eps: ti.f32, c1: ti.f32, c2: ti.f32, l2: ti.f32,
+               count: ti.template()):
+    """The first `count` matrices in one loop over all their entries (one task on a GPU)."""
+    total = p0.shape[0] * p0.shape[1]
+    if ti.static(count > 1):
+        total += p1.shape[0] * p1.shape[1]
+    if ti.static(count > 2):
+        total += p2.shape[0] * p2.shape[1]
+    if ti.static(count > 3):
+        total += p3.shape[0] * p3.shape[1]
+    if ti.static(count > 4):
+        total += p4.shape[0] * p4.shape[1]
+    for e in range(total):
+        first = _adam_entry(p0, g0, m0, v0, e, 0, lr, beta1, beta2, eps, c1, c2, l2)
+        if ti.static(count > 1):
+            first = _adam_entry(p1, g1, m1, v1, e, first, lr, beta1, beta2, eps, c1, c2, l2)
+        if ti.static(count > 2):
+            first = _adam_entry(p2, g2, m2, v2, e, first, lr, beta1, beta2, eps, c1, c2, l2)
+        if ti.static(count > 3):
+            first = _adam_entry(p3, g3, m3, v3, e, first, lr, beta1, beta2, eps, c1, c2, l2)
+        if ti.static(count > 4):
+            first = _adam_entry(p4, g4, m4, v4, e, first, lr, beta1, beta2, eps, c1, c2, l2)
+
+
+@ti.func
+def _adam_entry(p: ti.template(), g: ti.template(), m: ti.template(), v: ti.template(), e, first, lr, beta1,
+                beta2, eps, c1, c2, l2):
+    """Adam on entry e of all the matrices where it falls in this one (its entries numbered from
+    `first`), zeroing its gradient; returns the first entry of the next matrix."""
+    size = p.shape[0] * p.shape[1]
+    if first <= e < first + size:
+        i, j = (e - first) // p.shape[1], (e - first) % p.shape[1]
+        p[i, j], m[i, j], v[i, j] = _update(p[i, j], g[i, j], m[i, j], v[i, j], lr, beta1, beta2, eps, c1, c2, l2)
+        g[i, j] = 0.0
+    return first + size

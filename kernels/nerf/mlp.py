@@ -166,6 +166,113 @@ def linear_backward_weight(grad_y, x, grad_w, scratch, n: int, chunks: int, tile
         _linear_backward_weight_wide(grad_y, x, grad_w, scratch, n, chunks, 32, ins % 32 == 0)
 
 
+def linear_backward_weights(layers: list, scratch, n: int, chunks: int) -> None:
+    """linear_backward_weight (tiled) for several layers, (grad_y, x, grad_w) each, five a
+    launch: the same sums in one kernel of two tasks instead of one kernel a layer. scratch
+    holds at least the sum over the layers of outs * chunks * ins values."""
+    for first in range(0, len(layers), 5):
+        group = list(layers[first:first + 5])
+        count = len(group)
+        group += [group[0]] * (5 - count)  # unused slots repeat the first layer and are never touched
+        _weight_grads_five(*(g[0] for g in group), *(g[1] for g in group), *(g[2] for g in group), scratch, n,
+                           chunks, count)
+
+
+@kernel
+def _weight_grads_five(gy0: ti.types.ndarray(), gy1: ti.types.ndarray(), gy2: ti.types.ndarray(),
+                       gy3: ti.types.ndarray(), gy4: ti.types.ndarray(), x0: ti.types.ndarray(),
+                       x1: ti.types.ndarray(), x2: ti.types.ndarray(), x3: ti.types.ndarray(),
+                       x4: ti.types.ndarray(), gw0: ti.types.ndarray(), gw1: ti.types.ndarray(),
+                       gw2: ti.types.ndarray(), gw3: ti.types.ndarray(), gw4: ti.types.ndarray(),
+                       scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32, count: ti.template()):
+    """The first `count` layers: one loop over every layer's (slice, 4 x 4 tile) tasks, each
+    layer's partials in its own part of scratch, then one loop over every layer's weights."""
+    per = (n + chunks - 1) // chunks
+    tasks = _tile_tasks(gw0, chunks)
+    weights = gw0.shape[0] * gw0.shape[1]
+    if ti.static(count > 1):
+        tasks += _tile_tasks(gw1, chunks)
+        weights += gw1.shape[0] * gw1.shape[1]
+    if ti.static(count > 2):
+        tasks += _tile_tasks(gw2, chunks)
+        weights += gw2.shape[0] * gw2.shape[1]
+    if ti.static(count > 3):
+        tasks += _tile_tasks(gw3, chunks)
+        weights += gw3.shape[0] * gw3.shape[1]
+    if ti.static(count > 4):
+        tasks += _tile_tasks(gw4, chunks)
+        weights += gw4.shape[0] * gw4.shape[1]
+    for e in range(tasks):
+        at = _weight_tile(gy0, x0, gw0, scratch, e, ti.math.ivec2(0, 0), n, chunks, per)
+        if ti.static(count > 1):
+            at = _weight_tile(gy1, x1, gw1, scratch, e, at, n, chunks, per)
+        if ti.static(count > 2):
+            at = _weight_tile(gy2, x2, gw2, scratch, e, at, n, chunks, per)
+        if ti.static(count > 3):
+            at = _weight_tile(gy3, x3, gw3, scratch, e, at, n, chunks, per)
+        if ti.static(count > 4):
+            at = _weight_tile(gy4, x4, gw4, scratch, e, at, n, chunks, per)
+    for e in range(weights):
+        at = _weight_sum(gw0, scratch, e, ti.math.ivec2(0, 0), chunks)
+        if ti.static(count > 1):
+            at = _weight_sum(gw1, scratch, e, at, chunks)
+        if ti.static(count > 2):
+            at = _weight_sum(gw2, scratch, e, at, chunks)
+        if ti.static(count > 3):
+            at = _weight_sum(gw3, scratch, e, at, chunks)
+        if ti.static(count > 4):
+            at = _weight_sum(gw4, scratch, e, at, chunks)
+
+
+@ti.func
+def _tile_tasks(grad_w: ti.template(), chunks):
+    return chunks * ((grad_w.shape[0] + 3) // 4) * ((grad_w.shape[1] + 3) // 4)
+
+
+@ti.func
+def _weight_tile(grad_y: ti.template(), x: ti.template(), grad_w: ti.template(), scratch: ti.template(), e,
+                 at: ti.math.ivec2, n, chunks, per) -> ti.math.ivec2:
+    """Task e of all the layers where it falls in this one: one 4 x 4 tile of the weights summed
+    over one slice of the samples (as _linear_backward_weight_tiled). `at` is (this layer's
+    first task, its first place in scratch); returns the next layer's."""
+    outs, ins = grad_w.shape[0], grad_w.shape[1]
+    tiles_j, tiles_k = (outs + 3) // 4, (ins + 3) // 4
+    size = chunks * tiles_j * tiles_k
+    if at[0] <= e < at[0] + size:
+        local = e - at[0]
+        c, bj, bk = local // (tiles_j * tiles_k), (local // tiles_k) % tiles_j, local % tiles_k
+        acc = ti.Matrix.zero(float, 4, 4)
+        for i in range(c * per, ti.min((c + 1) * per, n)):
+            g = ti.Vector.zero(float, 4)
+            v = ti.Vector.zero(float, 4)
+            for a in ti.static(range(4)):  # past the edge of a layer: a repeated column, never stored
+                g[a] = grad_y[i, ti.min(bj * 4 + a, outs - 1)]
+                v[a] = x[i, ti.min(bk * 4 + a, ins - 1)]
+            for a in ti.static(range(4)):
+                for b in ti.static(range(4)):
+                    acc[a, b] += g[a] * v[b]
+        for a in ti.static(range(4)):
+            for b in ti.static(range(4)):
+                j, k = bj * 4 + a, bk * 4 + b
+                if j < outs and k < ins:
+                    scratch[at[1] + (j * chunks + c) * ins + k] = acc[a, b]
+    return ti.math.ivec2(at[0] + size, at[1] + outs * chunks * ins)
+
+
+@ti.func
+def _weight_sum(grad_w: ti.template(), scratch: ti.template(), e, at: ti.math.ivec2, chunks) -> ti.math.ivec2:
+    """grad_w += the sum of its slices' partials, for weight e of all the layers where it falls
+    in this one; `at` as in _weight_tile, counting weights."""
+    outs, ins = grad_w.shape[0], grad_w.shape[1]
+    if at[0] <= e < at[0] + outs * ins:
+        j, k = (e - at[0]) // ins, (e - at[0]) % ins
+        s = 0.0
+        for c in range(chunks):
+            s += scratch[at[1] + (j * chunks + c) * ins + k]
+        grad_w[j, k] = grad_w[j, k] + s
+    return ti.math.ivec2(at[0] + outs * ins, at[1] + outs * chunks * ins)
+
+
 @kernel
 def _linear_backward_weight_tiled(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
                                   scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32):

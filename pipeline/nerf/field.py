@@ -108,8 +108,10 @@ class NerfField:
         # Slices of samples the weight gradients sum in parallel: 64 keep 2 CPU cores busy; a GPU
         # wants thousands of threads (outputs x slices).
         self.chunks = 64 if on_cpu() else 1024
+        # One layer's partial sums at a time on a CPU, all five layers' at once on a GPU.
         widest = max(enc, GEO_FEATURES + SH_COEFFS, h)
-        self.scratch = self._array((max(h, GEO_FEATURES) * self.chunks * widest,))
+        weights = sum(int(np.prod(shape)) for name, shape in shapes.items() if name != "table")
+        self.scratch = self._array(((max(h, GEO_FEATURES) * widest if on_cpu() else weights) * self.chunks,))
 
     def _array(self, shape, values: np.ndarray | None = None) -> ti.Ndarray:
         a = ti.ndarray(self.dtype, shape=shape)
@@ -172,6 +174,9 @@ class NerfField:
                                       p["color_w3"], self.g_raw3, self.g_h2, self.g_h1, self.g_geo, self.g_dh,
                                       self.g_enc, n, density_clamp, self.enc.shape[1], self.cfg.hidden)
         else:
+            if not self.major:  # the input gradients read W^T (the CPU's layout): all five in one launch
+                names = PARAM_NAMES[1:]
+                mlp.transpose_all([self.params[k] for k in names], [self.transposed[k] for k in names])
             act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)
             self._input_grad(self.g_raw3, "color_w3", self.g_h2, n, gate=self.c_hidden2)
             self._input_grad(self.g_h2, "color_w2", self.g_h1, n, gate=self.c_hidden1)
@@ -182,18 +187,20 @@ class NerfField:
             self._input_grad(self.g_dh, "density_w1", self.g_enc, n)
         # Each layer's weight gradient from the gradient at its output and the input it read.
         chunks = max(1, min(self.chunks, n))
-        for name, grad_y, x in (("color_w3", self.g_raw3, self.c_hidden2), ("color_w2", self.g_h2, self.c_hidden1),
-                                ("color_w1", self.g_h1, self.color_in), ("density_w2", self.g_geo, self.d_hidden),
-                                ("density_w1", self.g_dh, self.enc)):
-            mlp.linear_backward_weight(grad_y, x, self.grads[name], self.scratch, n, chunks)
+        layers = [(grad_y, x, self.grads[name]) for name, grad_y, x in (
+            ("color_w3", self.g_raw3, self.c_hidden2), ("color_w2", self.g_h2, self.c_hidden1),
+            ("color_w1", self.g_h1, self.color_in), ("density_w2", self.g_geo, self.d_hidden),
+            ("density_w1", self.g_dh, self.enc))]
+        if on_cpu():
+            for grad_y, x, grad_w in layers:
+                mlp.linear_backward_weight(grad_y, x, grad_w, self.scratch, n, chunks)
+        else:  # a GPU: the five layers' tiles in one launch
+            mlp.linear_backward_weights(layers, self.scratch, n, chunks)
         hashgrid.encode_backward(points, self.g_enc, self.resolution, self.grads["table"], n)
 
     def _input_grad(self, grad_y: ti.Ndarray, name: str, grad_x: ti.Ndarray, n: int, gate=None) -> None:
         """grad_x = grad_y W (zeroed where `gate`, the ReLU output W read, is clamped)."""
-        m = self.params[name]
-        if not self.major:
-            mlp.transpose(m, self.transposed[name])
-            m = self.transposed[name]
+        m = self.params[name] if self.major else self.transposed[name]  # refreshed by backward()
         mlp.linear_backward_input(grad_y, m, grad_x, n, gate, self.major)
 
     def state(self) -> dict[str, np.ndarray]:

@@ -184,11 +184,17 @@ class Trainer:
         if self.alpha is None:
             envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
-        for name, p in self.params.items():
-            m, v = self.moments[name]
-            adam.adam_step(p, self.grads[name], m, v, lr, 0.9, 0.99, 1e-15, it,
-                           0.0 if name in ("table", "env") else cfg.l2, name == "table",
-                           self.field.table_rows if name == "table" else None)
+        # The table skips entries no sample touched; the networks' weights (with weight decay)
+        # take one launch together; the environment has no decay.
+        weights = [name for name in self.params if name not in ("table", "env")]
+        adam.adam_matrices([self.params[k] for k in weights], [self.grads[k] for k in weights],
+                           [self.moments[k][0] for k in weights], [self.moments[k][1] for k in weights], lr, 0.9,
+                           0.99, 1e-15, it, cfg.l2)
+        for name in ("table", "env"):
+            if name in self.params:
+                m, v = self.moments[name]
+                adam.adam_step(self.params[name], self.grads[name], m, v, lr, 0.9, 0.99, 1e-15, it, 0.0,
+                               name == "table", self.field.table_rows if name == "table" else None)
         if it % cfg.occupancy_every == 0:
             self.update_occupancy(warm=it < cfg.occupancy_warmup)
         # Keep about target_samples samples per step.
