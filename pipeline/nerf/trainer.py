@@ -22,6 +22,11 @@ from pipeline.nerf.field import FieldConfig, NerfField
 MAX_PIXELS = 2 ** 31 - 1
 """Training pixels a capture may hold: the device's pixel order indexes them in 32 bits."""
 
+MIN_CAPACITY = 1 << 15
+"""Fewest samples the buffers hold, whatever the step's target: occupancy updates and renders
+go through them in chunks of this size, and chunks of a few thousand samples (2048 a step)
+made those passes thousands of launches (minutes on the dev VM, more than a minute on an H200)."""
+
 
 @dataclass
 class TrainConfig:
@@ -79,7 +84,7 @@ class Trainer:
         self.box = np.asarray(box, np.float64)
         self.box_min = ti.math.vec3(*self.box[0])
         self.box_max = ti.math.vec3(*self.box[1])
-        self.capacity = cfg.target_samples * 2
+        self.capacity = max(cfg.target_samples * 2, MIN_CAPACITY)
         self.field = NerfField(field_cfg, self.capacity, ti.f32, cfg.seed)
         self.env = _nd(np.full((cfg.env_height, cfg.env_width, 3), 0.5, np.float32))
         self.env_grad = _nd(np.zeros((cfg.env_height, cfg.env_width, 3), np.float32))
