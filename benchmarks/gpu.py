@@ -285,7 +285,7 @@ KERNEL_CATEGORY = {
     "render.distortion_backward": "render forward and backward",
     "envmap.env_forward": "render forward and backward", "envmap.env_backward": "render forward and backward",
     "rays.composite_target": "render forward and backward",
-    "adam._adam_any": "Adam", "adam._adam_table": "Adam",
+    "adam._adam_any": "Adam", "adam._adam_table": "Adam", "adam._adam_five": "Adam",
 }
 
 

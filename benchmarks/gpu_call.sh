@@ -31,13 +31,13 @@ if [ "${1:-}" = quick ]; then
   run 60 small_fused --field small --mlp fused --no-startup --no-ceilings --seconds 5 --depth-repeats 0
   exit 0
 fi
-run 150 small --field small --seconds 12 --save-model /tmp/small.npz --depth-at 5 --depth-dir /tmp/small_depth
+run 150 small --field small --seconds 10 --save-model /tmp/small.npz --depth-at 5 --depth-dir /tmp/small_depth
+cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
 # The same steps through Taichi's own launch path, on the same machine (kernels/launch.py's A/B).
 export DEXNERF_FAST_LAUNCH=0
-run 70 small_taichi_launch --field small --no-startup --seconds 6 --depth-repeats 0 --eval-every 2
+run 60 small_taichi_launch --field small --no-startup --no-ceilings --seconds 5 --depth-repeats 0 --eval-every 2.5 \
+  --train-views 0
 unset DEXNERF_FAST_LAUNCH
-depth new_small . /tmp/small.npz
-run 65 ngp --field ngp --no-startup --no-ceilings --seconds 8 --depth-repeats 0
-run 80 scale_small --field small --scale
-cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
+run 100 scale_small --field small --scale
+run 60 ngp --field ngp --no-startup --no-ceilings --seconds 6 --depth-repeats 0 --eval-every 2 --train-views 0
 exit 0

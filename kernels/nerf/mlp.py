@@ -2,7 +2,7 @@
 
 Shapes: x (n, k), W (j, k), y (n, j). Every pass is one product y = x M: the forward's M is W^T,
 the input gradient's (dx = dy W) is W. M is read in one of two layouts, each pass getting it
-either as W itself or as a transposed copy (mlp.transpose) of it:
+either as W itself or as a transposed copy (mlp.transpose_all) of it:
 - input-major, M stored (k, j), for GPUs: the tasks next to each other, each on its own outputs,
   read neighbouring weights, so a warp's weight loads fall in one or two cache lines;
 - output-major, M^T stored (j, k), for CPUs: a task's weights for one output lie contiguous
@@ -159,7 +159,7 @@ def linear_backward_weight(grad_y, x, grad_w, scratch, n: int, chunks: int, tile
         tiled = not on_cpu()
     ins = grad_w.shape[1]
     if tiled:
-        _linear_backward_weight_tiled(grad_y, x, grad_w, scratch, n, chunks)
+        linear_backward_weights([(grad_y, x, grad_w)], scratch, n, chunks)
     elif ins <= 32:
         _linear_backward_weight(grad_y, x, grad_w, scratch, n, chunks, ins)
     else:  # wider inputs in blocks of 32: more unrolling only costs compile time
@@ -233,7 +233,7 @@ def _tile_tasks(grad_w: ti.template(), chunks):
 def _weight_tile(grad_y: ti.template(), x: ti.template(), grad_w: ti.template(), scratch: ti.template(), e,
                  at: ti.math.ivec2, n, chunks, per) -> ti.math.ivec2:
     """Task e of all the layers where it falls in this one: one 4 x 4 tile of the weights summed
-    over one slice of the samples (as _linear_backward_weight_tiled). `at` is (this layer's
+    over one slice of the samples. `at` is (this layer's
     first task, its first place in scratch); returns the next layer's."""
     outs, ins = grad_w.shape[0], grad_w.shape[1]
     tiles_j, tiles_k = (outs + 3) // 4, (ins + 3) // 4
@@ -271,31 +271,6 @@ def _weight_sum(grad_w: ti.template(), scratch: ti.template(), e, at: ti.math.iv
             s += scratch[at[1] + (j * chunks + c) * ins + k]
         grad_w[j, k] = grad_w[j, k] + s
     return ti.math.ivec2(at[0] + outs * ins, at[1] + outs * chunks * ins)
-
-
-@kernel
-def _linear_backward_weight_tiled(grad_y: ti.types.ndarray(), x: ti.types.ndarray(), grad_w: ti.types.ndarray(),
-                                  scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32):
-    outs, ins = grad_w.shape[0], grad_w.shape[1]
-    tiles_j, tiles_k = (outs + 3) // 4, (ins + 3) // 4
-    per = (n + chunks - 1) // chunks
-    for c, bj, bk in ti.ndrange(chunks, tiles_j, tiles_k):
-        acc = ti.Matrix.zero(float, 4, 4)
-        for i in range(c * per, ti.min((c + 1) * per, n)):
-            g = ti.Vector.zero(float, 4)
-            v = ti.Vector.zero(float, 4)
-            for a in ti.static(range(4)):  # past the edge of a layer: a repeated column, never stored
-                g[a] = grad_y[i, ti.min(bj * 4 + a, outs - 1)]
-                v[a] = x[i, ti.min(bk * 4 + a, ins - 1)]
-            for a in ti.static(range(4)):
-                for b in ti.static(range(4)):
-                    acc[a, b] += g[a] * v[b]
-        for a in ti.static(range(4)):
-            for b in ti.static(range(4)):
-                j, k = bj * 4 + a, bk * 4 + b
-                if j < outs and k < ins:
-                    scratch[(j * chunks + c) * ins + k] = acc[a, b]
-    _sum_slices(scratch, grad_w, chunks)
 
 
 @kernel
@@ -354,13 +329,6 @@ def _sum_slices(scratch: ti.template(), grad_w: ti.template(), chunks: ti.i32):
         for c in range(chunks):
             s += scratch[(j * chunks + c) * grad_w.shape[1] + k]
         grad_w[j, k] = grad_w[j, k] + s
-
-
-@kernel
-def transpose(w: ti.types.ndarray(), wt: ti.types.ndarray()):
-    """wt = w^T (the copy of a layer's weights that one of its passes reads)."""
-    for j, k in ti.ndrange(w.shape[0], w.shape[1]):
-        wt[k, j] = w[j, k]
 
 
 def transpose_all(weights: list, transposed: list) -> None:
