@@ -31,13 +31,12 @@ if [ "${1:-}" = quick ]; then
   run 60 small_fused --field small --mlp fused --no-startup --no-ceilings --seconds 5 --depth-repeats 0
   exit 0
 fi
-run 150 small --field small --seconds 10 --save-model /tmp/small.npz --depth-at 5 --depth-dir /tmp/small_depth
+run 120 small --field small --seconds 8 --save-model /tmp/small.npz --depth-at 5 --depth-dir /tmp/small_depth
 cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
 # The same steps through Taichi's own launch path, on the same machine (kernels/launch.py's A/B).
 export DEXNERF_FAST_LAUNCH=0
-run 60 small_taichi_launch --field small --no-startup --no-ceilings --seconds 5 --depth-repeats 0 --eval-every 2.5 \
+run 45 small_taichi_launch --field small --no-startup --no-ceilings --seconds 4 --depth-repeats 0 --eval-every 2 \
   --train-views 0
 unset DEXNERF_FAST_LAUNCH
-run 100 scale_small --field small --scale
-run 60 ngp --field ngp --no-startup --no-ceilings --seconds 6 --depth-repeats 0 --eval-every 2 --train-views 0
+run 90 scale_small --field small --scale
 exit 0
