@@ -5,7 +5,8 @@
 #   .gpudata/scene.npz   python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
 #   .gpudata/base/ (optional) an older tree to time its depth kernel against this one's:
 #                  mkdir -p .gpudata/base && git archive REV benchmarks kernels pipeline | tar -x -C .gpudata/base
-# Usage: bash benchmarks/gpu_call.sh [quick]   (quick: the layer and per-sample networks only)
+# Usage: bash benchmarks/gpu_call.sh [quick|launch]   (quick: the layer and per-sample networks only;
+#   launch: the short launch path against Taichi's, the least of it)
 # Then, back on the CPU: python benchmarks/gpu_depth_grasps.py FILES_AT/small_depth_5s_threshold.npy
 set -u
 OUT=${OUT:-/tmp/gpu_out}
@@ -26,6 +27,14 @@ depth() {  # depth NAME TREE MODEL: depth_render.py of TREE on a saved model, th
   (cd "$2" && PYTHONPATH=/tmp/site:$PWD timeout 90 python3 benchmarks/depth_render.py "$3" --arch cuda 2>&1 \
      | grep -v -i "unroll\|warn\|static(range\|compile time" | tee -a "$LOG")
 }
+if [ "${1:-}" = launch ]; then  # the least that settles the launch path's effect (a short call)
+  run 100 small --field small --seconds 6 --eval-every 2 --train-views 0 --depth-at 5 --depth-dir /tmp/small_depth
+  cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
+  export DEXNERF_FAST_LAUNCH=0
+  run 40 small_taichi_launch --field small --no-startup --no-ceilings --seconds 3 --depth-repeats 0 --eval-every 3 \
+    --train-views 0 --profile-steps 20
+  exit 0
+fi
 if [ "${1:-}" = quick ]; then
   run 90 small --field small --no-startup --no-ceilings --seconds 5
   run 60 small_fused --field small --mlp fused --no-startup --no-ceilings --seconds 5 --depth-repeats 0
