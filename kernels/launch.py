@@ -113,6 +113,8 @@ class FastKernel:
                 if not isinstance(a, _PLAIN):
                     return self._wrapped(*args)
                 key.append((type(a), a))
+            elif kind in (_INT, _UINT) and isinstance(a, float):  # Taichi's type error, not a truncation
+                return self._wrapped(*args)
         key = tuple(key)
         instance = self._instances.get(key)
         if instance is None:

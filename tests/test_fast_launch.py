@@ -69,6 +69,13 @@ def test_arguments_it_does_not_take_go_through_taichi():
         fast(x, y, codes, 8, 3, 1.0)
 
 
+def test_a_float_for_an_integer_is_taichis_error_after_the_first_call_too():
+    fast = launch.kernel(body)
+    run(fast, 1)
+    with pytest.raises(Exception):
+        run(fast, 1, n=4.5)
+
+
 def test_a_new_taichi_runtime_drops_the_compiled_instances():
     fast = launch.kernel(body)
     first = run(fast, 2)
