@@ -475,6 +475,32 @@ def scale_one(args) -> None:
                       "array_MiB": array_bytes(trainer) / 2**20}))
 
 
+def device_times(args) -> None:
+    """The card's own time for a step, apart from the host's launches: Taichi's kernel profiler
+    times every task on the device. Past the warm-up (the occupancy grid settled), 50 steps."""
+    import taichi as ti
+
+    ti.init(arch=getattr(ti, args.arch), offline_cache=True, log_level=ti.ERROR, random_seed=0,
+            device_memory_GB=0.25, kernel_profiler=True)
+    from pipeline.nerf.trainer import Trainer
+
+    d = np.load(args.data)
+    trainer = choose_mlp(Trainer(field_config(args), train_config(args), views(d), d["aabb"]), args)
+    for _ in range(args.warmup + 50):
+        trainer.step(want_loss=False)
+    ti.sync()
+    ti.profiler.clear_kernel_profiler_info()
+    steps, samples = 50, 0
+    for _ in range(steps):
+        samples += trainer.step(want_loss=False)[1]
+    ti.sync()
+    total = ti.profiler.get_kernel_profiler_total_time()
+    print(f"\ndevice time (Taichi's kernel profiler, {steps} steps past the warm-up, {samples / steps / 1e3:.0f} k "
+          f"samples a step): {1000 * total / steps:.2f} ms a step on the card, "
+          f"{samples / total / 1e6:.1f} M samples/s were the host free (occupancy updates included)", flush=True)
+    ti.profiler.print_kernel_profiler_info("count")
+
+
 def scale(args) -> None:
     grid = [(v, 320, 240) for v in (25, 50, 100, 200, 400)] + [(100, w, h) for w, h in ((200, 150), (400, 300),
                                                                                        (800, 600))]
@@ -535,6 +561,8 @@ def main() -> None:
     ap.add_argument("--startup", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--cache", help=argparse.SUPPRESS)
     ap.add_argument("--scale-one", type=int, nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--device-times", action="store_true",
+                    help="only the card's time for a step, kernel by kernel (Taichi's kernel profiler)")
     args = ap.parse_args()
     if args.startup:
         return startup(args)
@@ -542,6 +570,8 @@ def main() -> None:
         return scale_one(args)
     if args.scale:
         return scale(args)
+    if args.device_times:
+        return device_times(args)
     if not args.no_startup:
         measure_startup(args)
 

@@ -30,6 +30,7 @@ depth() {  # depth NAME TREE MODEL: depth_render.py of TREE on a saved model, th
 if [ "${1:-}" = launch ]; then  # the least that settles the launch path's effect (a short call)
   run 100 small --field small --seconds 6 --eval-every 2 --train-views 0 --depth-at 5 --depth-dir /tmp/small_depth
   cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
+  run 45 device_times --field small --device-times
   export DEXNERF_FAST_LAUNCH=0
   run 40 small_taichi_launch --field small --no-startup --no-ceilings --seconds 3 --depth-repeats 0 --eval-every 3 \
     --train-views 0 --profile-steps 20
@@ -47,5 +48,6 @@ export DEXNERF_FAST_LAUNCH=0
 run 45 small_taichi_launch --field small --no-startup --no-ceilings --seconds 4 --depth-repeats 0 --eval-every 2 \
   --train-views 0
 unset DEXNERF_FAST_LAUNCH
+run 45 device_times --field small --device-times
 run 90 scale_small --field small --scale
 exit 0
