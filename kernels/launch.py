@@ -5,18 +5,20 @@ more than most of them run: each call re-derives the kernel's instance from ever
 (type checks, a key tuple, a dictionary lookup), asks the compilation manager for the compiled
 kernel, and sets the arguments through nested closures. On the dev VM that is 45 of the 60 us
 of a one-scalar kernel and 120 of the 180 us of a six-ndarray one (benchmarks/RESULTS.md,
-"launch path"). A step of 2^18 samples on a GPU waits on those launches, not on the card.
+"GPU speed (issue 10, session 12)"). A step of 2^18 samples on an H200 waited on those
+launches, not on the card (session 11, same file).
 
 The short path keeps, per kernel, the compiled kernel of each instance it has launched, keyed
 by what decides the instance here: the template arguments' values and each ndarray's type,
 dtype and rank. It then builds the launch context directly (one pybind call per argument) and
 launches. Anything else (keyword arguments, defaults left out, numpy or torch arrays, ndarrays
-with gradients, template arguments that are not plain values, another Taichi runtime) takes
+with gradients, template arguments that are not plain values, a float for an integer, another
+Taichi runtime) takes
 Taichi's own path, which also compiles, checks and reports errors the first time an instance
 is seen. The path uses Taichi internals checked against 1.7.4 (`Kernel.ensure_compiled`,
-`compiled_kernels`, `make_launch_context`, `Program.compile_kernel`/`launch_kernel`); with a
-Taichi that lacks them, or DEXNERF_FAST_LAUNCH=0 in the environment, every call takes Taichi's
-path. The kernels launched through it must read no Taichi fields (ours take ndarrays only):
+`compiled_kernels`, `make_launch_context`, `Program.compile_kernel`/`launch_kernel`); with
+another Taichi (unless DEXNERF_FAST_LAUNCH=1), one that lacks them, or DEXNERF_FAST_LAUNCH=0 in
+the environment, every call takes Taichi's path. The kernels launched through it must read no Taichi fields (ours take ndarrays only):
 the short path does not materialize fields created since the last ordinary launch.
 """
 
@@ -39,8 +41,13 @@ try:
 except ImportError:  # another Taichi: its own launch path only
     _AVAILABLE = False
 
-ENABLED = _AVAILABLE and os.environ.get("DEXNERF_FAST_LAUNCH", "1") != "0"
-"""Whether kernels take the short path where they can (DEXNERF_FAST_LAUNCH=0: never)."""
+CHECKED_VERSIONS = {(1, 7, 4)}
+"""Taichi versions whose internals the short path was checked against."""
+
+_SETTING = os.environ.get("DEXNERF_FAST_LAUNCH", "")
+ENABLED = _AVAILABLE and (_SETTING == "1" or (_SETTING != "0" and tuple(ti.__version__) in CHECKED_VERSIONS))
+"""Whether kernels take the short path where they can: by default with a checked Taichi;
+DEXNERF_FAST_LAUNCH=0 never, =1 with any Taichi that has the internals."""
 
 _NDARRAY, _TEMPLATE, _INT, _UINT, _FLOAT, _MATRIX = range(6)
 _PLAIN = (int, float, bool, str)
