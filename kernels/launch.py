@@ -13,13 +13,16 @@ by what decides the instance here: the template arguments' values and each ndarr
 dtype and rank. It then builds the launch context directly (one pybind call per argument) and
 launches. Anything else (keyword arguments, defaults left out, numpy or torch arrays, ndarrays
 with gradients, template arguments that are not plain values, a float for an integer, another
-Taichi runtime) takes
-Taichi's own path, which also compiles, checks and reports errors the first time an instance
-is seen. The path uses Taichi internals checked against 1.7.4 (`Kernel.ensure_compiled`,
-`compiled_kernels`, `make_launch_context`, `Program.compile_kernel`/`launch_kernel`); with
-another Taichi (unless DEXNERF_FAST_LAUNCH=1), one that lacks them, or DEXNERF_FAST_LAUNCH=0 in
-the environment, every call takes Taichi's path. The kernels launched through it must read no Taichi fields (ours take ndarrays only):
-the short path does not materialize fields created since the last ordinary launch.
+Taichi runtime) takes Taichi's own path, which also compiles, checks and reports errors the
+first time an instance is seen. The path uses Taichi internals checked against 1.7.4
+(`Kernel.ensure_compiled`, `compiled_kernels`, `make_launch_context`,
+`Program.compile_kernel`/`launch_kernel`); with another Taichi (unless DEXNERF_FAST_LAUNCH=1),
+one that lacks them, or DEXNERF_FAST_LAUNCH=0 in the environment, every call takes Taichi's
+path. The kernels launched through it must read no Taichi fields (ours take ndarrays only): the
+short path does not materialize fields created since the last ordinary launch.
+
+`in_fives` batches several arrays into kernels with five slots each (Taichi kernels take no
+lists of ndarrays), so that one launch serves five layers.
 """
 
 from __future__ import annotations
@@ -55,6 +58,19 @@ _ORDINARY = object()
 """An instance that always takes Taichi's path."""
 
 
+def in_fives(*lists):
+    """(count, arguments) per group of up to five entries of the equally long `lists`: each
+    list's group padded to five with its first entry (slots past `count`, which the kernel
+    leaves alone), the lists' groups one after another."""
+    for first in range(0, len(lists[0]), 5):
+        groups = [list(a[first:first + 5]) for a in lists]
+        count = len(groups[0])
+        padded = []
+        for g in groups:
+            padded += g + [g[0]] * (5 - count)
+        yield count, padded
+
+
 def kernel(fn):
     """ti.kernel(fn), launched through the short path where the call allows it."""
     return FastKernel(ti.kernel(fn))
@@ -69,6 +85,8 @@ class FastKernel:
         self.__wrapped__ = wrapped
         self._kinds = None
         self._annotations = None
+        self._short = False
+        """Whether every argument is of a kind the short path sets."""
         self._instances: dict = {}
         self._runtime = None
         self.short_launches = 0
@@ -103,8 +121,9 @@ class FastKernel:
         if self._kinds is None:
             self._kinds = self._argument_kinds()
             self._annotations = [a.annotation for a in self._primal.arguments]
+            self._short = None not in self._kinds
         kinds = self._kinds
-        if len(args) != len(kinds) or None in kinds:
+        if not self._short or len(args) != len(kinds):
             return self._wrapped(*args)
         runtime = _impl.get_runtime()
         if runtime is not self._runtime:  # a new ti.init: the compiled kernels went with the old one

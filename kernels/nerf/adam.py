@@ -12,7 +12,7 @@ the rest are never read and are skipped.
 
 import taichi as ti
 
-from kernels.launch import kernel
+from kernels.launch import in_fives, kernel
 
 
 def adam_step(param, grad, m, v, lr: float, beta1: float, beta2: float, eps: float, step: int, l2: float,
@@ -31,13 +31,8 @@ def adam_matrices(params: list, grads: list, ms: list, vs: list, lr: float, beta
     launch a step instead of one each (a step is bound by its launches on a GPU)."""
     c1 = 1.0 - beta1 ** step
     c2 = 1.0 - beta2 ** step
-    for first in range(0, len(params), 5):
-        groups = [list(a[first:first + 5]) for a in (params, grads, ms, vs)]
-        count = len(groups[0])
-        flat = []
-        for g in groups:  # unused slots repeat the first array and are never touched
-            flat += g + [g[0]] * (5 - count)
-        _adam_five(*flat, lr, beta1, beta2, eps, c1, c2, l2, count)
+    for count, arrays in in_fives(params, grads, ms, vs):
+        _adam_five(*arrays, lr, beta1, beta2, eps, c1, c2, l2, count)
 
 
 @ti.func

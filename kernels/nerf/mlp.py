@@ -14,7 +14,7 @@ weight are the classic trap of a handwritten MLP backward).
 
 import taichi as ti
 
-from kernels.launch import kernel
+from kernels.launch import in_fives, kernel
 from kernels.nerf.device import on_cpu
 
 
@@ -170,12 +170,8 @@ def linear_backward_weights(layers: list, scratch, n: int, chunks: int) -> None:
     """linear_backward_weight (tiled) for several layers, (grad_y, x, grad_w) each, five a
     launch: the same sums in one kernel of two tasks instead of one kernel a layer. scratch
     holds at least the sum over the layers of outs * chunks * ins values."""
-    for first in range(0, len(layers), 5):
-        group = list(layers[first:first + 5])
-        count = len(group)
-        group += [group[0]] * (5 - count)  # unused slots repeat the first layer and are never touched
-        _weight_grads_five(*(g[0] for g in group), *(g[1] for g in group), *(g[2] for g in group), scratch, n,
-                           chunks, count)
+    for count, arrays in in_fives(*zip(*layers)):
+        _weight_grads_five(*arrays, scratch, n, chunks, count)
 
 
 @kernel
@@ -334,11 +330,8 @@ def _sum_slices(scratch: ti.template(), grad_w: ti.template(), chunks: ti.i32):
 def transpose_all(weights: list, transposed: list) -> None:
     """transposed[i] = weights[i]^T for every layer, five layers a launch: the copies a GPU's
     forward reads, refreshed before every forward, take one launch instead of one a layer."""
-    for first in range(0, len(weights), 5):
-        w, t = list(weights[first:first + 5]), list(transposed[first:first + 5])
-        count = len(w)
-        pad = 5 - count  # unused slots repeat the first layer and are never touched
-        _transpose_five(*(w + [w[0]] * pad), *(t + [t[0]] * pad), count)
+    for count, arrays in in_fives(weights, transposed):
+        _transpose_five(*arrays, count)
 
 
 @kernel

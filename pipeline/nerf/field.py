@@ -161,8 +161,12 @@ class NerfField:
         """The matrices the forward reads: W^T of the current weights (input-major), or W."""
         if not self.major:
             return self.params
-        mlp.transpose_all([self.params[n] for n in names], [self.transposed[n] for n in names])
+        self._refresh_transposed(names)
         return self.transposed
+
+    def _refresh_transposed(self, names) -> None:
+        """self.transposed[name] = W^T of the current weights, all `names` in one launch."""
+        mlp.transpose_all([self.params[n] for n in names], [self.transposed[n] for n in names])
 
     def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
                  density_clamp: float = 15.0) -> None:
@@ -174,9 +178,8 @@ class NerfField:
                                       p["color_w3"], self.g_raw3, self.g_h2, self.g_h1, self.g_geo, self.g_dh,
                                       self.g_enc, n, density_clamp, self.enc.shape[1], self.cfg.hidden)
         else:
-            if not self.major:  # the input gradients read W^T (the CPU's layout): all five in one launch
-                names = PARAM_NAMES[1:]
-                mlp.transpose_all([self.params[k] for k in names], [self.transposed[k] for k in names])
+            if not self.major:  # the input gradients read W^T (the CPU's layout)
+                self._refresh_transposed(PARAM_NAMES[1:])
             act.color_backward(self.rgb, grad_rgb, self.g_raw3, n)
             self._input_grad(self.g_raw3, "color_w3", self.g_h2, n, gate=self.c_hidden2)
             self._input_grad(self.g_h2, "color_w2", self.g_h1, n, gate=self.c_hidden1)

@@ -92,6 +92,11 @@ class Trainer:
         self.grads = {name: self.env_grad if name == "env" else self.field.grads[name] for name in self.params}
         self.moments = {k: (_nd(np.zeros(p.shape, np.float32)), _nd(np.zeros(p.shape, np.float32)))
                         for k, p in self.params.items()}
+        # The networks' weights (with weight decay) take one Adam launch together: their
+        # parameters, gradients and moments as adam.adam_matrices takes them.
+        weights = [k for k in self.params if k not in ("table", "env")]
+        self._weight_arrays = ([self.params[k] for k in weights], [self.grads[k] for k in weights],
+                               [self.moments[k][0] for k in weights], [self.moments[k][1] for k in weights])
         self.train = train
         # 8-bit images (the codes k/255, as PNGs give) stay on the device as bytes: a quarter of
         # the memory of floats, which counts for large captures.
@@ -189,12 +194,9 @@ class Trainer:
         if self.alpha is None:
             envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
-        # The table skips entries no sample touched; the networks' weights (with weight decay)
-        # take one launch together; the environment has no decay.
-        weights = [name for name in self.params if name not in ("table", "env")]
-        adam.adam_matrices([self.params[k] for k in weights], [self.grads[k] for k in weights],
-                           [self.moments[k][0] for k in weights], [self.moments[k][1] for k in weights], lr, 0.9,
-                           0.99, 1e-15, it, cfg.l2)
+        # The networks' weights in one launch; the table skips entries no sample touched; the
+        # environment has no decay.
+        adam.adam_matrices(*self._weight_arrays, lr, 0.9, 0.99, 1e-15, it, cfg.l2)
         for name in ("table", "env"):
             if name in self.params:
                 m, v = self.moments[name]
