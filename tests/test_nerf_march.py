@@ -39,7 +39,8 @@ def march(origins, dirs, occ, step, jitter, capacity, max_per_ray=1000, ordered=
         m.march_write(o, d, lo, hi, occ, step, jit, starts, counts, points, sdirs, delta, ts, r)
         assert np.array_equal(starts.to_numpy(), np.concatenate([[0], np.cumsum(counts.to_numpy())[:-1]]))
     else:
-        n = m.march_samples(o, d, lo, hi, occ, step, jit, total, starts, counts, points, sdirs, delta, ts, r,
+        offsets = nd(np.zeros((r, m.SEGMENTS), np.int32))
+        n = m.march_samples(o, d, lo, hi, occ, step, jit, total, starts, counts, offsets, points, sdirs, delta, ts, r,
                             max_per_ray, capacity)
     return n, starts.to_numpy(), counts.to_numpy(), points.to_numpy(), ts.to_numpy()
 
@@ -155,3 +156,20 @@ def test_eight_bit_images_stay_on_the_device_as_bytes():
     assert eight_bit.images.dtype == ti.u8 and np.array_equal(eight_bit.images.to_numpy(), codes)
     floats = Trainer(field, cfg, Views(rng.uniform(size=(2, 6, 8, 3)).astype(np.float32), c2w, intr), box)
     assert floats.images.dtype == ti.f32
+
+
+@pytest.mark.parametrize("ordered", [False, True])
+def test_a_ray_keeps_its_first_max_per_ray_steps(ordered):
+    """The cap on a ray's samples keeps the steps nearest the camera, whatever the pieces the GPU's
+    march cuts the ray into."""
+    occ = np.ones((2, 2, 2), np.uint8)
+    r = 6
+    origins = np.column_stack([np.full(r, -0.5), np.linspace(0.1, 0.9, r), np.full(r, 0.5)])
+    dirs = np.tile([1.0, 0.0, 0.0], (r, 1))
+    for cap in (37, 100, 250):
+        n, starts, counts, _, ts = march(origins, dirs, occ, 0.01, np.full(r, 0.5), capacity=5000, max_per_ray=cap,
+                                         ordered=ordered)
+        assert np.array_equal(counts, np.full(r, min(cap, 100)))
+        for k in range(r):
+            assert np.allclose(ts[starts[k]:starts[k] + counts[k]], 0.5 + (0.5 + np.arange(min(cap, 100))) * 0.01,
+                               atol=1e-5)

@@ -1,7 +1,7 @@
 """Ray marching through the scene box with an occupancy grid: fixed steps (jittered per ray),
 samples only where the grid is occupied, empty cells jumped over. Two ways to pack the rays'
-samples: on a GPU one kernel in which each ray counts its samples, reserves their places with
-one atomic add and writes them (march_samples); on a CPU in ray order, by count, a serial scan
+samples: on a GPU one kernel in which each ray, marched in pieces by a thread each, counts its
+samples, reserves their places with one atomic add and writes them (march_samples); on a CPU in ray order, by count, a serial scan
 and a write (march_count, exclusive_scan, march_write). The atomic packing trained the CPU's
 default scene to 0.2-0.4 dB less held-out PSNR in four runs out of four, the ordered one not (see
 benchmarks/RESULTS.md): the cause is not understood, so the CPU keeps the order.
@@ -125,9 +125,17 @@ def march_write(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: 
 def write_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_max, s, end, points: ti.template(),
                   sample_dirs: ti.template(), delta: ti.template(), ts: ti.template()):
     """Samples s .. end - 1 of a ray: its occupied steps from t0, in order."""
-    i = 0
+    write_steps(occupancy, o, d, t0, t_end, 0, 1 << 30, step, box_min, box_max, s, end, points, sample_dirs, delta,
+                ts)
+
+
+@ti.func
+def write_steps(occupancy: ti.template(), o, d, t0, t_end, a, b, step, box_min, box_max, s, end,
+                points: ti.template(), sample_dirs: ti.template(), delta: ti.template(), ts: ti.template()):
+    """Samples s .. end - 1: the occupied steps a <= i < b of a ray (those before t_end), in order."""
+    i = a
     extent = box_max - box_min
-    while t0 + i * step < t_end and s < end:
+    while i < b and t0 + i * step < t_end and s < end:
         hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
         if hit != 0:
             t = t0 + i * step
@@ -141,25 +149,71 @@ def write_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_
         i = nxt
 
 
+SEGMENTS = 16
+"""Pieces each ray's march is cut into on a GPU (march_samples): one thread a piece."""
+
+
+@ti.func
+def segment_steps(t0, t_end, step, g: ti.i32, segments: ti.i32) -> ti.math.ivec2:
+    """Steps [a, b) of piece g of a ray's march from t0 to t_end: equal pieces of its steps, the
+    last one open-ended (the march stops at t_end; a rounded step count cannot lose the last)."""
+    k = ti.i32(ti.max(ti.ceil((t_end - t0) / step), 0.0))
+    length = ti.max((k + segments - 1) // segments, 1)
+    b = (g + 1) * length
+    if g == segments - 1:
+        b = 1 << 30
+    return ti.math.ivec2(g * length, b)
+
+
+@ti.func
+def count_steps(occupancy: ti.template(), o, d, t0, t_end, a, b, step, box_min, box_max):
+    """The occupied steps a <= i < b of a ray (those before t_end), empty cells jumped over."""
+    n = 0
+    i = a
+    while i < b and t0 + i * step < t_end:
+        hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
+        n += hit
+        i = nxt
+    return n
+
+
 @kernel
 def march_samples(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
                   box_max: ti.math.vec3, occupancy: ti.types.ndarray(), step: ti.f32, jitter: ti.types.ndarray(),
                   total: ti.types.ndarray(), starts: ti.types.ndarray(), counts: ti.types.ndarray(),
-                  points: ti.types.ndarray(), sample_dirs: ti.types.ndarray(), delta: ti.types.ndarray(),
-                  ts: ti.types.ndarray(), n_rays: ti.i32, max_per_ray: ti.i32, capacity: ti.i32) -> ti.i32:
-    """Each ray marches twice, jumping over empty cells (next_step): to count its samples, then,
-    after reserving that many places in the packed arrays with one atomic add on `total` (a
-    one-element counter), to write them. The
-    rays' ranges come out in whatever order the threads reach the counter; a ray that does not
-    fit in `capacity` is cut short. Returns the number of samples written."""
-    total[0] = 0  # a top-level statement: runs before the loop (Taichi runs a kernel's parts in order)
-    for r in range(n_rays):
+                  offsets: ti.types.ndarray(), points: ti.types.ndarray(), sample_dirs: ti.types.ndarray(),
+                  delta: ti.types.ndarray(), ts: ti.types.ndarray(), n_rays: ti.i32, max_per_ray: ti.i32,
+                  capacity: ti.i32) -> ti.i32:
+    """Each ray's march in SEGMENTS pieces, one thread a piece (one thread a ray left a GPU with
+    a few thousand threads, each waiting on hundreds of dependent occupancy loads): every piece
+    counts its samples into offsets (n_rays, SEGMENTS); each ray turns its pieces' counts into
+    offsets and reserves its places in the packed arrays with one atomic add on `total` (a
+    one-element counter); every piece writes its samples. A ray's samples are contiguous and in
+    order; the rays' ranges come out in whatever order the threads reach the counter. A ray gets
+    at most max_per_ray samples, and one that does not fit in `capacity` is cut short. Returns
+    the number of samples written."""
+    total[0] = 0  # top-level parts run in order: this, then each loop after the one before
+    for r, g in ti.ndrange(n_rays, SEGMENTS):
         o, d, t0, t_end = ray_span(origins, dirs, jitter, r, step, box_min, box_max)
-        n = count_samples(occupancy, o, d, t0, t_end, step, box_min, box_max, max_per_ray)
+        ab = segment_steps(t0, t_end, step, g, SEGMENTS)
+        offsets[r, g] = count_steps(occupancy, o, d, t0, t_end, ab[0], ab[1], step, box_min, box_max)
+    for r in range(n_rays):
+        n = 0
+        for g in range(SEGMENTS):
+            c = ti.min(offsets[r, g], max_per_ray - n)
+            offsets[r, g] = n
+            n += c
         s = ti.atomic_add(total[0], n)
-        n = ti.max(0, ti.min(n, capacity - s))
         starts[r] = ti.min(s, capacity)
-        counts[r] = n
-        write_samples(occupancy, o, d, t0, t_end, step, box_min, box_max, s, s + n, points, sample_dirs, delta,
-                      ts)
+        counts[r] = ti.max(0, ti.min(n, capacity - s))
+    for r, g in ti.ndrange(n_rays, SEGMENTS):
+        o, d, t0, t_end = ray_span(origins, dirs, jitter, r, step, box_min, box_max)
+        ab = segment_steps(t0, t_end, step, g, SEGMENTS)
+        end = counts[r]
+        if g + 1 < SEGMENTS:  # the next piece's place: its count was marched by another loop,
+            # compiled apart, so a step within rounding of a cell face may count differently
+            end = ti.min(end, offsets[r, g + 1])
+        s = starts[r]
+        write_steps(occupancy, o, d, t0, t_end, ab[0], ab[1], step, box_min, box_max, s + offsets[r, g], s + end,
+                    points, sample_dirs, delta, ts)
     return ti.min(total[0], capacity)

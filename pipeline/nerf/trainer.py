@@ -148,6 +148,7 @@ class Trainer:
         self.jitter = _nd(np.zeros(r, np.float32))
         self.counts = ti.ndarray(ti.i32, shape=(r,))
         self.starts = ti.ndarray(ti.i32, shape=(r,))
+        self.segment_offsets = ti.ndarray(ti.i32, shape=(r, march.SEGMENTS))
         self.bg = _nd(np.zeros((r, 3), np.float32))
         self.out_rgb = _nd(np.zeros((r, 3), np.float32))
         self.out_depth = _nd(np.zeros(r, np.float32))
@@ -241,7 +242,7 @@ class Trainer:
             return n
         return march.march_samples(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy,
                                    self.cfg.step_size, self.jitter, self.sample_total, self.starts, self.counts,
-                                   self.points, self.sdirs, self.delta, self.ts, n_rays, self.max_per_ray,
+                                   self.segment_offsets, self.points, self.sdirs, self.delta, self.ts, n_rays, self.max_per_ray,
                                    self.capacity)
 
     def update_occupancy(self, warm: bool = False) -> None:
