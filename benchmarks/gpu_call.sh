@@ -43,6 +43,13 @@ if [ "${1:-}" = quick ]; then
 fi
 run 120 small --field small --seconds 8 --save-model /tmp/small.npz --depth-at 5 --depth-dir /tmp/small_depth
 cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
+# The older tree's steps on the same machine, where one is carried (the A/B of this tree's change).
+if [ -d .gpudata/base ]; then
+  echo "=== base: gpu.py of .gpudata/base ($(date +%T))" | tee -a "$LOG"
+  (cd .gpudata/base && PYTHONPATH=/tmp/site:$PWD timeout 60 python3 benchmarks/gpu.py ../scene.npz --field small \
+     --no-startup --no-ceilings --seconds 4 --depth-repeats 0 --eval-every 2 --train-views 0 2>&1 \
+     | grep -v -i "unroll\|^\s*$\|warn\|static(range\|compile time" | tee -a "$LOG")
+fi
 # The same steps through Taichi's own launch path, on the same machine (kernels/launch.py's A/B).
 export DEXNERF_FAST_LAUNCH=0
 run 45 small_taichi_launch --field small --no-startup --no-ceilings --seconds 4 --depth-repeats 0 --eval-every 2 \
