@@ -282,6 +282,7 @@ KERNEL_CATEGORY = {
     "hashgrid._encode_forward": "encoding forward", "hashgrid._encode_backward": "encoding backward",
     "hashgrid._encode_backward_per_level": "encoding backward",
     "render.composite_train": "render forward and backward",
+    "render.composite_train_pieces": "render forward and backward",
     "render.distortion_backward": "render forward and backward",
     "envmap.env_forward": "render forward and backward", "envmap.env_backward": "render forward and backward",
     "rays.composite_target": "render forward and backward",

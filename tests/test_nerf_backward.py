@@ -190,14 +190,30 @@ def test_activations_backward():
     assert rel_error(g3.to_numpy(), finite_difference(loss_color, raw.copy())) < TOL
 
 
+def composite_train(pieces: bool):
+    """render.composite_train, or the GPU's composite_train_pieces with its scratch."""
+    from kernels.nerf import render
+
+    if not pieces:
+        return render.composite_train
+
+    def run(sigma, rgb, delta, starts, counts, bg, target, g_sigma, g_rgb, g_bg, ray_loss, r, t_stop):
+        scratch = zeros((r, render.PIECES + 2, 4))
+        render.composite_train_pieces(sigma, rgb, delta, starts, counts, bg, target, g_sigma, g_rgb, g_bg, ray_loss,
+                                      scratch, r, t_stop)
+    return run
+
+
+@pytest.mark.parametrize("pieces", [False, True])
 @pytest.mark.parametrize("t_stop", [0.0, 1e-3])
-def test_volume_rendering_backward(t_stop):
-    """The training's fused rendering: its loss (the mean squared error of the pixels it renders,
-    which must match composite_forward's pixels) and that loss's gradients."""
+def test_volume_rendering_backward(t_stop, pieces):
+    """The training's fused rendering (a thread a ray, or a thread a piece of a ray): its loss
+    (the mean squared error of the pixels it renders, which must match composite_forward's
+    pixels) and that loss's gradients."""
     from kernels.nerf import render
 
     rng = np.random.default_rng(3)
-    counts = np.array([5, 0, 7, 3], np.int32)
+    counts = np.array([5, 0, 7, 3, 19], np.int32)  # fewer samples than pieces, and more
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
     s, r = int(counts.sum()), len(counts)
     sigma = rng.uniform(0.5, 40.0, s) * (4.0 if t_stop else 1.0)  # dense enough to stop some rays early
@@ -211,8 +227,8 @@ def test_volume_rendering_backward(t_stop):
     fixed = dict(delta=nd(delta), t=nd(t), starts=nd(starts), counts=nd(counts), target=nd(target))
 
     def run(sig, col, b):
-        render.composite_train(nd(sig), nd(col), fixed["delta"], fixed["starts"], fixed["counts"], nd(b),
-                               fixed["target"], g_sigma, g_rgb, g_bg, ray_loss, r, t_stop)
+        composite_train(pieces)(nd(sig), nd(col), fixed["delta"], fixed["starts"], fixed["counts"], nd(b),
+                                fixed["target"], g_sigma, g_rgb, g_bg, ray_loss, r, t_stop)
         return float(ray_loss.to_numpy().sum())
 
     loss = run(sigma, rgb, bg)
@@ -225,6 +241,29 @@ def test_volume_rendering_backward(t_stop):
     assert rel_error(gb, finite_difference(lambda v: run(sigma, rgb, v), bg.copy())) < TOL
     if t_stop:
         assert (gs == 0).any()  # some samples lie past the stopping point
+
+
+@pytest.mark.parametrize("t_stop", [0.0, 3e-3, 0.1])
+def test_pieces_of_rays_render_as_whole_rays(t_stop):
+    """The GPU's rendering in pieces gives the serial kernel's loss and gradients on many rays
+    of every length, stopping in every piece."""
+    rng = np.random.default_rng(11)
+    counts = rng.integers(0, 60, 200).astype(np.int32)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    s, r = int(counts.sum()), len(counts)
+    sigma = rng.uniform(0.0, 30.0, s) * rng.uniform(0.0, 3.0, s).round()  # empty stretches too
+    arrays = [nd(sigma), nd(rng.uniform(size=(s, 3))), nd(rng.uniform(0.01, 0.1, s)), nd(starts), nd(counts),
+              nd(rng.uniform(size=(r, 3))), nd(rng.uniform(size=(r, 3)))]
+    results = []
+    for pieces in (False, True):
+        out = [nd(np.full(shape, np.nan)) for shape in [(s,), (s, 3), (r, 3), (r,)]]
+        composite_train(pieces)(*arrays, *out, r, t_stop)
+        results.append([o.to_numpy() for o in out])
+    for serial, pieces in zip(*results):
+        assert np.isfinite(pieces).all()
+        assert np.allclose(pieces, serial, rtol=1e-9, atol=1e-12)
+    if t_stop:
+        assert (results[1][0] == 0).mean() > 0.05  # many samples past a ray's stopping point
 
 
 @pytest.mark.parametrize("t_stop", [0.0, 1e-3])

@@ -173,3 +173,32 @@ def test_a_ray_keeps_its_first_max_per_ray_steps(ordered):
         for k in range(r):
             assert np.allclose(ts[starts[k]:starts[k] + counts[k]], 0.5 + (0.5 + np.arange(min(cap, 100))) * 0.01,
                                atol=1e-5)
+
+
+def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch):
+    """The trainer's GPU path for marching and rendering (march_samples in pieces, an atomic
+    counter; composite_train_pieces), run on the CPU, gives the CPU path's samples and losses."""
+    import pipeline.nerf.trainer as trainer_module
+    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+
+    rng = np.random.default_rng(4)
+    n = 3
+    c2w = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
+    c2w[:, :3, 3] = rng.uniform(-0.2, 0.2, (n, 3))
+    c2w[:, 2, 3] += 3.0  # cameras 3 units back, looking down -z (OpenGL axes) at the box
+    intr = np.tile(np.float32([16.0, 16.0, 8.0, 6.0]), (n, 1))
+    images = rng.uniform(size=(n, 12, 16, 3)).astype(np.float32)
+    box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    cfg = TrainConfig(target_samples=4096, max_rays=256, step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
+                      occupancy_warmup=4)
+    field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
+    runs = {}
+    for gpu in (False, True):
+        monkeypatch.setattr(trainer_module, "on_cpu", lambda gpu=gpu: not gpu)
+        t = Trainer(field, cfg, Views(images, c2w, intr), box)
+        runs[gpu] = [t.step() for _ in range(8)]
+    cpu, gpu = np.array(runs[False]), np.array(runs[True])
+    assert cpu[0, 1] > 1000 and np.array_equal(cpu[:, 1], gpu[:, 1])  # the same samples every step
+    assert gpu[0, 0] == pytest.approx(cpu[0, 0], rel=1e-6)
+    assert np.allclose(gpu[:, 0], cpu[:, 0], rtol=1e-3)

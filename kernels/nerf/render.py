@@ -86,6 +86,104 @@ def composite_train(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: t
             grad_bg[r, ch] = trans * g[ch]
 
 
+PIECES = 8
+"""Pieces each ray's samples are cut into by composite_train_pieces: one thread a piece."""
+
+
+@ti.func
+def piece_range(start, count, p):
+    """Samples [a, b) of piece p of a ray's count samples from start: equal pieces."""
+    length = (count + PIECES - 1) // PIECES
+    a = start + ti.min(p * length, count)
+    return a, start + ti.min((p + 1) * length, count)
+
+
+@kernel
+def composite_train_pieces(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: ti.types.ndarray(),
+                           ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), bg: ti.types.ndarray(),
+                           target: ti.types.ndarray(), grad_sigma: ti.types.ndarray(),
+                           grad_rgb: ti.types.ndarray(), grad_bg: ti.types.ndarray(), ray_loss: ti.types.ndarray(),
+                           pieces: ti.types.ndarray(), n_rays: ti.i32, t_stop: ti.f32):
+    """composite_train's sums and gradients with each ray cut into PIECES pieces, one thread a
+    piece (one thread a ray left a GPU with a few thousand threads, each waiting on its ray's
+    loads one sample after another). pieces (n_rays, PIECES + 2, 4) is scratch:
+    1. each piece's transmittance and colour as if its ray began there;
+    2. each ray in turn: its pieces' transmittance and colour before them (the piece where the
+       transmittance falls below t_stop marched again sample by sample, to find where the ray
+       stops), the pixel, the loss and its gradient g;
+    3. each piece's gradients, from the transmittance and colour before it.
+    The same stopping rule as composite_train: a sample gets weight while T >= t_stop."""
+    scale = 1.0 / (3.0 * n_rays)
+    for r, p in ti.ndrange(n_rays, PIECES):
+        a, b = piece_range(ray_start[r], ray_count[r], p)
+        trans = 1.0
+        c = ti.math.vec3(0.0)
+        for s in range(a, b):
+            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+            c += trans * alpha * ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
+            trans *= 1.0 - alpha
+        pieces[r, p, 0] = trans
+        for ch in ti.static(range(3)):
+            pieces[r, p, ch + 1] = c[ch]
+    for r in range(n_rays):
+        start, count = ray_start[r], ray_count[r]
+        trans = 1.0
+        c = ti.math.vec3(0.0)
+        stop = count  # the first sample (counted from start) past the stopping point
+        for p in range(PIECES):
+            a, b = piece_range(start, count, p)
+            t_piece = pieces[r, p, 0]
+            c_piece = ti.math.vec3(pieces[r, p, 1], pieces[r, p, 2], pieces[r, p, 3])
+            pieces[r, p, 0] = trans
+            for ch in ti.static(range(3)):
+                pieces[r, p, ch + 1] = c[ch]
+            if stop == count and a < b:
+                if trans * t_piece >= t_stop:
+                    c += trans * c_piece
+                    trans *= t_piece
+                else:  # the ray stops in this piece, or the next piece finds it stopped at once
+                    for s in range(a, b):
+                        if trans < t_stop:
+                            stop = s - start
+                            break
+                        alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+                        c += trans * alpha * ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
+                        trans *= 1.0 - alpha
+        b = ti.math.vec3(bg[r, 0], bg[r, 1], bg[r, 2])
+        final = c + trans * b
+        diff = final - ti.math.vec3(target[r, 0], target[r, 1], target[r, 2])
+        ray_loss[r] = diff.dot(diff) * scale
+        g = 2.0 * scale * diff
+        for ch in ti.static(range(3)):
+            grad_bg[r, ch] = trans * g[ch]
+            pieces[r, PIECES, ch] = final[ch]
+            pieces[r, PIECES + 1, ch] = g[ch]
+        pieces[r, PIECES, 3] = ti.cast(stop, ti.f32)
+    for r, p in ti.ndrange(n_rays, PIECES):
+        start = ray_start[r]
+        a, b = piece_range(start, ray_count[r], p)
+        stop = start + ti.cast(pieces[r, PIECES, 3], ti.i32)
+        final = ti.math.vec3(pieces[r, PIECES, 0], pieces[r, PIECES, 1], pieces[r, PIECES, 2])
+        g = ti.math.vec3(pieces[r, PIECES + 1, 0], pieces[r, PIECES + 1, 1], pieces[r, PIECES + 1, 2])
+        trans = pieces[r, p, 0]
+        acc = ti.math.vec3(pieces[r, p, 1], pieces[r, p, 2], pieces[r, p, 3])
+        for s in range(a, b):
+            if s >= stop:
+                grad_sigma[s] = 0.0
+                for ch in ti.static(range(3)):
+                    grad_rgb[s, ch] = 0.0
+                continue
+            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+            w = trans * alpha
+            col = ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
+            acc += w * col
+            after = trans * (1.0 - alpha)
+            for ch in ti.static(range(3)):
+                grad_rgb[s, ch] = w * g[ch]
+            grad_sigma[s] = delta[s] * g.dot(after * col - (final - acc))
+            trans = after
+
+
 @kernel
 def distortion_backward(sigma: ti.types.ndarray(), delta: ti.types.ndarray(), t: ti.types.ndarray(),
                         ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), grad_sigma: ti.types.ndarray(),

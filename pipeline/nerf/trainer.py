@@ -155,6 +155,7 @@ class Trainer:
         self.out_opacity = _nd(np.zeros(r, np.float32))
         self.ray_loss = _nd(np.zeros(r, np.float32))
         self.g_bg = _nd(np.zeros((r, 3), np.float32))
+        self.ray_pieces = _nd(np.zeros((r, render.PIECES + 2, 4), np.float32))
 
     # -- training ---------------------------------------------------------------------------
 
@@ -180,8 +181,13 @@ class Trainer:
             envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
         else:
             rays.composite_target(self.alpha, self.order, first, self.bg, self.target, cfg.seed, it, n_rays)
-        render.composite_train(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.target, self.g_sigma,
-                               self.g_rgb, self.g_bg, self.ray_loss, n_rays, cfg.t_stop)
+        if on_cpu():  # a thread a ray; a GPU wants more threads than a step has rays
+            render.composite_train(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.target,
+                                   self.g_sigma, self.g_rgb, self.g_bg, self.ray_loss, n_rays, cfg.t_stop)
+        else:
+            render.composite_train_pieces(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.target,
+                                          self.g_sigma, self.g_rgb, self.g_bg, self.ray_loss, self.ray_pieces, n_rays,
+                                          cfg.t_stop)
         loss = math.nan
         if want_loss:
             loss = float(self.ray_loss.to_numpy()[:n_rays].sum(dtype=np.float64))
