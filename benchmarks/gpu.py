@@ -368,12 +368,13 @@ def profile(trainer, steps: int, fc, ceil: dict) -> dict:
     trainer.field.backward = in_phase(field_backward, "backward")
     trainer.update_occupancy = in_phase(update, "occupancy")
     occ_samples = [0]
-    cell_points = occupancy.cell_points
+    choose_cells = occupancy.choose_cells
 
     def counting(*a, **k):  # the cells an occupancy update samples
-        occ_samples[0] += a[2]
-        return cell_points(*a, **k)
-    occupancy.cell_points = counting
+        count = choose_cells(*a, **k)
+        occ_samples[0] += count
+        return count
+    occupancy.choose_cells = counting
     ti.sync()
     t = time.perf_counter()
     samples = rays = 0

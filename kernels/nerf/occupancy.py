@@ -2,14 +2,16 @@
 the bitfield the marcher reads. Cells (gx, gy, gz) cover the scene box, each axis with its own
 count so that cells stay near-cubic in a flat box (a table top is 4x wider than it is tall).
 
-A refresh (Instant-NGP's): every cell's estimate decays, then a chosen list of cells (all of them
-early on; later a random share plus every occupied cell) is sampled at one random point each,
-and each estimate becomes max(decayed estimate, sampled density).
+A refresh (Instant-NGP's): every cell's estimate decays, then chosen cells (all of them early on;
+later a random share plus every occupied cell) are sampled at one random point each, and each
+estimate becomes max(decayed estimate, sampled density). The cells are chosen and their points
+drawn on the device (choose_cells), chunk by chunk of the grid.
 """
 
 import taichi as ti
 
 from kernels.launch import kernel
+from kernels.nerf.rays import hash_uniform
 
 
 @ti.func
@@ -19,16 +21,30 @@ def cell_coords(c: ti.i32, gy: ti.i32, gz: ti.i32) -> ti.math.ivec3:
 
 
 @kernel
-def cell_points(cells: ti.types.ndarray(), offsets: ti.types.ndarray(), count: ti.i32, density: ti.types.ndarray(),
-                points: ti.types.ndarray()):
-    """points[i] = box-normalised position of cell cells[i] (flat index) at its random offset
-    (in [0, 1)^3)."""
-    gx, gy, gz = density.shape[0], density.shape[1], density.shape[2]
-    for i in range(count):
-        c = cell_coords(cells[i], gy, gz)
-        points[i, 0] = (c[0] + offsets[i, 0]) / gx
-        points[i, 1] = (c[1] + offsets[i, 1]) / gy
-        points[i, 2] = (c[2] + offsets[i, 2]) / gz
+def choose_cells(occupancy: ti.types.ndarray(), first: ti.i32, chunk: ti.i32, every_cell: ti.i32, uniform: ti.f32,
+                 seed: ti.u32, update: ti.u32, counter: ti.types.ndarray(), cells: ti.types.ndarray(),
+                 points: ti.types.ndarray()) -> ti.i32:
+    """The cells of flat indices first .. first + chunk - 1 that a refresh samples: all of them
+    (`every_cell`), else every occupied one and each other with probability `uniform`. Each
+    chosen cell's flat index goes to cells[k] and a random box-normalised point in it to
+    points[k], k counted by an atomic add on counter[0] (a one-element array); returns how many.
+    The draws are hashes of (seed, update, cell): nothing is uploaded, and a cell's point is the
+    same on every device."""
+    gx, gy, gz = occupancy.shape[0], occupancy.shape[1], occupancy.shape[2]
+    counter[0] = 0  # a top-level statement: runs before the loop
+    for i in range(chunk):
+        c = first + i
+        if c < gx * gy * gz:
+            at = cell_coords(c, gy, gz)
+            cu = ti.u32(c)
+            if every_cell != 0 or occupancy[at[0], at[1], at[2]] != 0 or \
+                    hash_uniform(seed ^ ti.u32(0x68E31DA4), update, cu) < uniform:
+                k = ti.atomic_add(counter[0], 1)
+                cells[k] = c
+                points[k, 0] = (at[0] + hash_uniform(seed ^ ti.u32(0xB5297A4D), update, cu)) / gx
+                points[k, 1] = (at[1] + hash_uniform(seed ^ ti.u32(0x1B56C4E9), update, cu)) / gy
+                points[k, 2] = (at[2] + hash_uniform(seed ^ ti.u32(0x7FEB352D), update, cu)) / gz
+    return counter[0]
 
 
 @kernel

@@ -44,7 +44,7 @@ class TrainConfig:
     occupancy_warmup: int = 256
     occupancy_decay: float = 0.95
     occupancy_uniform: float = 0.125
-    """Share of all cells sampled at random in a refresh after warm-up, besides every occupied cell."""
+    """Chance of each empty cell being sampled in a refresh after warm-up (every occupied cell is)."""
     occupancy_threshold: float = 5.0
     """A cell is occupied when its density exceeds this (per world unit); keep it below m."""
     env_height: int = 16
@@ -118,7 +118,7 @@ class Trainer:
         self.occupancy = ti.ndarray(ti.u8, shape=dims)
         self.occupancy.fill(1)
         self.cell_list = ti.ndarray(ti.i32, shape=(self.capacity,))
-        self.cell_offsets = _nd(np.zeros((self.capacity, 3), np.float32))
+        self._occupancy_updates = 0
         self.occupied_fraction = 1.0
         self.max_per_ray = int(math.ceil(np.linalg.norm(self.box[1] - self.box[0]) / cfg.step_size)) + 1
         self.n_rays = min(cfg.max_rays, 1024)
@@ -257,21 +257,15 @@ class Trainer:
         plus every occupied one."""
         cfg = self.cfg
         cells = int(np.prod(self.density_grid.shape))
-        if warm:
-            chosen = np.arange(cells)
-        else:
-            occupied = np.flatnonzero(self.occupancy.to_numpy())
-            chosen = np.concatenate([self.rng.integers(0, cells, int(cells * cfg.occupancy_uniform)), occupied])
+        self._occupancy_updates += 1
         occupancy.decay(self.density_grid, cfg.occupancy_decay)
-        chunk = self.capacity
-        for first in range(0, len(chosen), chunk):
-            part = chosen[first:first + chunk].astype(np.int32)
-            count = len(part)
-            self.cell_list.from_numpy(np.pad(part, (0, chunk - count)))
-            self.cell_offsets.from_numpy(self.rng.random((chunk, 3), np.float32))
-            occupancy.cell_points(self.cell_list, self.cell_offsets, count, self.density_grid, self.points)
-            sigma = self.field.sigma_only(self.points, count)
-            occupancy.splat_max(self.density_grid, self.cell_list, sigma, count)
+        chunk = self.capacity  # cells chosen from a chunk of the grid fit the sample buffers
+        for first in range(0, cells, chunk):
+            count = occupancy.choose_cells(self.occupancy, first, chunk, int(warm), cfg.occupancy_uniform, cfg.seed,
+                                           self._occupancy_updates, self.sample_total, self.cell_list, self.points)
+            if count:
+                sigma = self.field.sigma_only(self.points, count)
+                occupancy.splat_max(self.density_grid, self.cell_list, sigma, count)
         if warm:
             return
         # As Instant-NGP: early on, when no density has grown yet, the mean keeps the grid from
