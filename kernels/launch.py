@@ -31,6 +31,10 @@ import os
 
 import taichi as ti
 
+from kernels import source_positions
+
+source_positions.install()  # every Taichi kernel of ours comes through this module
+
 try:
     from taichi.lang import impl as _impl
     from taichi.lang._ndarray import Ndarray as _Ndarray
