@@ -29,7 +29,7 @@ def make_kernel(bad: bool = False):
             for k in ti.static(range(6)):
                 s += twice(a[i]) * k
             if ti.static(bad):
-                s += undefined_name  # noqa: F821
+                s += a[i, i]  # two indices into a 1-D array
             a[i] = twice(s)
     return work
 
@@ -81,7 +81,7 @@ def test_a_compile_error_reads_as_before():
     plain = error_text()
     assert source_positions.install()
     memo = error_text()
-    assert "undefined_name" in plain and "^" in plain
+    assert "a[i, i]" in plain and "^" in plain
     assert memo == plain
 
 
