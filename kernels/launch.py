@@ -31,9 +31,9 @@ import os
 
 import taichi as ti
 
-from kernels import source_positions
+from kernels import taichi_frontend
 
-source_positions.install()  # every Taichi kernel of ours comes through this module
+taichi_frontend.install()  # every Taichi kernel of ours comes through this module
 
 try:
     from taichi.lang import impl as _impl
