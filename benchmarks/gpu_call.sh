@@ -50,11 +50,10 @@ if [ -d .gpudata/base ]; then
      --no-startup --no-ceilings --seconds 4 --depth-repeats 0 --eval-every 2 --train-views 0 2>&1 \
      | grep -v -i "unroll\|^\s*$\|warn\|static(range\|compile time" | tee -a "$LOG")
 fi
+run 45 device_times --field small --device-times
+run 90 scale_small --field small --scale
 # The same steps through Taichi's own launch path, on the same machine (kernels/launch.py's A/B).
 export DEXNERF_FAST_LAUNCH=0
 run 45 small_taichi_launch --field small --no-startup --no-ceilings --seconds 4 --depth-repeats 0 --eval-every 2 \
   --train-views 0
-unset DEXNERF_FAST_LAUNCH
-run 45 device_times --field small --device-times
-run 90 scale_small --field small --scale
 exit 0
