@@ -6,7 +6,7 @@
 #   .gpudata/base/ (optional) an older tree to time its depth kernel against this one's:
 #                  mkdir -p .gpudata/base && git archive REV benchmarks kernels pipeline | tar -x -C .gpudata/base
 # Usage: bash benchmarks/gpu_call.sh [quick|launch]   (quick: the layer and per-sample networks only;
-#   launch: the short launch path against Taichi's, the least of it)
+#   launch: the least call that times this tree, the older one and Taichi's launch path)
 # Then, back on the CPU: python benchmarks/gpu_depth_grasps.py FILES_AT/small_depth_5s_threshold.npy
 set -u
 OUT=${OUT:-/tmp/gpu_out}
@@ -27,9 +27,17 @@ depth() {  # depth NAME TREE MODEL: depth_render.py of TREE on a saved model, th
   (cd "$2" && PYTHONPATH=/tmp/site:$PWD timeout 90 python3 benchmarks/depth_render.py "$3" --arch cuda 2>&1 \
      | grep -v -i "unroll\|warn\|static(range\|compile time" | tee -a "$LOG")
 }
-if [ "${1:-}" = launch ]; then  # the least that settles the launch path's effect (a short call)
+base() {  # base SECONDS: the carried older tree's training steps (the A/B of this tree's change)
+  [ -d .gpudata/base ] || return 0
+  echo "=== base: gpu.py of .gpudata/base ($(date +%T))" | tee -a "$LOG"
+  (cd .gpudata/base && PYTHONPATH=/tmp/site:$PWD timeout 60 python3 benchmarks/gpu.py ../scene.npz --field small \
+     --no-startup --no-ceilings --seconds "$1" --depth-repeats 0 --eval-every 2 --train-views 0 2>&1 \
+     | grep -v -i "unroll\|^\s*$\|warn\|static(range\|compile time" | tee -a "$LOG")
+}
+if [ "${1:-}" = launch ]; then  # the least that settles this tree's changes (a short call, ~170 s)
   run 100 small --field small --seconds 6 --eval-every 2 --train-views 0 --depth-at 5 --depth-dir /tmp/small_depth
   cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
+  base 3
   run 45 device_times --field small --device-times
   export DEXNERF_FAST_LAUNCH=0
   run 40 small_taichi_launch --field small --no-startup --no-ceilings --seconds 3 --depth-repeats 0 --eval-every 3 \
@@ -43,13 +51,7 @@ if [ "${1:-}" = quick ]; then
 fi
 run 120 small --field small --seconds 8 --save-model /tmp/small.npz --depth-at 5 --depth-dir /tmp/small_depth
 cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
-# The older tree's steps on the same machine, where one is carried (the A/B of this tree's change).
-if [ -d .gpudata/base ]; then
-  echo "=== base: gpu.py of .gpudata/base ($(date +%T))" | tee -a "$LOG"
-  (cd .gpudata/base && PYTHONPATH=/tmp/site:$PWD timeout 60 python3 benchmarks/gpu.py ../scene.npz --field small \
-     --no-startup --no-ceilings --seconds 4 --depth-repeats 0 --eval-every 2 --train-views 0 2>&1 \
-     | grep -v -i "unroll\|^\s*$\|warn\|static(range\|compile time" | tee -a "$LOG")
-fi
+base 4
 run 45 device_times --field small --device-times
 run 90 scale_small --field small --scale
 # The same steps through Taichi's own launch path, on the same machine (kernels/launch.py's A/B).
