@@ -5,7 +5,8 @@
 #   .gpudata/scene.npz   python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
 #   .gpudata/base/ (optional) an older tree to time its depth kernel against this one's:
 #                  mkdir -p .gpudata/base && git archive REV benchmarks kernels pipeline | tar -x -C .gpudata/base
-# Usage: bash benchmarks/gpu_call.sh [quick|launch]   (quick: the layer and per-sample networks only;
+# Usage: bash benchmarks/gpu_call.sh [quick|least|launch]   (quick: the layer and per-sample networks only;
+#   least: this tree's step, start-up and depth after 5 s, the older tree's step, in about 90 s;
 #   launch: the least call that times this tree, the older one and Taichi's launch path)
 # Then, back on the CPU: python benchmarks/gpu_depth_grasps.py FILES_AT/small_depth_5s_threshold.npy
 set -u
@@ -34,6 +35,13 @@ base() {  # base SECONDS: the carried older tree's training steps (the A/B of th
      --no-startup --no-ceilings --seconds "$1" --depth-repeats 0 --eval-every 2 --train-views 0 2>&1 \
      | grep -v -i "unroll\|^\s*$\|warn\|static(range\|compile time" | tee -a "$LOG")
 }
+if [ "${1:-}" = least ]; then  # with little device time left: the step, start-up and 5-s depth (~60 s)
+  run 75 small --field small --seconds 5 --eval-every 5 --train-views 0 --no-ceilings --depth-at 5 \
+    --depth-dir /tmp/small_depth
+  cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
+  base 2
+  exit 0
+fi
 if [ "${1:-}" = launch ]; then  # the least that settles this tree's changes (a short call, ~170 s)
   run 100 small --field small --seconds 6 --eval-every 2 --train-views 0 --depth-at 5 --depth-dir /tmp/small_depth
   cp /tmp/small_depth/depth_5s_threshold.npy "$OUT/small_depth_5s_threshold.npy" 2>/dev/null
