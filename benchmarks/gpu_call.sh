@@ -3,11 +3,11 @@
 # root there; $OUT is where the tool collects files). Needs, carried with the call:
 #   .whl/          bash ../shared/tools/device-wheels.sh
 #   .gpudata/scene.npz   python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
-#   .gpudata/base/ (optional) an older tree to time its depth kernel against this one's:
+#   .gpudata/base/ (optional) an older tree to time its training steps and depth against this one's:
 #                  mkdir -p .gpudata/base && git archive REV benchmarks kernels pipeline | tar -x -C .gpudata/base
 # Usage: bash benchmarks/gpu_call.sh [quick|least|launch]   (quick: the layer and per-sample networks only;
 #   least: this tree's step, start-up and depth after 5 s, the older tree's step, in about 90 s;
-#   launch: the least call that times this tree, the older one and Taichi's launch path)
+#   launch: this tree, the older one, the card's own times and Taichi's launch path, about 170 s)
 # Then, back on the CPU: python benchmarks/gpu_depth_grasps.py FILES_AT/small_depth_5s_threshold.npy
 set -u
 OUT=${OUT:-/tmp/gpu_out}
