@@ -69,21 +69,36 @@ def composite_train(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: t
         acc = ti.math.vec3(0.0)
         for s in range(start, end):
             if trans < t_stop:
-                grad_sigma[s] = 0.0
-                for ch in ti.static(range(3)):
-                    grad_rgb[s, ch] = 0.0
+                zero_gradients(s, grad_sigma, grad_rgb)
                 continue
-            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
-            w = trans * alpha
-            col = ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
-            acc += w * col
-            after = trans * (1.0 - alpha)
-            for ch in ti.static(range(3)):
-                grad_rgb[s, ch] = w * g[ch]
-            grad_sigma[s] = delta[s] * g.dot(after * col - (final - acc))
-            trans = after
+            trans, acc = sample_gradients(s, trans, acc, final, g, sigma, rgb, delta, grad_sigma, grad_rgb)
         for ch in ti.static(range(3)):
             grad_bg[r, ch] = trans * g[ch]
+
+
+@ti.func
+def zero_gradients(s, grad_sigma: ti.template(), grad_rgb: ti.template()):
+    """Sample s lies past its ray's stopping point: no gradient."""
+    grad_sigma[s] = 0.0
+    for ch in ti.static(range(3)):
+        grad_rgb[s, ch] = 0.0
+
+
+@ti.func
+def sample_gradients(s, trans, acc, final, g, sigma: ti.template(), rgb: ti.template(), delta: ti.template(),
+                     grad_sigma: ti.template(), grad_rgb: ti.template()):
+    """Sample s's gradients (the module's formulas) given the transmittance before it and the
+    colour `acc` gathered before it, the pixel `final` and the loss's gradient g with respect to
+    it; returns the transmittance and gathered colour after it."""
+    alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+    w = trans * alpha
+    col = ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
+    acc += w * col
+    after = trans * (1.0 - alpha)
+    for ch in ti.static(range(3)):
+        grad_rgb[s, ch] = w * g[ch]
+    grad_sigma[s] = delta[s] * g.dot(after * col - (final - acc))
+    return after, acc
 
 
 PIECES = 8
@@ -169,19 +184,9 @@ def composite_train_pieces(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), d
         acc = ti.math.vec3(pieces[r, p, 1], pieces[r, p, 2], pieces[r, p, 3])
         for s in range(a, b):
             if s >= stop:
-                grad_sigma[s] = 0.0
-                for ch in ti.static(range(3)):
-                    grad_rgb[s, ch] = 0.0
+                zero_gradients(s, grad_sigma, grad_rgb)
                 continue
-            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
-            w = trans * alpha
-            col = ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
-            acc += w * col
-            after = trans * (1.0 - alpha)
-            for ch in ti.static(range(3)):
-                grad_rgb[s, ch] = w * g[ch]
-            grad_sigma[s] = delta[s] * g.dot(after * col - (final - acc))
-            trans = after
+            trans, acc = sample_gradients(s, trans, acc, final, g, sigma, rgb, delta, grad_sigma, grad_rgb)
 
 
 @kernel

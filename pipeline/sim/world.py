@@ -95,7 +95,7 @@ def robot_base_pose(config: SimConfig) -> np.ndarray:
 def load_scene(gt: Path, decompose_into: Path) -> tuple[list[SceneObject], float]:
     """The objects of gt/scene.json and the table's friction. Objects without a `collision`
     file (scenes from before it was written) are decomposed into `decompose_into`."""
-    from pipeline.sim.hulls import convex_hulls, write_hulls
+    from pipeline.sim.hulls import write_convex_hulls
 
     path = Path(gt) / "scene.json"
     if not path.is_file():
@@ -118,7 +118,7 @@ def load_scene(gt: Path, decompose_into: Path) -> tuple[list[SceneObject], float
             raise UserError(f"execute: {path}: objects[{k}] ({r.get('name')}) has mass {mass}; it must be positive")
         hulls = Path(gt) / r["collision"] if r.get("collision") else None
         if hulls is None or not hulls.is_file():
-            hulls = write_hulls(Path(decompose_into) / f"{r['name']}.obj", convex_hulls(mesh))
+            hulls = write_convex_hulls(Path(decompose_into) / f"{r['name']}.obj", mesh)
         objects.append(SceneObject(r["name"], mesh, hulls, pose, mass, float(r.get("friction", 0.6)),
                                    r.get("material", {}).get("kind", "dielectric") == "dielectric"))
     return objects, float(doc.get("table", {}).get("friction", TABLE_FRICTION))
@@ -202,14 +202,14 @@ def write_scene(gt: Path, objects: list[tuple[str, trimesh.Trimesh, np.ndarray, 
     """A ground-truth folder (scene.json, meshes/, collision/) in the scene stage's format, for
     objects given as (name, mesh in its own frame, pose (4, 4) object-to-world, mass in kg):
     a world for trials without rendering a scene (tests, benchmarks, a user's own objects)."""
-    from pipeline.sim.hulls import convex_hulls, write_hulls
+    from pipeline.sim.hulls import write_convex_hulls
 
     gt = Path(gt)
     (gt / "meshes").mkdir(parents=True, exist_ok=True)
     records = []
     for k, (name, mesh, pose, mass) in enumerate(objects):
         mesh.export(gt / "meshes" / f"{name}.obj")
-        write_hulls(gt / "collision" / f"{name}.obj", convex_hulls(mesh))
+        write_convex_hulls(gt / "collision" / f"{name}.obj", mesh)
         records.append({"id": k + 1, "name": name, "mesh": f"meshes/{name}.obj", "collision": f"collision/{name}.obj",
                         "pose": np.asarray(pose, np.float64).tolist(), "mass": float(mass), "friction": friction,
                         "material": {"kind": "dielectric", "ior": 1.45}})

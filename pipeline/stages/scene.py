@@ -279,7 +279,7 @@ def _build_objects(ctx, p: Params, rng):
     collision shapes, also those of the drop) is written to gt/collision/."""
     from pipeline.scenes import objects as O, placement
     from pipeline.scenes.renderer import PlacedObject
-    from pipeline.sim.hulls import convex_hulls, write_hulls
+    from pipeline.sim.hulls import write_convex_hulls
 
     hull_dir = ctx.out / "gt" / "collision"
 
@@ -304,7 +304,7 @@ def _build_objects(ctx, p: Params, rng):
     masses = [spec.mass or float(abs(m.volume)) * mat.density for spec, m, mat in zip(p.objects, meshes, materials)]
     hull_files = [hull_dir / f"{n}.obj" for n in names]
     for mesh, f in ctx.track(list(zip(meshes, hull_files)), "convex decomposition", total=len(meshes)):
-        write_hulls(f, convex_hulls(mesh))
+        write_convex_hulls(f, mesh)
     poses = placement.drop(meshes, masses, rng, p.layout, [s.upright for s in p.objects],
                            frictions=[m.friction for m in materials], collision_files=hull_files)
     return [PlacedObject(n, m, pose, mat, mass) for n, m, pose, mat, mass in zip(names, meshes, poses, materials, masses)]
