@@ -1,10 +1,11 @@
 """Ray marching through the scene box with an occupancy grid: fixed steps (jittered per ray),
 samples only where the grid is occupied, empty cells jumped over. Two ways to pack the rays'
 samples: on a GPU one kernel in which each ray, marched in pieces by a thread each, counts its
-samples, reserves their places with one atomic add and writes them (march_samples); on a CPU in ray order, by count, a serial scan
-and a write (march_count, exclusive_scan, march_write). The atomic packing trained the CPU's
-default scene to 0.2-0.4 dB less held-out PSNR in four runs out of four, the ordered one not (see
-benchmarks/RESULTS.md): the cause is not understood, so the CPU keeps the order.
+samples, reserves their places with one atomic add and writes them (march_samples); on a CPU in
+ray order, by count, a serial scan and a write (march_count, exclusive_scan, march_write). The
+atomic packing trained the CPU's default scene to 0.2-0.4 dB less held-out PSNR in four runs out
+of four, the ordered one not (see benchmarks/RESULTS.md): the cause is not understood, so the CPU
+keeps the order.
 
 Box: [box_min, box_max] in world units; samples carry box-normalised positions in [0, 1]^3 (the
 field's input), the world-space step `delta` and distance `t`. occupancy (gx, gy, gz) uint8 over
@@ -72,15 +73,21 @@ def ray_span(origins: ti.template(), dirs: ti.template(), jitter: ti.template(),
 
 
 @ti.func
-def count_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_max, max_per_ray):
-    """The occupied steps of a ray from t0 to t_end, at most max_per_ray."""
+def count_steps(occupancy: ti.template(), o, d, t0, t_end, a, b, step, box_min, box_max):
+    """The occupied steps a <= i < b of a ray (those before t_end), empty cells jumped over."""
     n = 0
-    i = 0
-    while t0 + i * step < t_end and n < max_per_ray:
+    i = a
+    while i < b and t0 + i * step < t_end:
         hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
         n += hit
         i = nxt
     return n
+
+
+@ti.func
+def count_samples(occupancy: ti.template(), o, d, t0, t_end, step, box_min, box_max, max_per_ray):
+    """The occupied steps of a ray from t0 to t_end, at most max_per_ray."""
+    return ti.min(count_steps(occupancy, o, d, t0, t_end, 0, 1 << 30, step, box_min, box_max), max_per_ray)
 
 
 @kernel
@@ -163,18 +170,6 @@ def segment_steps(t0, t_end, step, g: ti.i32, segments: ti.i32) -> ti.math.ivec2
     if g == segments - 1:
         b = 1 << 30
     return ti.math.ivec2(g * length, b)
-
-
-@ti.func
-def count_steps(occupancy: ti.template(), o, d, t0, t_end, a, b, step, box_min, box_max):
-    """The occupied steps a <= i < b of a ray (those before t_end), empty cells jumped over."""
-    n = 0
-    i = a
-    while i < b and t0 + i * step < t_end:
-        hit, nxt = next_step(occupancy, o, d, t0, i, step, box_min, box_max)
-        n += hit
-        i = nxt
-    return n
 
 
 @kernel

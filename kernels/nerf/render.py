@@ -57,14 +57,8 @@ def composite_train(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: t
         for s in range(start, end):
             if trans < t_stop:
                 break
-            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
-            final += trans * alpha * ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
-            trans *= 1.0 - alpha
-        b = ti.math.vec3(bg[r, 0], bg[r, 1], bg[r, 2])
-        final += trans * b
-        diff = final - ti.math.vec3(target[r, 0], target[r, 1], target[r, 2])
-        ray_loss[r] = diff.dot(diff) * scale
-        g = 2.0 * scale * diff
+            trans, final = accumulate(s, trans, final, sigma, rgb, delta)
+        final, g = pixel_loss(r, final, trans, bg, target, scale, ray_loss, grad_bg)
         trans = 1.0
         acc = ti.math.vec3(0.0)
         for s in range(start, end):
@@ -72,8 +66,30 @@ def composite_train(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), delta: t
                 zero_gradients(s, grad_sigma, grad_rgb)
                 continue
             trans, acc = sample_gradients(s, trans, acc, final, g, sigma, rgb, delta, grad_sigma, grad_rgb)
-        for ch in ti.static(range(3)):
-            grad_bg[r, ch] = trans * g[ch]
+
+
+@ti.func
+def accumulate(s, trans, c, sigma: ti.template(), rgb: ti.template(), delta: ti.template()):
+    """Sample s composited under the transmittance `trans` onto the colour `c` gathered before
+    it; returns the transmittance and colour after it."""
+    alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+    c += trans * alpha * ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
+    return trans * (1.0 - alpha), c
+
+
+@ti.func
+def pixel_loss(r, c, trans, bg: ti.template(), target: ti.template(), scale, ray_loss: ti.template(),
+               grad_bg: ti.template()):
+    """Ray r's pixel (its samples' colour c, the background behind what transmittance is left),
+    its share of the loss into ray_loss[r] and the background's gradient into grad_bg[r];
+    returns the pixel and the loss's gradient with respect to it."""
+    final = c + trans * ti.math.vec3(bg[r, 0], bg[r, 1], bg[r, 2])
+    diff = final - ti.math.vec3(target[r, 0], target[r, 1], target[r, 2])
+    ray_loss[r] = diff.dot(diff) * scale
+    g = 2.0 * scale * diff
+    for ch in ti.static(range(3)):
+        grad_bg[r, ch] = trans * g[ch]
+    return final, g
 
 
 @ti.func
@@ -134,9 +150,7 @@ def composite_train_pieces(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), d
         trans = 1.0
         c = ti.math.vec3(0.0)
         for s in range(a, b):
-            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
-            c += trans * alpha * ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
-            trans *= 1.0 - alpha
+            trans, c = accumulate(s, trans, c, sigma, rgb, delta)
         pieces[r, p, 0] = trans
         for ch in ti.static(range(3)):
             pieces[r, p, ch + 1] = c[ch]
@@ -161,16 +175,9 @@ def composite_train_pieces(sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), d
                         if trans < t_stop:
                             stop = s - start
                             break
-                        alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
-                        c += trans * alpha * ti.math.vec3(rgb[s, 0], rgb[s, 1], rgb[s, 2])
-                        trans *= 1.0 - alpha
-        b = ti.math.vec3(bg[r, 0], bg[r, 1], bg[r, 2])
-        final = c + trans * b
-        diff = final - ti.math.vec3(target[r, 0], target[r, 1], target[r, 2])
-        ray_loss[r] = diff.dot(diff) * scale
-        g = 2.0 * scale * diff
+                        trans, c = accumulate(s, trans, c, sigma, rgb, delta)
+        final, g = pixel_loss(r, c, trans, bg, target, scale, ray_loss, grad_bg)
         for ch in ti.static(range(3)):
-            grad_bg[r, ch] = trans * g[ch]
             pieces[r, PIECES, ch] = final[ch]
             pieces[r, PIECES + 1, ch] = g[ch]
         pieces[r, PIECES, 3] = ti.cast(stop, ti.f32)

@@ -248,8 +248,8 @@ class Trainer:
             return n
         return march.march_samples(self.origins, self.dirs, self.box_min, self.box_max, self.occupancy,
                                    self.cfg.step_size, self.jitter, self.sample_total, self.starts, self.counts,
-                                   self.segment_offsets, self.points, self.sdirs, self.delta, self.ts, n_rays, self.max_per_ray,
-                                   self.capacity)
+                                   self.segment_offsets, self.points, self.sdirs, self.delta, self.ts, n_rays,
+                                   self.max_per_ray, self.capacity)
 
     def update_occupancy(self, warm: bool = False) -> None:
         """Refresh the density estimates from the field and the bitfield: while `warm`, every
