@@ -43,3 +43,12 @@ def test_off_keeps_nothing(counted, tmp_path, monkeypatch):
     for k in range(2):
         hulls.write_convex_hulls(tmp_path / f"{k}.obj", mesh)
     assert len(counted) == 2 and not (tmp_path / "cache").exists()
+
+
+def test_a_cache_that_cannot_be_written_is_passed_over_without_leftovers(counted, tmp_path, monkeypatch):
+    def refuse(*_):
+        raise OSError("read-only cache")
+    monkeypatch.setattr(hulls.os, "replace", refuse)
+    out = hulls.write_convex_hulls(tmp_path / "box.obj", trimesh.creation.box((0.05, 0.05, 0.05)))
+    assert b"o hull0" in out.read_bytes()
+    assert not list((tmp_path / "cache" / "hulls").iterdir())  # no half-written entry left behind

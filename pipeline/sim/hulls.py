@@ -6,8 +6,8 @@ CoACD keeps a tumbler's 2 mm wall within about 1 mm of the mesh, where pybullet'
 (resolution 1e5) thickened it to about 8 mm and blocked the cavity less well; that decides whether
 a finger fits inside a glass.
 
-A decomposition takes seconds to tens of seconds an object (the default clutter's four: about
-45 s on 2 cores), and a scene re-rendered with other cameras decomposes the same meshes again, so
+A decomposition takes seconds to tens of seconds an object (the default clutter's four: 35-45 s
+on 2 cores), and a scene re-rendered with other cameras decomposes the same meshes again, so
 write_convex_hulls keeps each result in a cache folder by the mesh's content, the settings and
 CoACD's version: DEXNERF_CACHE_DIR, else ~/.cache/dexnerf (hulls/ within it); DEXNERF_CACHE_DIR=off
 keeps none.
@@ -78,11 +78,14 @@ def write_convex_hulls(path: Path, mesh: trimesh.Trimesh, threshold: float = THR
         return path
     write_hulls(path, convex_hulls(mesh, threshold, seed))
     if cached is not None:
+        part = None
         try:
             folder.mkdir(parents=True, exist_ok=True)
             with tempfile.NamedTemporaryFile(dir=folder, suffix=".part", delete=False) as tmp:
+                part = Path(tmp.name)
                 tmp.write(path.read_bytes())
-            os.replace(tmp.name, cached)  # whole or not at all, should two runs write at once
+            os.replace(part, cached)  # whole or not at all, should two runs write at once
         except OSError:
-            pass
+            if part is not None:
+                part.unlink(missing_ok=True)
     return path
