@@ -3,8 +3,11 @@
 # root there; $OUT is where the tool collects files). Needs, carried with the call:
 #   .whl/          bash ../shared/tools/device-wheels.sh
 #   .gpudata/scene.npz   python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
-#   .gpudata/base/ (optional) an older tree to time its training steps and depth against this one's:
-#                  mkdir -p .gpudata/base && git archive REV benchmarks kernels pipeline | tar -x -C .gpudata/base
+#   .gpudata/base*/ (optional) older trees to time their training steps against this one's, each
+#                  the files gpu.py needs of a revision (about 200 KiB):
+#                  mkdir -p .gpudata/baseREV && git archive REV benchmarks/gpu.py benchmarks/depth_render.py \
+#                    kernels/__init__.py kernels/launch.py kernels/taichi_frontend.py kernels/nerf \
+#                    pipeline/__init__.py pipeline/cameras.py pipeline/errors.py pipeline/nerf | tar -x -C .gpudata/baseREV
 # Usage: bash benchmarks/gpu_call.sh [quick|least|launch]   (quick: the layer and per-sample networks only;
 #   least: this tree's step, start-up and depth after 5 s, the older tree's step, in about 90 s;
 #   launch: this tree, the older one, the card's own times and Taichi's launch path, about 170 s)
@@ -28,12 +31,14 @@ depth() {  # depth NAME TREE MODEL: depth_render.py of TREE on a saved model, th
   (cd "$2" && PYTHONPATH=/tmp/site:$PWD timeout 90 python3 benchmarks/depth_render.py "$3" --arch cuda 2>&1 \
      | grep -v -i "unroll\|warn\|static(range\|compile time" | tee -a "$LOG")
 }
-base() {  # base SECONDS: the carried older tree's training steps (the A/B of this tree's change)
-  [ -d .gpudata/base ] || return 0
-  echo "=== base: gpu.py of .gpudata/base ($(date +%T))" | tee -a "$LOG"
-  (cd .gpudata/base && PYTHONPATH=/tmp/site:$PWD timeout 60 python3 benchmarks/gpu.py ../scene.npz --field small \
-     --no-startup --no-ceilings --seconds "$1" --depth-repeats 0 --eval-every 2 --train-views 0 2>&1 \
-     | grep -v -i "unroll\|^\s*$\|warn\|static(range\|compile time" | tee -a "$LOG")
+base() {  # base SECONDS: each carried older tree's training steps (the A/B of this tree's changes)
+  for tree in .gpudata/base*/; do
+    [ -d "$tree" ] || continue
+    echo "=== base: gpu.py of $tree ($(date +%T))" | tee -a "$LOG"
+    (cd "$tree" && PYTHONPATH=/tmp/site:$PWD timeout 60 python3 benchmarks/gpu.py ../scene.npz --field small \
+       --no-startup --no-ceilings --seconds "$1" --depth-repeats 0 --eval-every 2 --train-views 0 2>&1 \
+       | grep -v -i "unroll\|^\s*$\|warn\|static(range\|compile time" | tee -a "$LOG")
+  done
 }
 if [ "${1:-}" = least ]; then  # with little device time left: the step, start-up and 5-s depth (~60 s)
   run 75 small --field small --seconds 5 --eval-every 5 --train-views 0 --no-ceilings --depth-at 5 \

@@ -137,15 +137,16 @@ def test_two_layer_mlp_backward(k, m, j, tiled, major, rows, monkeypatch):
     assert rel_error(gw2.to_numpy(), finite_difference(lambda v: loss(x, w1, v), w2.copy())) < TOL
 
 
-@pytest.mark.parametrize("count", [5, 7])
-def test_weight_gradients_of_several_layers_in_one_launch(count):
+@pytest.mark.parametrize("count,n,chunks", [(5, 37, 5), (7, 37, 5), (5, 139, 70), (5, 2047, 1024)])
+def test_weight_gradients_of_several_layers_in_one_launch(count, n, chunks):
     """mlp.linear_backward_weights (the GPU's five layers a launch) adds each layer's
     grad_y^T x to its gradient, as linear_backward_weight does alone: layers with partial tiles
-    (3, 17, 18 wide), more slices than samples in a slice, seven layers in two launches."""
+    (3, 17, 18 wide), more slices than samples in a slice, seven layers in two launches, the
+    slices summed in parts of one (5 slices), of three with a partial last part (70) and of 32
+    (the GPU's 1024), every slice holding samples."""
     from kernels.nerf import mlp
 
     rng = np.random.default_rng(4)
-    n, chunks = 37, 5
     shapes = [(3, 32), (17, 18), (16, 4), (8, 5), (32, 16), (1, 9), (4, 4)][:count]
     layers, want = [], []
     for outs, ins in shapes:

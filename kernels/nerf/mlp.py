@@ -22,6 +22,12 @@ TILE_ROWS = {False: 4, True: 4}
 """Samples per register tile of the blocked layers, by layout (CPU: output-major; GPU: input-major)."""
 
 
+SUM_PARTS = 32
+"""Parts the GPU's weight gradient sums its slices' partials in: each weight's 1024 partials
+summed by one thread are 1024 loads one after another on a few thousand threads, too few to hide
+their latency; 32 threads a weight each sum 32, then one sums the 32."""
+
+
 def input_major() -> bool:
     """The layout for the device Taichi runs on: input-major unless it is a CPU."""
     return not on_cpu()
@@ -182,7 +188,8 @@ def _weight_grads_five(gy0: ti.types.ndarray(), gy1: ti.types.ndarray(), gy2: ti
                        gw2: ti.types.ndarray(), gw3: ti.types.ndarray(), gw4: ti.types.ndarray(),
                        scratch: ti.types.ndarray(), n: ti.i32, chunks: ti.i32, count: ti.template()):
     """The first `count` layers: one loop over every layer's (slice, 4 x 4 tile) tasks, each
-    layer's partials in its own part of scratch, then one loop over every layer's weights."""
+    layer's partials in its own part of scratch; one over (part, weight), each part's slices
+    summed; one over every layer's weights, its parts summed."""
     per = (n + chunks - 1) // chunks
     tasks = _tile_tasks(gw0, chunks)
     weights = gw0.shape[0] * gw0.shape[1]
@@ -208,16 +215,28 @@ def _weight_grads_five(gy0: ti.types.ndarray(), gy1: ti.types.ndarray(), gy2: ti
             at = _weight_tile(gy3, x3, gw3, scratch, e, at, n, chunks, per)
         if ti.static(count > 4):
             at = _weight_tile(gy4, x4, gw4, scratch, e, at, n, chunks, per)
-    for e in range(weights):
-        at = _weight_sum(gw0, scratch, e, ti.math.ivec2(0, 0), chunks)
+    group = (chunks + SUM_PARTS - 1) // SUM_PARTS  # slices a part sums
+    parts = (chunks + group - 1) // group
+    for p, e in ti.ndrange(parts, weights):  # neighbouring tasks: neighbouring weights, one part
+        at = _part_sum(gw0, scratch, e, ti.math.ivec2(0, 0), p, chunks, group)
         if ti.static(count > 1):
-            at = _weight_sum(gw1, scratch, e, at, chunks)
+            at = _part_sum(gw1, scratch, e, at, p, chunks, group)
         if ti.static(count > 2):
-            at = _weight_sum(gw2, scratch, e, at, chunks)
+            at = _part_sum(gw2, scratch, e, at, p, chunks, group)
         if ti.static(count > 3):
-            at = _weight_sum(gw3, scratch, e, at, chunks)
+            at = _part_sum(gw3, scratch, e, at, p, chunks, group)
         if ti.static(count > 4):
-            at = _weight_sum(gw4, scratch, e, at, chunks)
+            at = _part_sum(gw4, scratch, e, at, p, chunks, group)
+    for e in range(weights):
+        at = _weight_sum(gw0, scratch, e, ti.math.ivec2(0, 0), chunks, group)
+        if ti.static(count > 1):
+            at = _weight_sum(gw1, scratch, e, at, chunks, group)
+        if ti.static(count > 2):
+            at = _weight_sum(gw2, scratch, e, at, chunks, group)
+        if ti.static(count > 3):
+            at = _weight_sum(gw3, scratch, e, at, chunks, group)
+        if ti.static(count > 4):
+            at = _weight_sum(gw4, scratch, e, at, chunks, group)
 
 
 @ti.func
@@ -256,15 +275,31 @@ def _weight_tile(grad_y: ti.template(), x: ti.template(), grad_w: ti.template(),
 
 
 @ti.func
-def _weight_sum(grad_w: ti.template(), scratch: ti.template(), e, at: ti.math.ivec2, chunks) -> ti.math.ivec2:
-    """grad_w += the sum of its slices' partials, for weight e of all the layers where it falls
-    in this one; `at` as in _weight_tile, counting weights."""
+def _part_sum(grad_w: ti.template(), scratch: ti.template(), e, at: ti.math.ivec2, p, chunks, group) -> ti.math.ivec2:
+    """For weight e of all the layers where it falls in this one: the partials of slices
+    p * group to (p + 1) * group summed into the first of them; `at` as in _weight_tile,
+    counting weights."""
+    outs, ins = grad_w.shape[0], grad_w.shape[1]
+    if at[0] <= e < at[0] + outs * ins:
+        j, k = (e - at[0]) // ins, (e - at[0]) % ins
+        first = p * group
+        s = 0.0
+        for c in range(first, ti.min(first + group, chunks)):
+            s += scratch[at[1] + (j * chunks + c) * ins + k]
+        scratch[at[1] + (j * chunks + first) * ins + k] = s
+    return ti.math.ivec2(at[0] + outs * ins, at[1] + outs * chunks * ins)
+
+
+@ti.func
+def _weight_sum(grad_w: ti.template(), scratch: ti.template(), e, at: ti.math.ivec2, chunks, group) -> ti.math.ivec2:
+    """grad_w += the sum of its parts' sums (each in the first slice of its part), for weight e
+    of all the layers where it falls in this one; `at` as in _part_sum."""
     outs, ins = grad_w.shape[0], grad_w.shape[1]
     if at[0] <= e < at[0] + outs * ins:
         j, k = (e - at[0]) // ins, (e - at[0]) % ins
         s = 0.0
-        for c in range(chunks):
-            s += scratch[at[1] + (j * chunks + c) * ins + k]
+        for q in range((chunks + group - 1) // group):
+            s += scratch[at[1] + (j * chunks + q * group) * ins + k]
         grad_w[j, k] = grad_w[j, k] + s
     return ti.math.ivec2(at[0] + outs * ins, at[1] + outs * chunks * ins)
 
