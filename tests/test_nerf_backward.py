@@ -70,6 +70,36 @@ def test_hash_encoding_backward(per_level):
     assert np.count_nonzero(analytic[1]) > 0 and np.count_nonzero(analytic[2]) > 0
 
 
+@pytest.mark.parametrize("run", [1, 4, 16])
+def test_hash_encoding_backward_in_runs_matches_level_owned(run):
+    """The GPU's scatter (runs of consecutive samples summed while they stay in one cell) adds
+    what the CPU's level-owned scatter adds: samples along three rays (so runs stay in a cell
+    at the coarse levels and cross cells at the fine ones), runs crossing from one ray to the
+    next, a last partial run, and samples of zero gradient among them."""
+    from kernels.nerf import hashgrid
+
+    rng = np.random.default_rng(5)
+    levels, size, feats = 4, 512, 2
+    res = np.array([2, 5, 16, 40], np.int32)  # 27 and 216 vertices dense; 4913 and 68 921 hashed
+    starts, ends = rng.uniform(0.05, 0.3, size=(3, 3)), rng.uniform(0.7, 0.95, size=(3, 3))
+    points = np.concatenate([a + (b - a) * np.linspace(0, 1, 25)[:, None] for a, b in zip(starts, ends)])
+    n = len(points)  # 75: four runs of 16 and one of 11
+    weights = rng.normal(size=(n, levels * feats))
+    weights[rng.random(n) < 0.2] = 0.0
+    pts, res_nd = nd(points), nd(res)
+    grads = {}
+    for per_level in (True, False):
+        grads[per_level] = zeros((levels, size, feats))
+        hashgrid.RUN, old = run, hashgrid.RUN
+        try:
+            hashgrid.encode_backward(pts, nd(weights), res_nd, grads[per_level], n, per_level)
+        finally:
+            hashgrid.RUN = old
+    want = grads[True].to_numpy()
+    assert np.count_nonzero(want[3]) > 8 * 30, "the finest level's samples fall in many cells"
+    np.testing.assert_allclose(grads[False].to_numpy(), want, rtol=1e-12, atol=1e-12)
+
+
 def test_hash_encoding_interpolates_the_table():
     from kernels.nerf import hashgrid
 

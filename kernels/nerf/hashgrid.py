@@ -6,7 +6,8 @@ level-major.
 A level whose (res + 1)^3 vertices fit in T is indexed densely, others through the spatial hash
 with the paper's primes (1, 2654435761, 805459861). The 8 cell corners and the F features (a
 compile-time constant, so a level's features sit in registers) are unrolled; the levels are a
-parallel loop (unrolling them multiplies compile time for no gain).
+parallel loop (unrolling them multiplies compile time for no gain). The backward's scatter on a
+GPU sums runs of consecutive samples in one cell before its atomic adds (encode_backward).
 """
 
 import taichi as ti
@@ -46,16 +47,27 @@ def encode_forward(points, table, resolution, features, n: int) -> None:
     _encode_forward(points, table, resolution, features, n, table.shape[2])
 
 
+RUN = 16
+"""Consecutive samples one GPU thread scatters at a level (encode_backward)."""
+
+
 def encode_backward(points, grad_features, resolution, grad_table, n: int, per_level: bool | None = None) -> None:
     """grad_table += d loss / d table: the 8 corner weights scattered into the table.
 
-    On a GPU every (sample, level) is a thread and the scatter is atomic. On a CPU (or with
-    `per_level`) each level is one task that owns its slice of the table and adds without
-    atomics: 1.7x faster on 2 x64 cores, and the sums come out in a fixed order."""
+    On a GPU a thread takes a run of RUN consecutive samples at one level and adds their
+    gradients up while they stay in one cell, scattering atomically when the cell changes: a
+    ray's samples come one after another, 1.5 mm apart, so at the coarse levels (16 to 95 cells
+    over 0.8 m, 8-50 mm a cell) a run stays in one or two cells, and a thread's 16 atomic adds
+    a corner-feature stand for up to 16 samples' (where one thread a sample had every lane of a
+    warp add to the same few corners at once). On a CPU (or with `per_level`) each level is
+    one task that owns its slice of the table and adds without atomics: 1.7x faster on 2 x64
+    cores, and the sums come out in a fixed order."""
     if per_level is None:
         per_level = on_cpu()
-    kernel = _encode_backward_per_level if per_level else _encode_backward
-    kernel(points, grad_features, resolution, grad_table, n, grad_table.shape[2])
+    if per_level:
+        _encode_backward_per_level(points, grad_features, resolution, grad_table, n, grad_table.shape[2])
+    else:
+        _encode_backward(points, grad_features, resolution, grad_table, n, grad_table.shape[2], RUN)
 
 
 @ti.func
@@ -85,9 +97,9 @@ def _encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resol
 
 @ti.func
 def scatter_sample(points: ti.template(), grad_features: ti.template(), grad_table: ti.template(), i, l, res,
-                   size, width: ti.template(), atomic: ti.template()):
+                   size, width: ti.template()):
     """Add sample i's feature gradient at level l to the 8 corners of its cell (skipped when it
-    is zero); `atomic` when other tasks may add to the same level at once."""
+    is zero), by a task that owns the level."""
     g = ti.Vector.zero(float, width)
     nonzero = False
     for f in ti.static(range(width)):
@@ -99,18 +111,47 @@ def scatter_sample(points: ti.template(), grad_features: ti.template(), grad_tab
             w = corner_weight(frac, corner)
             idx = vertex_index(base + corner_offset(corner), res, size)
             for f in ti.static(range(width)):
-                if ti.static(atomic):
-                    grad_table[l, idx, f] += w * g[f]
-                else:
-                    grad_table[l, idx, f] = grad_table[l, idx, f] + w * g[f]
+                grad_table[l, idx, f] = grad_table[l, idx, f] + w * g[f]
 
 
 @kernel
 def _encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray(), resolution: ti.types.ndarray(),
-                     grad_table: ti.types.ndarray(), n: ti.i32, width: ti.template()):
+                     grad_table: ti.types.ndarray(), n: ti.i32, width: ti.template(), run: ti.template()):
+    """One thread a (run of `run` samples, level): the corner gradients summed in registers
+    while the samples stay in one cell, added atomically when it changes and at the run's end."""
     levels, size = grad_table.shape[0], grad_table.shape[1]
-    for i, l in ti.ndrange(n, levels):
-        scatter_sample(points, grad_features, grad_table, i, l, resolution[l], size, width, True)
+    for r, l in ti.ndrange((n + run - 1) // run, levels):
+        res = resolution[l]
+        cell = ti.math.ivec3(-1, -1, -1)  # none yet
+        acc = ti.Matrix.zero(float, 8, width)
+        for i in range(r * run, ti.min(r * run + run, n)):
+            g = ti.Vector.zero(float, width)
+            nonzero = False
+            for f in ti.static(range(width)):
+                g[f] = grad_features[i, l * width + f]
+                nonzero = nonzero or g[f] != 0.0
+            if nonzero:
+                base, frac = level_cell(points, i, res)
+                if base[0] != cell[0] or base[1] != cell[1] or base[2] != cell[2]:
+                    add_corners(grad_table, acc, cell, l, res, size, width)
+                    acc = ti.Matrix.zero(float, 8, width)
+                    cell = base
+                for corner in ti.static(range(8)):
+                    w = corner_weight(frac, corner)
+                    for f in ti.static(range(width)):
+                        acc[corner, f] += w * g[f]
+        add_corners(grad_table, acc, cell, l, res, size, width)
+
+
+@ti.func
+def add_corners(grad_table: ti.template(), acc, cell, l, res, size, width: ti.template()):
+    """grad_table at the 8 corners of `cell` at level l += acc (corner, feature), atomically;
+    nothing for no cell (a first coordinate of -1)."""
+    if cell[0] >= 0:
+        for corner in ti.static(range(8)):
+            idx = vertex_index(cell + corner_offset(corner), res, size)
+            for f in ti.static(range(width)):
+                grad_table[l, idx, f] += acc[corner, f]
 
 
 @kernel
@@ -121,4 +162,4 @@ def _encode_backward_per_level(points: ti.types.ndarray(), grad_features: ti.typ
     for l in range(levels):  # parallel over levels; the samples of a level run in order
         res = resolution[l]
         for i in range(n):
-            scatter_sample(points, grad_features, grad_table, i, l, res, size, width, False)
+            scatter_sample(points, grad_features, grad_table, i, l, res, size, width)
