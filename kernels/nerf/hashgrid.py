@@ -96,15 +96,22 @@ def _encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resol
 
 
 @ti.func
-def scatter_sample(points: ti.template(), grad_features: ti.template(), grad_table: ti.template(), i, l, res,
-                   size, width: ti.template()):
-    """Add sample i's feature gradient at level l to the 8 corners of its cell (skipped when it
-    is zero), by a task that owns the level."""
+def level_gradient(grad_features: ti.template(), i, l, width: ti.template()):
+    """(sample i's feature gradient at level l, whether any of it is nonzero)."""
     g = ti.Vector.zero(float, width)
     nonzero = False
     for f in ti.static(range(width)):
         g[f] = grad_features[i, l * width + f]
         nonzero = nonzero or g[f] != 0.0
+    return g, nonzero
+
+
+@ti.func
+def scatter_sample(points: ti.template(), grad_features: ti.template(), grad_table: ti.template(), i, l, res,
+                   size, width: ti.template()):
+    """Add sample i's feature gradient at level l to the 8 corners of its cell (skipped when it
+    is zero), by a task that owns the level."""
+    g, nonzero = level_gradient(grad_features, i, l, width)
     if nonzero:
         base, frac = level_cell(points, i, res)
         for corner in ti.static(range(8)):
@@ -125,11 +132,7 @@ def _encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray
         cell = ti.math.ivec3(-1, -1, -1)  # none yet
         acc = ti.Matrix.zero(float, 8, width)
         for i in range(r * run, ti.min(r * run + run, n)):
-            g = ti.Vector.zero(float, width)
-            nonzero = False
-            for f in ti.static(range(width)):
-                g[f] = grad_features[i, l * width + f]
-                nonzero = nonzero or g[f] != 0.0
+            g, nonzero = level_gradient(grad_features, i, l, width)
             if nonzero:
                 base, frac = level_cell(points, i, res)
                 if base[0] != cell[0] or base[1] != cell[1] or base[2] != cell[2]:
