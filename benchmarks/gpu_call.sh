@@ -9,8 +9,8 @@
 #                    kernels/__init__.py kernels/launch.py kernels/taichi_frontend.py kernels/nerf \
 #                    pipeline/__init__.py pipeline/cameras.py pipeline/errors.py pipeline/nerf | tar -x -C .gpudata/baseREV
 # Usage: bash benchmarks/gpu_call.sh [quick|least|launch]   (quick: the layer and per-sample networks only;
-#   least: this tree's step, start-up and depth after 5 s, the older tree's step, in about 90 s;
-#   launch: this tree, the older one, the card's own times and Taichi's launch path, about 170 s)
+#   least: this tree's step, start-up and depth after 5 s, the older trees' steps, in about 100 s;
+#   launch: this tree, the older ones, the card's own times and Taichi's launch path, about 200 s)
 # Then, back on the CPU: python benchmarks/gpu_depth_grasps.py FILES_AT/small_depth_5s_threshold.npy
 set -u
 OUT=${OUT:-/tmp/gpu_out}
