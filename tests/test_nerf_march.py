@@ -175,9 +175,15 @@ def test_a_ray_keeps_its_first_max_per_ray_steps(ordered):
                                atol=1e-5)
 
 
-def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch):
+@pytest.mark.parametrize("whole", [False, True])
+def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch, whole):
     """The trainer's GPU path for marching and rendering (march_samples in pieces, an atomic
-    counter; composite_train_pieces), run on the CPU, gives the CPU path's samples and losses."""
+    counter; composite_train_pieces), run on the CPU, gives the CPU path's samples and losses;
+    `whole`: the field's GPU path too (input-major layers, the tiled weight gradient summed in
+    parts, the encoding's scatter in runs)."""
+    import kernels.nerf.hashgrid as hashgrid_module
+    import kernels.nerf.mlp as mlp_module
+    import pipeline.nerf.field as field_module
     import pipeline.nerf.trainer as trainer_module
     from pipeline.nerf.field import FieldConfig
     from pipeline.nerf.trainer import TrainConfig, Trainer, Views
@@ -195,7 +201,8 @@ def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch):
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
     runs = {}
     for gpu in (False, True):
-        monkeypatch.setattr(trainer_module, "on_cpu", lambda gpu=gpu: not gpu)
+        for module in (trainer_module,) + ((field_module, mlp_module, hashgrid_module) if whole else ()):
+            monkeypatch.setattr(module, "on_cpu", lambda gpu=gpu: not gpu)
         t = Trainer(field, cfg, Views(images, c2w, intr), box)
         runs[gpu] = [t.step() for _ in range(8)]
     cpu, gpu = np.array(runs[False]), np.array(runs[True])
