@@ -56,10 +56,11 @@ def encode_backward(points, grad_features, resolution, grad_table, n: int, per_l
 
     On a GPU a thread takes a run of RUN consecutive samples at one level and adds their
     gradients up while they stay in one cell, scattering atomically when the cell changes: a
-    ray's samples come one after another, 1.5 mm apart, so at the coarse levels (16 to 95 cells
-    over 0.8 m, 8-50 mm a cell) a run stays in one or two cells, and a thread's 16 atomic adds
-    a corner-feature stand for up to 16 samples' (where one thread a sample had every lane of a
-    warp add to the same few corners at once). On a CPU (or with `per_level`) each level is
+    ray's samples come one after another (1.5 mm apart in training), so at the coarse levels
+    (the default field's 16 to 95 cells over the default scene's 0.8 m: 8-50 mm a cell) a run
+    stays in one or two cells, and a thread's 16 atomic adds a corner-feature stand for up to 16
+    samples' (where one thread a sample had every lane of a warp add to the same few corners at
+    once). On a CPU (or with `per_level`) each level is
     one task that owns its slice of the table and adds without atomics: 1.7x faster on 2 x64
     cores, and the sums come out in a fixed order."""
     if per_level is None:
