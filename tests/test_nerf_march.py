@@ -209,3 +209,31 @@ def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch, whole):
     assert cpu[0, 1] > 1000 and np.array_equal(cpu[:, 1], gpu[:, 1])  # the same samples every step
     assert gpu[0, 0] == pytest.approx(cpu[0, 0], rel=1e-6)
     assert np.allclose(gpu[:, 0], cpu[:, 0], rtol=1e-3)
+
+
+def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
+    """Two trainings of one seed give the same field bit for bit: on a CPU the steps that add
+    many rays into one place (the environment's gradient, the grid's mean density) go in order."""
+    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+
+    rng = np.random.default_rng(6)
+    n = 3
+    c2w = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
+    c2w[:, :3, 3] = rng.uniform(-0.2, 0.2, (n, 3))
+    c2w[:, 2, 3] += 3.0
+    intr = np.tile(np.float32([16.0, 16.0, 16.0, 12.0]), (n, 1))
+    images = rng.uniform(size=(n, 24, 32, 3)).astype(np.float32)
+    box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    cfg = TrainConfig(target_samples=8192, max_rays=2048, step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
+                      occupancy_warmup=4)
+    field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
+    states = []
+    for _ in range(2):
+        t = Trainer(field, cfg, Views(images, c2w, intr), box)
+        for _ in range(12):
+            t.step(want_loss=False)
+        states.append({**t.field.state(), "env": t.params["env"].to_numpy(), "grid": t.density_grid.to_numpy()})
+    for name in states[0]:
+        assert np.array_equal(states[0][name], states[1][name]), name
+

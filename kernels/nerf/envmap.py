@@ -7,6 +7,7 @@ import math
 import taichi as ti
 
 from kernels.launch import kernel
+from kernels.nerf.device import on_cpu
 
 
 @ti.func
@@ -32,15 +33,32 @@ def env_forward(dirs: ti.types.ndarray(), tex: ti.types.ndarray(), out: ti.types
             out[r, ch] = (1.0 - fv) * top + fv * bot
 
 
+def env_backward(dirs, grad_out, grad_tex, n: int) -> None:
+    """grad_tex += d loss / d tex. Many rays add to one texel: atomically on a GPU; on a CPU
+    the rays go in order, so the sums (and a seeded training) come out the same every run."""
+    _env_backward(dirs, grad_out, grad_tex, n, on_cpu())
+
+
 @kernel
-def env_backward(dirs: ti.types.ndarray(), grad_out: ti.types.ndarray(), grad_tex: ti.types.ndarray(), n: ti.i32):
-    """grad_tex += d loss / d tex."""
+def _env_backward(dirs: ti.types.ndarray(), grad_out: ti.types.ndarray(), grad_tex: ti.types.ndarray(), n: ti.i32,
+                  serial: ti.template()):
+    if ti.static(serial):
+        ti.loop_config(serialize=True)
+        for r in range(n):
+            _add_ray_gradient(dirs, grad_out, grad_tex, r)
+    else:
+        for r in range(n):
+            _add_ray_gradient(dirs, grad_out, grad_tex, r)
+
+
+@ti.func
+def _add_ray_gradient(dirs: ti.template(), grad_out: ti.template(), grad_tex: ti.template(), r):
+    """Ray r's colour gradient onto its 4 texels."""
     h, w = grad_tex.shape[0], grad_tex.shape[1]
-    for r in range(n):
-        a, b, i0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
-        for ch in ti.static(range(3)):
-            g = grad_out[r, ch]
-            grad_tex[i0, a, ch] += (1.0 - fu) * (1.0 - fv) * g
-            grad_tex[i0, b, ch] += fu * (1.0 - fv) * g
-            grad_tex[i0 + 1, a, ch] += (1.0 - fu) * fv * g
-            grad_tex[i0 + 1, b, ch] += fu * fv * g
+    a, b, i0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
+    for ch in ti.static(range(3)):
+        g = grad_out[r, ch]
+        grad_tex[i0, a, ch] += (1.0 - fu) * (1.0 - fv) * g
+        grad_tex[i0, b, ch] += fu * (1.0 - fv) * g
+        grad_tex[i0 + 1, a, ch] += (1.0 - fu) * fv * g
+        grad_tex[i0 + 1, b, ch] += fu * fv * g

@@ -11,6 +11,7 @@ drawn on the device (choose_cells), chunk by chunk of the grid.
 import taichi as ti
 
 from kernels.launch import kernel
+from kernels.nerf.device import on_cpu
 from kernels.nerf.rays import hash_uniform
 
 
@@ -73,9 +74,20 @@ def binarize(density: ti.types.ndarray(), occupancy: ti.types.ndarray(), thresho
     return n
 
 
+def grid_mean(density) -> float:
+    """The mean density of the grid: a parallel sum on a GPU; on a CPU the cells in order, so
+    the sum (and a seeded training) comes out the same every run."""
+    return _grid_mean(density, on_cpu())
+
+
 @kernel
-def grid_mean(density: ti.types.ndarray()) -> ti.f32:
+def _grid_mean(density: ti.types.ndarray(), serial: ti.template()) -> ti.f32:
     total = 0.0
-    for I in ti.grouped(density):
-        total += density[I]
+    if ti.static(serial):
+        ti.loop_config(serialize=True)
+        for I in ti.grouped(density):
+            total += density[I]
+    else:
+        for I in ti.grouped(density):
+            total += density[I]
     return total / (density.shape[0] * density.shape[1] * density.shape[2])
