@@ -60,3 +60,14 @@ def test_later_every_occupied_cell_and_a_share_of_the_rest():
     assert len(np.intersect1d(np.setdiff1d(later, occupied), others)) < 0.25 * len(others)  # a new draw
     offsets = points * shape - np.stack(np.unravel_index(cells, shape), 1)
     assert np.histogram(offsets, 8, (0, 1))[0].min() > offsets.size / 8 * 0.9  # uniform in the cell
+
+
+def test_on_the_cpu_the_chosen_cells_come_in_their_grid_order():
+    """A CPU's refresh lists its cells in flat order, every run alike, so each cell's point
+    takes the same place in the field's batch (and the same rounding) run after run."""
+    rng = np.random.default_rng(3)
+    occ = (rng.random((64, 64, 64)) < 0.3).astype(np.uint8)
+    for _ in range(3):
+        cells, _ = choose(occ, 0, 64 ** 3, 0, 0.2, 2)
+        assert len(cells) > 80000 and np.array_equal(cells, np.sort(cells))
+

@@ -21,31 +21,48 @@ def cell_coords(c: ti.i32, gy: ti.i32, gz: ti.i32) -> ti.math.ivec3:
     return ti.math.ivec3(c // (gy * gz), (c // gz) % gy, c % gz)
 
 
-@kernel
-def choose_cells(occupancy: ti.types.ndarray(), first: ti.i32, chunk: ti.i32, every_cell: ti.i32, uniform: ti.f32,
-                 seed: ti.u32, update: ti.u32, counter: ti.types.ndarray(), cells: ti.types.ndarray(),
-                 points: ti.types.ndarray()) -> ti.i32:
+def choose_cells(occupancy, first: int, chunk: int, every_cell: int, uniform: float, seed: int, update: int,
+                 counter, cells, points) -> int:
     """The cells of flat indices first .. first + chunk - 1 that a refresh samples: all of them
     (`every_cell`), else every occupied one and each other with probability `uniform`. Each
     chosen cell's flat index goes to cells[k] and a random box-normalised point in it to
     points[k], k counted by an atomic add on counter[0] (a one-element array); returns how many.
     The draws are hashes of (seed, update, cell): nothing is uploaded, and a cell's point is the
-    same on every device."""
-    gx, gy, gz = occupancy.shape[0], occupancy.shape[1], occupancy.shape[2]
+    same on every device. On a CPU the cells go in order (k follows the flat index), so the
+    field evaluates each cell's point in the same place of its batch every run."""
+    return _choose_cells(occupancy, first, chunk, every_cell, uniform, seed, update, counter, cells, points, on_cpu())
+
+
+@kernel
+def _choose_cells(occupancy: ti.types.ndarray(), first: ti.i32, chunk: ti.i32, every_cell: ti.i32, uniform: ti.f32,
+                  seed: ti.u32, update: ti.u32, counter: ti.types.ndarray(), cells: ti.types.ndarray(),
+                  points: ti.types.ndarray(), serial: ti.template()) -> ti.i32:
     counter[0] = 0  # a top-level statement: runs before the loop
-    for i in range(chunk):
-        c = first + i
-        if c < gx * gy * gz:
-            at = cell_coords(c, gy, gz)
-            cu = ti.u32(c)
-            if every_cell != 0 or occupancy[at[0], at[1], at[2]] != 0 or \
-                    hash_uniform(seed ^ ti.u32(0x68E31DA4), update, cu) < uniform:
-                k = ti.atomic_add(counter[0], 1)
-                cells[k] = c
-                points[k, 0] = (at[0] + hash_uniform(seed ^ ti.u32(0xB5297A4D), update, cu)) / gx
-                points[k, 1] = (at[1] + hash_uniform(seed ^ ti.u32(0x1B56C4E9), update, cu)) / gy
-                points[k, 2] = (at[2] + hash_uniform(seed ^ ti.u32(0x7FEB352D), update, cu)) / gz
+    if ti.static(serial):
+        ti.loop_config(serialize=True)
+        for i in range(chunk):
+            _choose_cell(occupancy, first + i, every_cell, uniform, seed, update, counter, cells, points)
+    else:
+        for i in range(chunk):
+            _choose_cell(occupancy, first + i, every_cell, uniform, seed, update, counter, cells, points)
     return counter[0]
+
+
+@ti.func
+def _choose_cell(occupancy: ti.template(), c, every_cell, uniform, seed, update, counter: ti.template(),
+                 cells: ti.template(), points: ti.template()):
+    """Cell c (a flat index) into the list, with its point, if the refresh samples it."""
+    gx, gy, gz = occupancy.shape[0], occupancy.shape[1], occupancy.shape[2]
+    if c < gx * gy * gz:
+        at = cell_coords(c, gy, gz)
+        cu = ti.u32(c)
+        if every_cell != 0 or occupancy[at[0], at[1], at[2]] != 0 or \
+                hash_uniform(seed ^ ti.u32(0x68E31DA4), update, cu) < uniform:
+            k = ti.atomic_add(counter[0], 1)
+            cells[k] = c
+            points[k, 0] = (at[0] + hash_uniform(seed ^ ti.u32(0xB5297A4D), update, cu)) / gx
+            points[k, 1] = (at[1] + hash_uniform(seed ^ ti.u32(0x1B56C4E9), update, cu)) / gy
+            points[k, 2] = (at[2] + hash_uniform(seed ^ ti.u32(0x7FEB352D), update, cu)) / gz
 
 
 @kernel
