@@ -42,23 +42,13 @@ def env_backward(dirs, grad_out, grad_tex, n: int) -> None:
 @kernel
 def _env_backward(dirs: ti.types.ndarray(), grad_out: ti.types.ndarray(), grad_tex: ti.types.ndarray(), n: ti.i32,
                   serial: ti.template()):
-    if ti.static(serial):
-        ti.loop_config(serialize=True)
-        for r in range(n):
-            _add_ray_gradient(dirs, grad_out, grad_tex, r)
-    else:
-        for r in range(n):
-            _add_ray_gradient(dirs, grad_out, grad_tex, r)
-
-
-@ti.func
-def _add_ray_gradient(dirs: ti.template(), grad_out: ti.template(), grad_tex: ti.template(), r):
-    """Ray r's colour gradient onto its 4 texels."""
     h, w = grad_tex.shape[0], grad_tex.shape[1]
-    a, b, i0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
-    for ch in ti.static(range(3)):
-        g = grad_out[r, ch]
-        grad_tex[i0, a, ch] += (1.0 - fu) * (1.0 - fv) * g
-        grad_tex[i0, b, ch] += fu * (1.0 - fv) * g
-        grad_tex[i0 + 1, a, ch] += (1.0 - fu) * fv * g
-        grad_tex[i0 + 1, b, ch] += fu * fv * g
+    ti.loop_config(serialize=serial)
+    for r in range(n):
+        a, b, i0, fu, fv = texel_coords(dirs[r, 0], dirs[r, 1], dirs[r, 2], h, w)
+        for ch in ti.static(range(3)):
+            g = grad_out[r, ch]
+            grad_tex[i0, a, ch] += (1.0 - fu) * (1.0 - fv) * g
+            grad_tex[i0, b, ch] += fu * (1.0 - fv) * g
+            grad_tex[i0 + 1, a, ch] += (1.0 - fu) * fv * g
+            grad_tex[i0 + 1, b, ch] += fu * fv * g

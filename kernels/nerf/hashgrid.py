@@ -60,9 +60,9 @@ def encode_backward(points, grad_features, resolution, grad_table, n: int, per_l
     (the default field's 16 to 95 cells over the default scene's 0.8 m: 8-50 mm a cell) a run
     stays in one or two cells, and a thread's 16 atomic adds a corner-feature stand for up to 16
     samples' (where one thread a sample had every lane of a warp add to the same few corners at
-    once). On a CPU (or with `per_level`) each level is
-    one task that owns its slice of the table and adds without atomics: 1.7x faster on 2 x64
-    cores, and the sums come out in a fixed order."""
+    once). On a CPU (or with `per_level`) each level is one task that owns its slice of the
+    table and adds without atomics: 1.7x faster on 2 x64 cores, and the sums come out in a fixed
+    order."""
     if per_level is None:
         per_level = on_cpu()
     if per_level:

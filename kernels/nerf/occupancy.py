@@ -37,32 +37,22 @@ def choose_cells(occupancy, first: int, chunk: int, every_cell: int, uniform: fl
 def _choose_cells(occupancy: ti.types.ndarray(), first: ti.i32, chunk: ti.i32, every_cell: ti.i32, uniform: ti.f32,
                   seed: ti.u32, update: ti.u32, counter: ti.types.ndarray(), cells: ti.types.ndarray(),
                   points: ti.types.ndarray(), serial: ti.template()) -> ti.i32:
-    counter[0] = 0  # a top-level statement: runs before the loop
-    if ti.static(serial):
-        ti.loop_config(serialize=True)
-        for i in range(chunk):
-            _choose_cell(occupancy, first + i, every_cell, uniform, seed, update, counter, cells, points)
-    else:
-        for i in range(chunk):
-            _choose_cell(occupancy, first + i, every_cell, uniform, seed, update, counter, cells, points)
-    return counter[0]
-
-
-@ti.func
-def _choose_cell(occupancy: ti.template(), c, every_cell, uniform, seed, update, counter: ti.template(),
-                 cells: ti.template(), points: ti.template()):
-    """Cell c (a flat index) into the list, with its point, if the refresh samples it."""
     gx, gy, gz = occupancy.shape[0], occupancy.shape[1], occupancy.shape[2]
-    if c < gx * gy * gz:
-        at = cell_coords(c, gy, gz)
-        cu = ti.u32(c)
-        if every_cell != 0 or occupancy[at[0], at[1], at[2]] != 0 or \
-                hash_uniform(seed ^ ti.u32(0x68E31DA4), update, cu) < uniform:
-            k = ti.atomic_add(counter[0], 1)
-            cells[k] = c
-            points[k, 0] = (at[0] + hash_uniform(seed ^ ti.u32(0xB5297A4D), update, cu)) / gx
-            points[k, 1] = (at[1] + hash_uniform(seed ^ ti.u32(0x1B56C4E9), update, cu)) / gy
-            points[k, 2] = (at[2] + hash_uniform(seed ^ ti.u32(0x7FEB352D), update, cu)) / gz
+    counter[0] = 0  # a top-level statement: runs before the loop
+    ti.loop_config(serialize=serial)
+    for i in range(chunk):
+        c = first + i
+        if c < gx * gy * gz:
+            at = cell_coords(c, gy, gz)
+            cu = ti.u32(c)
+            if every_cell != 0 or occupancy[at[0], at[1], at[2]] != 0 or \
+                    hash_uniform(seed ^ ti.u32(0x68E31DA4), update, cu) < uniform:
+                k = ti.atomic_add(counter[0], 1)
+                cells[k] = c
+                points[k, 0] = (at[0] + hash_uniform(seed ^ ti.u32(0xB5297A4D), update, cu)) / gx
+                points[k, 1] = (at[1] + hash_uniform(seed ^ ti.u32(0x1B56C4E9), update, cu)) / gy
+                points[k, 2] = (at[2] + hash_uniform(seed ^ ti.u32(0x7FEB352D), update, cu)) / gz
+    return counter[0]
 
 
 @kernel
@@ -100,11 +90,7 @@ def grid_mean(density) -> float:
 @kernel
 def _grid_mean(density: ti.types.ndarray(), serial: ti.template()) -> ti.f32:
     total = 0.0
-    if ti.static(serial):
-        ti.loop_config(serialize=True)
-        for I in ti.grouped(density):
-            total += density[I]
-    else:
-        for I in ti.grouped(density):
-            total += density[I]
+    ti.loop_config(serialize=serial)
+    for I in ti.grouped(density):
+        total += density[I]
     return total / (density.shape[0] * density.shape[1] * density.shape[2])
