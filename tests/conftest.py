@@ -21,13 +21,9 @@ REPO = Path(__file__).resolve().parent.parent
 def shared_hull_cache(tmp_path_factory):
     """One cache of convex decompositions for the whole run (pipeline/sim/hulls.py), not the
     user's: the scene tests decompose the same few meshes many times over."""
-    old = os.environ.get("DEXNERF_CACHE_DIR")
-    os.environ["DEXNERF_CACHE_DIR"] = str(tmp_path_factory.mktemp("dexnerf_cache"))
-    yield
-    if old is None:
-        os.environ.pop("DEXNERF_CACHE_DIR", None)
-    else:
-        os.environ["DEXNERF_CACHE_DIR"] = old
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("DEXNERF_CACHE_DIR", str(tmp_path_factory.mktemp("dexnerf_cache")))
+        yield
 
 COUNTER = '''
 """Test kind: adds its value to its inputs' values; counts its invocations."""
