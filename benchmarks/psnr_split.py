@@ -24,11 +24,15 @@ def _db(mse: float) -> float:
     return -10 * math.log10(max(mse, 1e-12))
 
 
-def _image(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+def _read(path: Path, flags: int) -> np.ndarray:
+    img = cv2.imread(str(path), flags)
     if img is None:
         raise SystemExit(f"psnr_split: cannot read {path}")
-    return img.astype(np.float64) / 255.0
+    return img
+
+
+def _image(path: Path) -> np.ndarray:
+    return _read(path, cv2.IMREAD_COLOR).astype(np.float64) / 255.0
 
 
 def main() -> None:
@@ -51,7 +55,7 @@ def main() -> None:
     for k, frame in enumerate(frames):
         ref = _image(scene / frame["file_path"])
         render = _image(a.train / "test" / f"{k:03d}.png")
-        mask = cv2.imread(str(scene / "gt" / "mask" / Path(frame["file_path"]).name), cv2.IMREAD_UNCHANGED) > 0
+        mask = _read(scene / "gt" / "mask" / Path(frame["file_path"]).name, cv2.IMREAD_UNCHANGED) > 0
         err = ((render - ref) ** 2).mean(-1)
         row = [err.mean(), err[~mask].mean(), err[mask].mean()]
         line = f"{k:4d}  {_db(row[0]):6.2f}  {_db(row[1]):6.2f}  {_db(row[2]):6.2f}  {100 * mask.mean():6.1f} %"
