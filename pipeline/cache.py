@@ -1,9 +1,11 @@
 """The artifact store under the outputs folder.
 
     outputs/
+      .pipeline-outputs      the marker: this folder was made by the engine
       objects/<id>/          a stage's artifact folder, immutable once promoted
       cache/<key>            symlink -> ../objects/<id>: the entry for one cache key
       <pipeline>/<stage>     symlink -> ../cache/<key>: what each stage currently points to
+      <pipeline>/.stages-file  which stages file owns these pointers (one file a pipeline folder)
       <pipeline>/.state/     the last run of each stage (ok or failed, and why)
       tmp/                   folders stages are writing into; never read as results
       .digests.sqlite        remembered file digests (see hashing.py)
@@ -12,12 +14,19 @@
 A stage writes into tmp/; on success its folder is renamed into objects/ and the cache entry
 is switched to it with one atomic symlink replacement. A crash at any point leaves the
 previous entry whole: the worst left behind is an unreferenced folder that `clean` removes.
+
+The engine writes nothing outside the outputs folder and deletes only what it made: a folder
+it did not create (no marker) is refused while it holds files, a stage instance's name becomes
+a file name only through `instance_file` (no '/', no '..', bounded length), and `clean` and
+`clear_tmp` remove only entries with the engine's own naming.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import shutil
 import time
 import uuid
@@ -30,6 +39,30 @@ SCHEMA_VERSION = 1
 """Bump when the engine changes what a key means or how artifacts are laid out."""
 MANIFEST = ".pipeline.json"
 RESERVED = {"objects", "cache", "tmp"}
+MARKER = ".pipeline-outputs"
+"""Names the outputs folder as the engine's; written when the engine creates (or first fills) it."""
+OWNER = ".stages-file"
+"""In a pipeline folder: the stages file whose pointers it holds, relative to the outputs folder."""
+
+KEY_NAME = re.compile(r"[0-9a-f]{32}")
+OBJECT_NAME = re.compile(r"[0-9a-f]{16}-[0-9a-f]{8}")
+TMP_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}-[0-9a-f]{12}(-[0-9]+\.rrd)?")
+POINTER_TARGET = re.compile(r"\.\./cache/([0-9a-f]{32})")
+_PLAIN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.,=@+-]*")
+_MAX_FILE_NAME = 160
+
+
+def instance_file(name: str) -> str:
+    """The file name that holds a stage instance's pointer and state: the name itself where it
+    is plain (`depth@threshold=15`), else every other character %-escaped (`/`, `..` and
+    control characters never reach the file system), and a long name cut and suffixed with a
+    digest of the whole, so that every instance name gets its own short file name."""
+    if _PLAIN.fullmatch(name) and len(name) <= _MAX_FILE_NAME:
+        return name
+    escaped = "".join(c if _PLAIN.fullmatch(c) or c in ".,=@+-" else "".join(f"%{b:02X}" for b in c.encode())
+                      for c in name)
+    digest = hashlib.blake2b(name.encode("utf-8", "surrogatepass"), digest_size=6).hexdigest()
+    return escaped[: _MAX_FILE_NAME - 13] + "~" + digest
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -50,7 +83,7 @@ def _atomic_symlink(target: str, link: Path) -> None:
 
 
 def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+    return "".join(c if c.isascii() and (c.isalnum() or c in "-_") else "_" for c in name)[:64]
 
 
 def tree_size(path: Path) -> int:
@@ -135,33 +168,101 @@ class Store:
     def pointer(self, pipeline: str, stage: str) -> str | None:
         """The cache key a stage last produced, or None if it never ran to completion."""
         try:
-            return Path(os.readlink(self.root / pipeline / stage)).name
+            m = POINTER_TARGET.fullmatch(os.readlink(self.pointer_path(pipeline, stage)))
         except OSError:
             return None
+        return m.group(1) if m else None
+
+    def pointer_path(self, pipeline: str, stage: str) -> Path:
+        """Where a stage instance's pointer lives (`<pipeline>/<instance_file(stage)>`)."""
+        return self.root / pipeline / instance_file(stage)
 
     def set_pointer(self, pipeline: str, stage: str, key: str) -> None:
-        _atomic_symlink(f"../cache/{key}", self.root / pipeline / stage)
+        _atomic_symlink(f"../cache/{key}", self.pointer_path(pipeline, stage))
+
+    def _state_path(self, pipeline: str, stage: str) -> Path:
+        return self.root / pipeline / ".state" / f"{instance_file(stage)}.json"
 
     def state(self, pipeline: str, stage: str) -> dict[str, Any] | None:
         try:
-            return json.loads((self.root / pipeline / ".state" / f"{stage}.json").read_text())
+            return json.loads(self._state_path(pipeline, stage).read_text())
         except (OSError, json.JSONDecodeError):
             return None
 
     def set_state(self, pipeline: str, stage: str, **state: Any) -> None:
         state.setdefault("time", time.time())
-        atomic_write_text(self.root / pipeline / ".state" / f"{stage}.json", json.dumps(state, indent=1))
+        atomic_write_text(self._state_path(pipeline, stage), json.dumps(state, indent=1))
+
+    # -- the outputs folder and its pipeline folders --------------------------------------------
+
+    def check_folder(self) -> str | None:
+        """Why the outputs folder may not be used, or None: it must be absent, empty, or made
+        by the engine (holding the marker)."""
+        if not self.root.exists():
+            return None if not self.root.is_symlink() else "is a broken symbolic link"
+        if not self.root.is_dir():
+            return "is a file, not a folder"
+        if (self.root / MARKER).is_file():
+            return None
+        try:
+            if next(os.scandir(self.root), None) is None:
+                return None
+        except OSError as e:
+            return f"cannot be read: {e.strerror}"
+        return (f"holds files but was not made by the pipeline (it has no {MARKER} marker); "
+                f"name a new or empty folder")
+
+    def create(self) -> None:
+        """Make the outputs folder (checked by `check_folder`) and its marker."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        if not (self.root / MARKER).is_file():
+            atomic_write_text(self.root / MARKER, "This folder is a dexnerf-pipeline artifact cache; "
+                              "`pipeline clean` prunes it and deleting it whole loses only cached results.\n")
+
+    def owner(self, pipeline: str) -> Path | None:
+        """The stages file that owns a pipeline folder's pointers (None: not recorded)."""
+        try:
+            rel = json.loads((self.root / pipeline / OWNER).read_text())["file"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        return (self.root / rel).resolve() if isinstance(rel, str) else None
+
+    def check_owner(self, pipeline: str, file: Path) -> str | None:
+        """Why stages file `file` may not use pipeline folder `pipeline`, or None. A folder is
+        owned by the first stages file that ran in it; another file of the same name (two
+        `stages.toml` without [pipeline] name) would overwrite its pointers, and its `clean`
+        would delete the other's artifacts. An owner that no longer exists hands the folder on
+        (the stages file was renamed or moved)."""
+        owner = self.owner(pipeline)
+        if owner is None or owner == file.resolve() or not owner.exists():
+            return None
+        return (f"{self.root / pipeline} holds the results of another stages file, {owner}; "
+                f"give this one its own [pipeline] name")
+
+    def claim(self, pipeline: str, file: Path) -> None:
+        """Record `file` as the owner of the pipeline folder (after `check_owner`)."""
+        if self.owner(pipeline) != file.resolve():
+            rel = os.path.relpath(file.resolve(), self.root.resolve())
+            atomic_write_text(self.root / pipeline / OWNER, json.dumps({"file": rel}))
 
     # -- housekeeping ---------------------------------------------------------------------------
 
+    def _tmp_entries(self) -> list[Path]:
+        """What interrupted stages left in tmp/: only names the engine gives (`new_tmp`, and a
+        Ray task's recordings beside its folder)."""
+        if not self.tmp.is_dir() or self.tmp.is_symlink():
+            return []
+        return [c for c in sorted(self.tmp.iterdir()) if TMP_NAME.fullmatch(c.name)]
+
     def clear_tmp(self) -> int:
         """Remove folders left by interrupted stages (call only while holding the lock)."""
-        n = 0
-        if self.tmp.is_dir():
-            for child in self.tmp.iterdir():
-                shutil.rmtree(child, ignore_errors=True) if child.is_dir() else child.unlink(missing_ok=True)
-                n += 1
-        return n
+        entries = self._tmp_entries()
+        for child in entries:
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child, ignore_errors=True)
+            else:
+                child.unlink(missing_ok=True)
+        return len(entries)
 
     def pipelines(self) -> list[Path]:
         if not self.root.is_dir():
@@ -169,28 +270,37 @@ class Store:
         return [p for p in sorted(self.root.iterdir())
                 if p.is_dir() and not p.is_symlink() and p.name not in RESERVED and not p.name.startswith(".")]
 
-    def clean(self, pipeline: str, stages: set[str], dry_run: bool = False) -> dict[str, int]:
+    def clean(self, pipeline: str, file: Path, stages: set[str], dry_run: bool = False) -> dict[str, int]:
         """Drop entries that no stage points to.
 
-        Pointers of `pipeline` to stages no longer in its stages file are dropped first;
-        other pipelines' pointers (other stages files sharing this outputs folder) are kept.
+        Pointers of `pipeline` to stages no longer in its stages file `file` are dropped first,
+        where `file` owns the pipeline folder; every other pointer in the folder (other stages
+        files sharing this outputs folder) is kept, and so is what it names.
         """
         report = {"pointers": 0, "entries": 0, "objects": 0, "bytes": 0, "tmp": 0}
         referenced: set[str] = set()
+        live_files = {instance_file(s) for s in stages}
         for pdir in self.pipelines():
+            mine = pdir.name == pipeline and self.owner(pipeline) == file.resolve()
             for link in pdir.iterdir():
-                if not link.is_symlink():
+                try:
+                    m = POINTER_TARGET.fullmatch(os.readlink(link)) if link.is_symlink() else None
+                except OSError:
+                    m = None
+                if m is None:
                     continue
-                if pdir.name == pipeline and link.name not in stages:
+                if mine and link.name not in live_files:
                     report["pointers"] += 1
                     if not dry_run:
                         link.unlink()
                         (pdir / ".state" / f"{link.name}.json").unlink(missing_ok=True)
                     continue
-                referenced.add(Path(os.readlink(link)).name)
+                referenced.add(m.group(1))
         live_objects: set[str] = set()
-        if self.cache.is_dir():
+        if self.cache.is_dir() and not self.cache.is_symlink():
             for link in self.cache.iterdir():
+                if not (KEY_NAME.fullmatch(link.name) and link.is_symlink()):
+                    continue
                 if link.name in referenced:
                     try:
                         live_objects.add(Path(os.readlink(link)).name)
@@ -200,18 +310,17 @@ class Store:
                 report["entries"] += 1
                 if not dry_run:
                     link.unlink(missing_ok=True)
-        if self.objects.is_dir():
+        if self.objects.is_dir() and not self.objects.is_symlink():
             for obj in self.objects.iterdir():
-                if obj.name in live_objects:
+                if obj.name in live_objects or not OBJECT_NAME.fullmatch(obj.name) or obj.is_symlink():
                     continue
                 report["objects"] += 1
                 report["bytes"] += tree_size(obj)
                 if not dry_run:
                     shutil.rmtree(obj, ignore_errors=True)
-        if self.tmp.is_dir():
-            for child in self.tmp.iterdir():
-                report["tmp"] += 1
-                report["bytes"] += tree_size(child)
+        for child in self._tmp_entries():
+            report["tmp"] += 1
+            report["bytes"] += tree_size(child)
         if not dry_run:
             self.clear_tmp()
         return report

@@ -1,7 +1,8 @@
 """`pipeline run | status | dag | show | clean | kinds`.
 
-User mistakes (a bad stages file, an unknown stage, a missing input file) print one line and
-exit with status 2; a failed stage exits with 1; a lock held past --lock-timeout with 3.
+User mistakes (a bad stages file, an unknown stage, a missing input file, and input data a
+stage refuses) print one line and exit with status 2; a stage that crashed exits with 1; a lock
+held past --lock-timeout with 3.
 """
 
 from __future__ import annotations
@@ -122,10 +123,14 @@ def cmd_run(args) -> int:
     if args.address and args.executor != "ray":
         raise UserError("--address is for --executor ray")
     recording = Recording(mode, graph.name, graph.outputs / f"{graph.name}.rrd")
-    graph.outputs.mkdir(parents=True, exist_ok=True)
+    store.create()
     lock = OutputsLock(graph.outputs)
     lock.acquire(args.lock_timeout)
     try:
+        problem = store.check_owner(graph.name, graph.file)  # again, now that no other run can claim it
+        if problem:
+            raise UserError(problem)
+        store.claim(graph.name, graph.file)
         store.clear_tmp()
         started = time.monotonic()
         executor = None
@@ -159,7 +164,8 @@ def cmd_run(args) -> int:
         print(f"rerun recording: {_rel(recording.file)}  (open with: rerun {_rel(recording.file)})", file=sys.stderr)
     if report.failed:
         print("failed: " + ", ".join(report.failed) + "  (see `pipeline status`)", file=sys.stderr)
-    return 1 if report.failed or report.skipped else 0
+        return 1 if report.crashed else 2
+    return 1 if report.skipped else 0
 
 
 STATE_LABEL = {"fresh": "fresh", "stale": "stale", "pending": "waiting"}
@@ -227,7 +233,7 @@ def cmd_show(args) -> int:
             print("  never built")
             continue
         man = store.manifest(key) or {}
-        print(f"  artifact: {_rel(graph.outputs / graph.name / name)} -> {_rel(folder)}")
+        print(f"  artifact: {_rel(store.pointer_path(graph.name, name))} -> {_rel(folder)}")
         print(f"  key:      {key}")
         when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(man.get("started", 0)))
         print(f"  built:    {when} on {man.get('host', '?')} in {man.get('seconds', 0):.2f} s")
@@ -275,7 +281,7 @@ def cmd_clean(args) -> int:
         return 0
     with OutputsLock(graph.outputs) as lock:
         lock.acquire(args.lock_timeout)
-        r = store.clean(graph.name, set(graph.stages), dry_run=args.dry_run)
+        r = store.clean(graph.name, graph.file, set(graph.stages), dry_run=args.dry_run)
     verb = "would remove" if args.dry_run else "removed"
     print(f"{verb} {r['entries']} cache entr{'y' if r['entries'] == 1 else 'ies'}, {r['objects']} artifact "
           f"folder(s), {r['pointers']} pointer(s) of stages no longer in {graph.file}, {r['tmp']} temporary "

@@ -7,24 +7,34 @@ names a matrix stage by its base name receives all of its instances, except thos
 values disagree with the receiving instance's own: `execute@object=flask` gets only the
 `grasp@object=flask` of a sweep over objects.
 
-Every mistake is reported as a `UserError` naming the file, line, table and key.
+Every mistake is reported as a `UserError` naming the file, line, table and key, before
+anything runs: types and ranges of every value, the input paths (regular files or folders of
+bounded size), the outputs folder (one the engine made, or new) and the kinds (a dotted kind is
+imported only once its source shows a stage kind's `Params` and `run`).
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import importlib
 import itertools
+import math
+import os
 import pkgutil
 import re
+import sys
 import tomllib
 import types
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from pipeline import params as P
+from pipeline.cache import Store
 from pipeline.errors import UserError
+from pipeline.hashing import input_problem
 
 STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
 KIND_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -32,6 +42,11 @@ PIPELINE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 RESERVED_PIPELINE_NAMES = {"cache", "objects", "tmp"}
 STAGE_KEYS = {"kind", "inputs", "matrix", "foreach"}
 DEVICES = ("auto", "cpu", "cuda")
+MAX_INSTANCES = 1000
+"""Stage instances a stages file may expand to, all tables' matrices and foreach together."""
+MAX_NESTING = 32
+"""Tables and arrays within each other in a stages file."""
+MAX_SEED = 2**63 - 1
 
 
 @dataclass(frozen=True)
@@ -120,6 +135,8 @@ def load(path: str | Path) -> Graph:
     where.text = text
     try:
         doc = tomllib.loads(text)
+    except RecursionError:
+        raise UserError(f"{file}: invalid TOML: tables or arrays nested too deeply") from None
     except tomllib.TOMLDecodeError as e:
         msg = str(e)
         m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
@@ -127,6 +144,8 @@ def load(path: str | Path) -> Graph:
             msg = msg[: m.start()].strip()
             raise UserError(f"{file}:{m.group(1)}:{m.group(2)}: invalid TOML: {msg}") from None
         raise UserError(f"{file}: invalid TOML: {msg}") from None
+    if _nesting(doc) > MAX_NESTING:
+        raise UserError(f"{file}: tables or arrays nested more than {MAX_NESTING} deep")
 
     for key in doc:
         if key not in ("pipeline", "stages"):
@@ -137,23 +156,58 @@ def load(path: str | Path) -> Graph:
     if not isinstance(tables, dict):
         raise where.error(None, "stages", "expected [stages.NAME] tables")
     for name, table in tables.items():
-        if not STAGE_NAME.match(name):
+        if not STAGE_NAME.fullmatch(name):
             raise where.error(name, None, "stage names are letters, digits, '_' and '-', starting with a letter")
         if not isinstance(table, dict):
             raise where.error(name, None, f"expected a table, got {P.describe(table)}")
 
     matrix_keys = {n: set(_flatten(t["matrix"])) if isinstance(t.get("matrix"), dict) else set()
                    for n, t in tables.items()}
+    outputs = _outputs_folder(settings, root, file, where)
     specs = {name: _read_table(name, table, where, matrix_keys) for name, table in tables.items()}
     order = _dependency_order(specs, where)
     stages: dict[str, Stage] = {}
     bases: dict[str, list[str]] = {}
     for base in order:
-        for stage in _expand(specs[base], stages, bases, root, where):
+        spec = specs[base]
+        count = math.prod(len(v) for v in spec.matrix.values()) * (len(bases[spec.foreach]) if spec.foreach else 1)
+        if len(stages) + count > MAX_INSTANCES:
+            raise where.error(base, "matrix" if spec.matrix else "foreach",
+                              f"expands the stages file to {len(stages) + count} stage instances; "
+                              f"at most {MAX_INSTANCES} are allowed")
+        for stage in _expand(spec, stages, bases, root, outputs, where):
             stages[stage.name] = stage
             bases.setdefault(base, []).append(stage.name)
-    return Graph(file=file, root=root, stages=stages, bases=bases,
-                 outputs=(root / settings["outputs"]).resolve(), **{k: settings[k] for k in ("name", "device", "seed")})
+    return Graph(file=file, root=root, stages=stages, bases=bases, outputs=outputs,
+                 **{k: settings[k] for k in ("name", "device", "seed")})
+
+
+def _outputs_folder(settings: dict[str, Any], root: Path, file: Path, where: _Where) -> Path:
+    """The resolved outputs folder, refused unless it is new, empty or the engine's own, and
+    unless this stages file may use its pipeline folder."""
+    outputs = (root / settings["outputs"]).resolve()
+    store = Store(outputs)
+    problem = store.check_folder() or (store.check_owner(settings["name"], file) if outputs.is_dir() else None)
+    if problem:
+        key = "outputs" if "outputs" in where.pipeline_keys else None
+        raise where.error(None, key, f"{outputs} {problem}" if not problem.startswith(str(outputs)) else problem,
+                          table="pipeline" if key else None)
+    return outputs
+
+
+def _nesting(value: Any) -> int:
+    """How deeply tables and arrays nest in a parsed TOML value (without recursion)."""
+    deepest, todo = 0, [(value, 1)]
+    while todo:
+        v, depth = todo.pop()
+        children = v.values() if isinstance(v, dict) else v if isinstance(v, list) else ()
+        for c in children:
+            if isinstance(c, (dict, list)):
+                if depth + 1 > MAX_NESTING:
+                    return depth + 1
+                todo.append((c, depth + 1))
+        deepest = max(deepest, depth)
+    return deepest
 
 
 # ---------------------------------------------------------------------------------------------
@@ -178,6 +232,7 @@ class _Where:
     def __init__(self, file: Path):
         self.file = file
         self.text = ""
+        self.pipeline_keys: set[str] = set()
 
     def line_of(self, table: str | None, key: str | None) -> int | None:
         lines = self.text.splitlines()
@@ -216,6 +271,7 @@ def _pipeline_settings(table: Any, file: Path, where: _Where) -> dict[str, Any]:
     if not isinstance(table, dict):
         raise where.error(None, "pipeline", "expected a [pipeline] table")
     out = {"name": file.stem, "outputs": "outputs", "device": "auto", "seed": 0}
+    where.pipeline_keys = set(table)
     for key, value in table.items():
         err = lambda msg: where.error(None, key, msg, table="pipeline")  # noqa: E731
         if key not in out:
@@ -223,15 +279,28 @@ def _pipeline_settings(table: Any, file: Path, where: _Where) -> dict[str, Any]:
         if key == "seed":
             if not isinstance(value, int) or isinstance(value, bool):
                 raise err(f"expected integer, got {P.describe(value)}")
+            if not 0 <= value <= MAX_SEED:
+                raise err(f"expected an integer from 0 to 2^63 - 1, got {value}")
         elif not isinstance(value, str) or not value:
             raise err(f"expected string, got {P.describe(value)}")
+        elif _has_control(value):
+            raise err(f"{value!r} holds control characters")
         if key == "device" and value not in DEVICES:
             raise err(f"expected one of {', '.join(DEVICES)}, got {value!r}")
-        if key == "name" and (not PIPELINE_NAME.match(value) or value in RESERVED_PIPELINE_NAMES):
+        if key == "name" and (not PIPELINE_NAME.fullmatch(value) or value in RESERVED_PIPELINE_NAMES
+                              or len(value) > 100):
             raise err(f"{value!r} is not a usable pipeline name (letters, digits, '_', '-', '.'; "
                       f"not {', '.join(sorted(RESERVED_PIPELINE_NAMES))})")
         out[key] = value
+    if not PIPELINE_NAME.fullmatch(out["name"]) or out["name"] in RESERVED_PIPELINE_NAMES:
+        raise where.error(None, None, f"the file's name {file.stem!r} is not a usable pipeline name; "
+                          f"set [pipeline] name", table="pipeline" if table else None)
     return out
+
+
+def _has_control(text: str) -> bool:
+    """Control, format, surrogate or line-separator characters: never shown or used as a name."""
+    return any(unicodedata.category(c)[0] == "C" or unicodedata.category(c) in ("Zl", "Zp") for c in text)
 
 
 def known_kinds() -> list[str]:
@@ -240,9 +309,43 @@ def known_kinds() -> list[str]:
     return sorted(m.name for m in pkgutil.iter_modules(pipeline.stages.__path__) if not m.name.startswith("_"))
 
 
+def _module_source(modname: str) -> Path | None:
+    """The source file of a module, found on sys.path without importing it or its packages."""
+    *packages, last = modname.split(".")
+    for entry in sys.path:
+        folder = Path(entry or os.getcwd()).joinpath(*packages)
+        for candidate in (folder / f"{last}.py", folder / last / "__init__.py"):
+            if candidate.is_file():
+                return candidate
+    return None
+
+
+def _declares_kind(source: Path) -> str | None:
+    """Why a module's source is not a stage kind (no top-level `Params` class or `run`
+    function), read without executing it; None if it is one."""
+    try:
+        tree = ast.parse(source.read_bytes(), filename=str(source))
+    except (OSError, SyntaxError, ValueError) as e:
+        return f"cannot be read: {type(e).__name__}: {e}"
+    classes = {n.name for n in tree.body if isinstance(n, ast.ClassDef)}
+    functions = {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    missing = [what for what, ok in (("`Params` class", "Params" in classes), ("`run(ctx, params)` function",
+                                     "run" in functions)) if not ok]
+    return f"is not a stage kind: {source} has no {' and no '.join(missing)}" if missing else None
+
+
 def load_kind(kind: str) -> types.ModuleType:
-    """Import a kind's module: `NAME` is pipeline/stages/NAME.py; a dotted name is any module."""
+    """Import a kind's module: `NAME` is pipeline/stages/NAME.py; a dotted name is a module of
+    the user's, imported only if its source (read first, not run) defines `Params` and `run`."""
     modname = kind if "." in kind else f"pipeline.stages.{kind}"
+    if "." in kind and not kind.startswith("pipeline.stages."):
+        source = _module_source(modname)
+        if source is None:
+            raise UserError(f"unknown kind {kind!r}: no module file {kind.replace('.', '/')}.py on the Python path"
+                            + P.did_you_mean(kind, known_kinds()))
+        problem = _declares_kind(source)
+        if problem:
+            raise UserError(f"kind {kind!r} {problem}")
     try:
         module = importlib.import_module(modname)
     except ModuleNotFoundError as e:
@@ -264,7 +367,7 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
     kind = table.get("kind")
     if kind is None:
         raise where.error(name, None, "missing key 'kind' (the stage kind, a module in pipeline/stages/)")
-    if not isinstance(kind, str) or not KIND_NAME.match(kind):
+    if not isinstance(kind, str) or not KIND_NAME.fullmatch(kind):
         raise where.error(name, "kind", f"expected a kind name, got {P.describe(kind)}")
     try:
         module = load_kind(kind)
@@ -293,6 +396,9 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
         for v in values:
             if not isinstance(v, (str, int, float, bool)):
                 raise where.error(name, f"matrix.{key}", f"values must be strings, numbers or booleans, got {P.describe(v)}")
+            if isinstance(v, str) and _has_control(v):
+                raise where.error(name, f"matrix.{key}", f"{v!r}: a matrix value names stage instances and may "
+                                  f"not hold control characters")
         if len({_label(v) for v in values}) != len(values):
             raise where.error(name, f"matrix.{key}", "lists a value twice")
 
@@ -345,7 +451,8 @@ def _dependency_order(specs: dict[str, _Table], where: _Where) -> list[str]:
     return order
 
 
-def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], root: Path, where: _Where):
+def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], root: Path, outputs: Path,
+            where: _Where):
     upstream_choices: list[list[tuple[str | None, dict[str, Any]]]] = [[(None, {})]]
     if spec.foreach:
         upstream_choices = [[(n, done[n].labels) for n in bases[spec.foreach]]]
@@ -361,8 +468,9 @@ def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], r
             key = e.key if e.key not in own else f"matrix.{e.key}"
             raise where.error(spec.name, key, e.message + (f" (in instance {name})" if labels else "")) from None
         for key, path in P.input_paths(params).items():
-            if not path.exists():
-                raise where.error(spec.name, key, f"no such file or folder: {path}")
+            problem = input_problem(path, outputs)
+            if problem:
+                raise where.error(spec.name, key if key not in own else f"matrix.{key}", problem)
         slots = []
         for ref in spec.inputs:
             if ref == spec.foreach:

@@ -11,6 +11,9 @@ import hashlib
 import json
 import os
 import sqlite3
+import stat
+import sys
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -23,14 +26,82 @@ except ImportError:  # a bare GPU machine may lack xxhash; blake2b is slower but
         return hashlib.blake2b(digest_size=16)
 
 CHUNK = 8 << 20
+MAX_INPUT_FILES = 100_000
+"""Files an input path (a parameter the stage reads) may hold."""
+MAX_INPUT_BYTES = 64 << 30
+"""Bytes an input path may hold."""
 
 
-def file_digest(path: Path) -> str:
+def input_problem(path: Path, outputs: Path | None = None) -> str | None:
+    """Why `path` cannot be a stage's input, or None. It must be a regular file or a folder of
+    at most MAX_INPUT_FILES regular files and MAX_INPUT_BYTES, not holding the outputs folder
+    (whose contents change as the stage runs); the walk stops at the first limit passed."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return f"no such file or folder: {path}"
+    except OSError as e:
+        return f"cannot read {path}: {e.strerror}"
+    if stat.S_ISREG(st.st_mode):
+        return None if st.st_size <= MAX_INPUT_BYTES else f"{path} is over {MAX_INPUT_BYTES >> 30} GiB"
+    if not stat.S_ISDIR(st.st_mode):
+        return f"{path} is not a regular file or folder"
+    if outputs is not None and (outputs == Path(path).resolve() or Path(path).resolve() in outputs.parents):
+        return f"{path} holds the outputs folder {outputs}; name the folder of the inputs themselves"
+    files, size, todo = 0, 0, [str(path)]
+    while todo:
+        try:
+            entries = list(os.scandir(todo.pop()))
+        except OSError as e:
+            return f"cannot read {e.filename}: {e.strerror}"
+        for entry in entries:
+            try:
+                if entry.is_dir(follow_symlinks=False):
+                    todo.append(entry.path)
+                    continue
+                est = entry.stat()
+            except OSError as e:
+                return f"cannot read {entry.path}: {e.strerror}"
+            if stat.S_ISDIR(est.st_mode):
+                continue  # a link to a folder: not followed, as walk_files does not
+            if not stat.S_ISREG(est.st_mode):
+                return f"{entry.path} (in {path}) is not a regular file"
+            files += 1
+            size += est.st_size
+            if files > MAX_INPUT_FILES:
+                return f"{path} holds more than {MAX_INPUT_FILES} files"
+            if size > MAX_INPUT_BYTES:
+                return f"{path} holds more than {MAX_INPUT_BYTES >> 30} GiB"
+    return None
+
+
+class HashProgress:
+    """Says how far the hashing of a large input has got, every few seconds once it has taken
+    more than a couple (a no-op run over cached digests says nothing)."""
+
+    def __init__(self, label: str, total: int, say=lambda msg: print(msg, file=sys.stderr, flush=True),
+                 every: float = 3.0):
+        self.label, self.total, self.say, self.every = label, total, say, every
+        self.done = 0
+        self.started = self.last = time.monotonic()
+
+    def advance(self, n: int) -> None:
+        self.done += n
+        now = time.monotonic()
+        if now - self.started > 2.0 and now - self.last >= self.every:
+            self.last = now
+            self.say(f"  hashing {self.label}: {self.done / 2**30:.1f} of {self.total / 2**30:.1f} GiB, "
+                     f"{now - self.started:.0f} s")
+
+
+def file_digest(path: Path, progress: HashProgress | None = None) -> str:
     """xxh3-128 (blake2b-128 without xxhash) of a file's bytes, streamed."""
     h = _fast_hash()
     with open(path, "rb") as f:
         while chunk := f.read(CHUNK):
             h.update(chunk)
+            if progress is not None:
+                progress.advance(len(chunk))
     return h.hexdigest()
 
 
@@ -111,14 +182,16 @@ and with `db` None, in memory for this process only)."""
                 pass
         return digest
 
-    def file(self, path: Path) -> str:
-        return self.cached(path, "raw", file_digest)
+    def file(self, path: Path, progress: HashProgress | None = None) -> str:
+        return self.cached(path, "raw", lambda p: file_digest(p, progress))
 
     def path(self, path: Path) -> str:
-        """Digest of a file, or of every file below a folder (names included)."""
-        if path.is_dir():
-            return "dir:" + combine({rel: self.file(p) for rel, p in walk_files(path)})
-        return self.file(path)
+        """Digest of a file, or of every file below a folder (names included); a large one's
+        hashing reports its progress."""
+        files = walk_files(path) if path.is_dir() else [(path.name, path)]
+        progress = HashProgress(str(path), sum(p.stat().st_size for _, p in files))
+        digests = {rel: self.file(p, progress) for rel, p in files}
+        return "dir:" + combine(digests) if path.is_dir() else digests[path.name]
 
     def close(self) -> None:
         if self._conn is not None:

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from pipeline.errors import LockTimeout
+from pipeline.errors import LockTimeout, UserError
 
 
 def _alive(pid: int) -> bool:
@@ -51,7 +51,11 @@ class OutputsLock:
     def acquire(self, timeout: float) -> None:
         """Take the lock, waiting up to `timeout` seconds for another run to finish."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as e:
+            raise UserError(f"cannot take the lock {self.path}: {e.strerror} (it must be a plain file; "
+                            f"remove it if no run is going)") from None
         deadline = time.monotonic() + timeout
         told = False
         while True:

@@ -3,7 +3,11 @@ checked against its type hints here, with messages that name the offending key.
 
 Supported field types: bool, int, float, str, pathlib.Path, `InputPath` (a file or folder the
 stage reads, hashed into the cache key), Literal[...], list[T], tuple[T, ...], dict[str, T],
-T | None and nested dataclasses (TOML sub-tables).
+T | None and nested dataclasses (TOML sub-tables). A number's allowed interval is part of its
+type, `Annotated[int, Range(1)]` (or an alias: `PositiveInt`, `Fraction`, ...), and a float is
+always finite; a dataclass whose fields constrain each other checks them in a
+`check_params(self)` method that raises `ParamError`. So every value is checked when the stages
+file is loaded, before any stage runs.
 """
 
 from __future__ import annotations
@@ -11,10 +15,12 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import math
 import pathlib
 import textwrap
 import types
 import typing
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal, Union
 
 
@@ -28,6 +34,41 @@ class _InputPathMarker:
 INPUT_PATH = _InputPathMarker()
 InputPath = Annotated[pathlib.Path, INPUT_PATH]
 """A file or folder the stage reads. Relative paths are taken from the stages file's folder."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """The interval a number must lie in: `Annotated[float, Range(0, 1)]`. `lo_open` / `hi_open`
+    exclude the bound itself; None is unbounded on that side."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def holds(self, x: float) -> bool:
+        if self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo):
+            return False
+        return not (self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi))
+
+    def __str__(self) -> str:
+        lo = None if self.lo is None else ("> " if self.lo_open else ">= ") + f"{self.lo:g}"
+        hi = None if self.hi is None else ("< " if self.hi_open else "<= ") + f"{self.hi:g}"
+        if lo and hi:
+            return f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+        return lo or hi or "any"
+
+
+PositiveInt = Annotated[int, Range(1)]
+"""An integer of 1 or more (a count that cannot be zero)."""
+NonNegativeInt = Annotated[int, Range(0)]
+"""An integer of 0 or more (a count where 0 means none or off)."""
+PositiveFloat = Annotated[float, Range(0, lo_open=True)]
+"""A number above 0 (a length, a step, a scale)."""
+NonNegativeFloat = Annotated[float, Range(0)]
+"""A number of 0 or more (a weight where 0 is off)."""
+Fraction = Annotated[float, Range(0, 1)]
+"""A number from 0 to 1."""
 
 
 class ParamError(Exception):
@@ -52,7 +93,10 @@ def type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
     if origin is Annotated:
         base, *extra = typing.get_args(tp)
-        return "path to an existing file or folder" if INPUT_PATH in extra else type_name(base)
+        if INPUT_PATH in extra:
+            return "path to an existing file or folder"
+        ranges = [str(r) for r in extra if isinstance(r, Range)]
+        return " ".join([type_name(base), *ranges])
     if origin is Literal:
         return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
     if origin in (Union, types.UnionType):
@@ -79,7 +123,11 @@ def coerce(value: Any, tp: Any, key: str, base_dir: pathlib.Path) -> Any:
                 raise fail()
             path = pathlib.Path(value).expanduser()
             return path if path.is_absolute() else base_dir / path
-        return coerce(value, base, key, base_dir)
+        typed = coerce(value, base, key, base_dir)
+        for r in extra:
+            if isinstance(r, Range) and not r.holds(typed):
+                raise ParamError(key, f"expected {type_name(tp)}, got {describe(value)}")
+        return typed
     if origin is Literal:
         if value in typing.get_args(tp) and type(value) in {type(a) for a in typing.get_args(tp)}:
             return value
@@ -129,6 +177,8 @@ def coerce(value: Any, tp: Any, key: str, base_dir: pathlib.Path) -> Any:
         raise fail()
     if tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ParamError(key, f"expected a finite number, got {value!r}")
             return float(value)
         raise fail()
     if tp is str:
@@ -159,7 +209,14 @@ def build(cls: type, table: dict[str, Any], base_dir: pathlib.Path, prefix: str 
             values[name] = coerce(table[name], types_[name], prefix + name, base_dir)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ParamError(prefix + name, "required parameter is missing")
-    return cls(**values)
+    obj = cls(**values)
+    check = getattr(obj, "check_params", None)
+    if check is not None:
+        try:
+            check()
+        except ParamError as e:
+            raise ParamError(prefix + e.key, e.message) from None
+    return obj
 
 
 def is_input_path(tp: Any) -> bool:

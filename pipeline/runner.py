@@ -60,6 +60,8 @@ class RunReport:
     fresh: list[str] = field(default_factory=list)
     cut_off: list[str] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
+    crashed: list[str] = field(default_factory=list)
+    """Those of `failed` that raised something other than a UserError (a bug, not bad input)."""
     skipped: list[str] = field(default_factory=list)
 
 
@@ -228,6 +230,8 @@ class Runner:
         if outputs[name] is None:
             states[name] = "failed"
             report.failed.append(name)
+            if outcome.trace:
+                report.crashed.append(name)
         else:
             report.ran.append(name)
 

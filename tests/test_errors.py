@@ -31,7 +31,7 @@ CASES = [
     ("[stages.a]\nkind = 5\n", ["stages.toml:2: [stages.a] kind:", "expected a kind name"]),
     ('[stages.a]\nkind = "nosuch"\n', ["[stages.a] kind:", "unknown kind 'nosuch'"]),
     ('[stages.a]\nkind = "kinds.nosuch"\n', ["[stages.a] kind:", "unknown kind 'kinds.nosuch'"]),
-    ('[stages.a]\nkind = "kinds.noparams"\n', ["[stages.a] kind:", "has no `Params` dataclass"]),
+    ('[stages.a]\nkind = "kinds.noparams"\n', ["[stages.a] kind:", "is not a stage kind", "has no `Params` class"]),
     ('[stages.a]\nkind = "kinds.explodes"\n', ["[stages.a] kind:", "failed to import: RuntimeError: boom"]),
     ('[stages.a]\nkind = "kinds..x"\n', ["[stages.a] kind:", "expected a kind name"]),
     (OK_A + 'inputs = "b"\n', ["stages.toml:3: [stages.a] inputs:", "expected an array of stage names"]),
@@ -68,7 +68,7 @@ CASES = [
 
 KINDS = {
     "kinds/noparams.py": "def run(ctx, p):\n    pass\n",
-    "kinds/explodes.py": "raise RuntimeError('boom')\n",
+    "kinds/explodes.py": "class Params:\n    pass\n\ndef run(ctx, p):\n    pass\n\nraise RuntimeError('boom')\n",
     "kinds/needs.py": (
         "from dataclasses import dataclass\n"
         "from pipeline.params import InputPath\n\n"
