@@ -199,7 +199,7 @@ class Store:
         """Why the outputs folder may not be used, or None: it must be absent, empty, or made
         by the engine (holding the marker)."""
         if not self.root.exists():
-            return None if not self.root.is_symlink() else "is a broken symbolic link"
+            return None
         if not self.root.is_dir():
             return "is a file, not a folder"
         if (self.root / MARKER).is_file():

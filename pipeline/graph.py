@@ -185,9 +185,11 @@ def load(path: str | Path) -> Graph:
 def _outputs_folder(settings: dict[str, Any], root: Path, file: Path, where: _Where) -> Path:
     """The resolved outputs folder, refused unless it is new, empty or the engine's own, and
     unless this stages file may use its pipeline folder."""
-    outputs = (root / settings["outputs"]).resolve()
+    given = root / settings["outputs"]
+    outputs = given.resolve()
     store = Store(outputs)
-    problem = store.check_folder() or (store.check_owner(settings["name"], file) if outputs.is_dir() else None)
+    problem = ("is a broken symbolic link" if given.is_symlink() and not given.exists() else
+               store.check_folder() or (store.check_owner(settings["name"], file) if outputs.is_dir() else None))
     if problem:
         key = "outputs" if "outputs" in where.pipeline_keys else None
         raise where.error(None, key, f"{outputs} {problem}" if not problem.startswith(str(outputs)) else problem,
@@ -256,6 +258,9 @@ class _Where:
 
     def error(self, stage: str | None, key: str | None, message: str, table: str | None = None) -> UserError:
         table = table or (f"stages.{stage}" if stage else None)
+        head, dot, rest = (key or "").partition(".")
+        if table and dot and "[" not in head and self.line_of(f"{table}.{head}", None) is not None:
+            return self.error(None, rest, message, table=f"{table}.{head}")  # a [stages.NAME.sub] table's key
         line = self.line_of(table, key)
         parts = [f"{self.file}:{line}:" if line else f"{self.file}:"]
         if table:
@@ -284,7 +289,7 @@ def _pipeline_settings(table: Any, file: Path, where: _Where) -> dict[str, Any]:
         elif not isinstance(value, str) or not value:
             raise err(f"expected string, got {P.describe(value)}")
         elif _has_control(value):
-            raise err(f"{value!r} holds control characters")
+            raise err(f"{value!r} holds unprintable characters (control, format or unassigned)")
         if key == "device" and value not in DEVICES:
             raise err(f"expected one of {', '.join(DEVICES)}, got {value!r}")
         if key == "name" and (not PIPELINE_NAME.fullmatch(value) or value in RESERVED_PIPELINE_NAMES
@@ -398,7 +403,7 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
                 raise where.error(name, f"matrix.{key}", f"values must be strings, numbers or booleans, got {P.describe(v)}")
             if isinstance(v, str) and _has_control(v):
                 raise where.error(name, f"matrix.{key}", f"{v!r}: a matrix value names stage instances and may "
-                                  f"not hold control characters")
+                                  f"not hold unprintable characters (control, format or unassigned)")
         if len({_label(v) for v in values}) != len(values):
             raise where.error(name, f"matrix.{key}", "lists a value twice")
 

@@ -52,10 +52,13 @@ class Range:
         return not (self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi))
 
     def __str__(self) -> str:
-        lo = None if self.lo is None else ("> " if self.lo_open else ">= ") + f"{self.lo:g}"
-        hi = None if self.hi is None else ("< " if self.hi_open else "<= ") + f"{self.hi:g}"
+        def num(x: float) -> str:
+            return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+        lo = None if self.lo is None else ("> " if self.lo_open else ">= ") + num(self.lo)
+        hi = None if self.hi is None else ("< " if self.hi_open else "<= ") + num(self.hi)
         if lo and hi:
-            return f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+            return f"in {'(' if self.lo_open else '['}{num(self.lo)}, {num(self.hi)}{')' if self.hi_open else ']'}"
         return lo or hi or "any"
 
 
