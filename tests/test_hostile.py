@@ -402,3 +402,25 @@ def test_clean_keeps_both_instances_of_a_swept_path_parameter(hostile):
         assert (link / "read.txt").read_text() == read + "x"
     code, out, _ = hostile.cli("status")
     assert "3 fresh" in out, out
+
+
+def test_hashing_a_large_input_reports_its_progress(tmp_path, monkeypatch):
+    """A digest that takes more than two seconds says how far it has got, every few seconds;
+    a quick one says nothing."""
+    from pipeline import hashing
+
+    clock = iter(range(0, 10_000, 1))  # each reading of the clock one second later
+    monkeypatch.setattr(hashing.time, "monotonic", lambda: float(next(clock)))
+    monkeypatch.setattr(hashing, "CHUNK", 1 << 10)
+    said: list[str] = []
+    big = tmp_path / "big.bin"
+    big.write_bytes(b"x" * (16 << 10))
+    progress = hashing.HashProgress(str(big), big.stat().st_size, say=said.append)
+    hashing.file_digest(big, progress)
+    assert said and all(f"hashing {big}" in line and "GiB" in line for line in said)
+    assert len(said) <= 16 // 3 + 1
+
+    monkeypatch.setattr(hashing.time, "monotonic", lambda: 0.0)
+    quiet: list[str] = []
+    hashing.file_digest(big, hashing.HashProgress(str(big), 1, say=quiet.append))
+    assert not quiet
