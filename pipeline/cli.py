@@ -159,11 +159,11 @@ def cmd_run(args) -> int:
     if not report.ran and not report.failed and not report.cut_off:
         print(f"nothing to do: {len(report.fresh)} stage(s) fresh ({seconds:.2f} s)", file=sys.stderr)
     else:
-        print(f"{graph.name}: " + ", ".join(parts) + f" in {seconds:.1f} s", file=sys.stderr)
+        failed = f"; failed: {', '.join(report.failed)} (see `pipeline status`)" if report.failed else ""
+        print(f"{graph.name}: " + ", ".join(parts) + f" in {seconds:.1f} s" + failed, file=sys.stderr)
     if recording.file is not None:
         print(f"rerun recording: {_rel(recording.file)}  (open with: rerun {_rel(recording.file)})", file=sys.stderr)
     if report.failed:
-        print("failed: " + ", ".join(report.failed) + "  (see `pipeline status`)", file=sys.stderr)
         return 1 if report.crashed else 2
     return 1 if report.skipped else 0
 
@@ -271,13 +271,13 @@ def _size(n: float) -> str:
 
 def cmd_clean(args) -> int:
     from pipeline import graph as G
-    from pipeline.cache import Store
+    from pipeline.cache import MARKER, Store
     from pipeline.lock import OutputsLock
 
     graph = G.load(args.file)
     store = Store(graph.outputs)
-    if not graph.outputs.is_dir():
-        print(f"nothing to clean: {_rel(graph.outputs)} does not exist")
+    if not (graph.outputs / MARKER).is_file():  # absent, or empty: not yet the engine's
+        print(f"nothing to clean: {_rel(graph.outputs)} holds no results")
         return 0
     with OutputsLock(graph.outputs) as lock:
         lock.acquire(args.lock_timeout)

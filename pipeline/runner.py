@@ -245,7 +245,7 @@ class Runner:
             if outcome.trace:
                 self.progress.say(f"stage {stage.name} failed:\n" + outcome.trace)
             else:
-                self.progress.say(f"stage {stage.name} failed: {outcome.error}")
+                self.progress.say(f"error: stage {stage.name} failed: {outcome.error}")  # refused its input
             seconds = self.progress.stage_finished(stage.name, index, total, "FAILED")
             self.store.set_state(self.graph.name, stage.name, status="failed", key=key,
                                  error=(outcome.error or "failed").splitlines()[0][:300], seconds=seconds)

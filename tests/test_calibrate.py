@@ -132,7 +132,7 @@ def test_too_few_usable_views_fails_clearly(project, scene):
     shutil.copy(scene / "images" / "0001.png", photos / "a.png")
     cv2.imwrite(str(photos / "b.png"), np.full((480, 640, 3), 255, np.uint8))
     code, err, _ = _calibrate(project, scene, images=str(photos), min_views=3)
-    assert code == 1 and "Traceback" not in err
+    assert code == 2 and "Traceback" not in err
     assert "fewer than min_views = 3" in err and "0 board marker(s) found" in err
 
 
@@ -143,7 +143,7 @@ def test_pose_that_is_not_rigid_is_a_one_line_error(project, scene):
     cams[2] = cams[2].with_pose(bad)
     write_transforms(project.root / "transforms.json", cams, [str(p) for p in paths])
     code, err, _ = _calibrate(project, scene, method="known", dataset=str(project.root / "transforms.json"))
-    assert code == 1
+    assert code == 2
     line = [l for l in err.splitlines() if "failed" in l][0]
     assert "frame 2" in line and "not orthonormal" in line and "Traceback" not in err
 

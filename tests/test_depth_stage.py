@@ -121,18 +121,20 @@ def test_depth_stage_writes_every_method_and_scores_it(project):
 def test_bad_depth_settings_are_refused_by_name(project):
     project.stages(STAGES.replace("iterations = 300", "iterations = 20"))
     assert project.cli("run", "--rerun", "off", "--until", "train")[0] == 0
-    for extra, message in (('methods = ["expected"]', "methods"), ("step = 0.005", "step = 0.005"),
-                           ("threshold = -1.0", "threshold = -1.0"), ('model = "nope.npz"', "no input holds nope.npz"),
+    for extra, message in (('methods = ["expected"]', "[stages.depth] methods[0]:"),
+                           ("step = 0.005", "[stages.depth] step: expected number in (0, 0.002]"),
+                           ("threshold = -1.0", "[stages.depth] threshold: expected number > 0"),
+                           ('model = "nope.npz"', "no input holds nope.npz"),
                            ("checkpoint = 7", "checkpoints/model_00007.npz (inputs: train, scene); its train stage "
                                               "saves it only if `checkpoints` lists that iteration")):
         project.stages(STAGES.replace("iterations = 300", "iterations = 20") + extra + "\n")
         code, _, err = project.cli("run", "--rerun", "off")
-        assert code == 1 and "Traceback" not in err, err
+        assert code == 2 and "Traceback" not in err, err  # refused at load, or by the stage: bad input either way
         assert message in err, err
     project.stages(STAGES.replace("iterations = 300", "iterations = 20").replace('inputs = ["train", "scene"]',
                                                                                  'inputs = ["scene"]'))
     code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 1 and "no input holds model.npz" in err and "list a train stage" in err
+    assert code == 2 and "no input holds model.npz" in err and "list a train stage" in err
 
 
 def test_depth_errors_count_holes_see_through_and_false_surfaces():

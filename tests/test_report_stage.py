@@ -72,7 +72,7 @@ def test_report_gathers_the_pipeline(project):
 def test_report_needs_inputs(project):
     project.stages('[pipeline]\nname = "t"\n\n[stages.report]\nkind = "report"\n')
     code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 1 and "report: needs input stages" in err and "Traceback" not in err
+    assert code == 2 and "report: needs input stages" in err and "Traceback" not in err
 
 
 def test_report_of_a_sweep_has_grids_and_a_picture_per_instance(project):
@@ -118,12 +118,17 @@ def test_train_grid_has_a_row_per_nerf(tmp_path):
     from pipeline.stages.report import Entry, _train_grid
 
     entries = [Entry(f"train@lights={k}", "train", tmp_path, {"psnr_test": v, "ssim_test": 0.9, "psnr_train": v + 1,
-                     "expected_depth_error_opaque_median_mm": 0.4, "seconds_training": 250.0},
-                     {"labels": {"lights": k}}) for k, v in (("single", 24.5), ("array", 26.75))]
+                     "expected_depth_error_opaque_median_mm": 0.4},
+                     {"labels": {"lights": k}, "timings": {"training": 250.0}})  # the time: in the manifest
+               for k, v in (("single", 24.5), ("array", 26.75))]
+    entries.append(Entry("train@lights=none", "train", tmp_path, {"psnr_train": 30.0, "test_views": 0},
+                         {"labels": {"lights": "none"}}))
     summary = {}
     text = "\n".join(_train_grid(entries, summary))
     assert "| lights=single | 24.50 dB | 0.900 | 25.50 dB | 0.4 mm | 250 s |" in text
-    assert "| lights=array | 26.75 dB |" in text and set(summary["train_grid"]) == {"lights=single", "lights=array"}
+    assert "| lights=array | 26.75 dB |" in text
+    assert "| lights=none | no held-out views | no held-out views | 30.00 dB | - | - |" in text
+    assert set(summary["train_grid"]) == {"lights=single", "lights=array", "lights=none"}
 
 
 def test_success_grid_sets_the_papers_numbers_beside_ours_with_a_verdict_each(tmp_path):

@@ -114,5 +114,5 @@ def test_bad_object_is_a_one_line_stage_error(project):
     project.stages('[pipeline]\nname = "t"\ndevice = "cpu"\n[stages.scene]\nkind = "scene"\n'
                    'objects = [{ shape = "teapot" }]\n')
     code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 1
+    assert code == 2
     assert "objects[0].shape 'teapot' is not in the library" in err and "Traceback" not in err

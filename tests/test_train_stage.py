@@ -61,7 +61,11 @@ def test_train_learns_and_writes_model_and_metrics(project):
     assert last < 0.5 * first  # it learns
     assert metrics["psnr_test"] > 14 and len(metrics["psnr_test_per_view"]) == 2
     assert 0.3 < metrics["ssim_test"] < 1 and len(metrics["ssim_test_per_view"]) == 2
-    assert metrics["seconds_training"] > 0 and metrics["samples_per_second"] > 0
+    assert metrics["test_views"] == 2
+    # Wall-clock values live in the manifest, not in the artifact (they would defeat early cutoff).
+    assert not any("second" in k for k in metrics)
+    timings = json.loads((art / ".pipeline.json").read_text())["timings"]
+    assert timings["training"] > 0 and timings["samples per second"] > 0
     assert np.isfinite(metrics["expected_depth_error_opaque_median_mm"])
     model = np.load(art / "model.npz")
     assert model["field/table"].shape == (4, 4096, 2) and np.all(np.isfinite(model["field/density_w1"]))
@@ -86,9 +90,12 @@ def test_images_that_do_not_match_their_cameras_are_refused(project):
     (bad / "transforms_train.json").write_text(json.dumps(doc))
     project.stages(STAGES.replace('inputs = ["scene"]', 'inputs = ["data"]') +
                    f'\n[stages.data]\nkind = "calibrate"\nmethod = "known"\ndataset = "{bad}"\nmin_views = 1\n')
-    code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 1 and "Traceback" not in err
+    # The mismatched view is left out (this dataset has no test split: train would go on with the rest).
+    code, _, err = project.cli("run", "--rerun", "off", "--until", "data")
+    assert code == 0 and "Traceback" not in err, err
     assert "image is 32x24, its camera 64x48" in (project.root / "outputs" / "t" / "data" / "report.json").read_text()
+    kept = json.loads((project.root / "outputs" / "t" / "data" / "transforms_train.json").read_text())["frames"]
+    assert len(kept) == len(doc["frames"]) - 1
 
 
 def test_cut_out_rgba_images_train_on_random_backgrounds(project):
@@ -132,7 +139,7 @@ def test_divergence_stops_training_naming_the_step(project):
     names the step, and leaves no model behind."""
     project.stages(STAGES.replace("iterations = 300", "iterations = 300\nlr = 1e30"))
     code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 1 and "Traceback" not in err
+    assert code == 2 and "Traceback" not in err
     assert "train: diverged" in err and "at step" in err
     assert not (project.root / "outputs" / "t" / "train").exists()
 
@@ -146,7 +153,7 @@ def test_a_capture_too_large_to_index_is_refused_in_one_line(project, monkeypatc
     monkeypatch.setattr(trainer, "MAX_PIXELS", 1000)
     project.stages(STAGES)
     code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 1 and "Traceback" not in err
+    assert code == 2 and "Traceback" not in err
     assert "transforms_train.json" in err and "more than a 32-bit index holds" in err
     assert not (project.root / "outputs" / "t" / "train").exists()
 
@@ -154,8 +161,8 @@ def test_a_capture_too_large_to_index_is_refused_in_one_line(project, monkeypatc
 def test_a_negative_distortion_weight_is_refused(project):
     project.stages(STAGES.replace("iterations = 300", "iterations = 300\ndistortion = -0.1"))
     code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 1 and "Traceback" not in err
-    assert "train: distortion = -0.1; expected a weight of 0 or more" in err
+    assert code == 2 and "Traceback" not in err
+    assert "[stages.train] distortion: expected number >= 0, got number -0.1" in err
 
 
 def test_the_distortion_term_streams_to_rerun_beside_the_loss(project):

@@ -17,6 +17,7 @@ from pipeline.calibration.rigid import rigid_problem, similarity
 from pipeline.calibration.views import View, resolve_image
 from pipeline.cameras import OPENGL_TO_OPENCV, Camera
 from pipeline.errors import UserError
+from pipeline.formats.transforms import ROTATION_TOLERANCE
 
 
 @dataclass
@@ -35,6 +36,22 @@ def _read(path: Path) -> tuple[np.ndarray | None, str | None]:
     if img is None:
         return None, "unreadable image" if path.exists() else "image file missing"
     return img, None
+
+
+def rejected_files(records: list[dict], limit: int = 3) -> str:
+    """The rejected views of a report, for a one-line message: the first few files with their
+    reasons and the count, the folder named once when they share one:
+    'in /photos: 0000.png (unreadable image), 0001.png (0 board marker(s) found, min_markers = 2), ... (48 files rejected)'."""
+    bad = [r for r in records if r.get("reason")]
+    if not bad:
+        return f"{len(records)} view(s) given, none rejected"
+    paths = [Path(r["file"]) for r in bad]
+    folders = {f.parent for f in paths}
+    folder = folders.pop() if len(folders) == 1 and paths[0].parent != Path(".") else None
+    names = [f.name if folder else str(f) for f in paths]
+    listed = ", ".join(f"{n} ({r['reason']})" for n, r in zip(names[:limit], bad))
+    return ((f"in {folder}: " if folder else "") + listed
+            + (f", ... ({len(bad)} files rejected)" if len(bad) > limit else ""))
 
 
 def _expected_size(views: list[View], images: list[np.ndarray | None]) -> tuple[int, int] | None:
@@ -67,7 +84,7 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
             else:
                 detections[i] = det
     if size is None:
-        raise UserError("calibrate: none of the images could be read")
+        raise UserError(f"calibrate: none of the images could be read: {rejected_files(records)}")
     intr0 = _initial_intrinsics(views, size, p)
     poses0 = {}
     for i, det in detections.items():
@@ -77,8 +94,8 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
         else:
             poses0[i] = pose
     if len(poses0) < max(p.min_views, 1):
-        raise UserError(f"calibrate: {len(poses0)} view(s) with enough markers, fewer than min_views = {p.min_views} "
-                        f"({'; '.join(sorted({r['reason'] for r in records if r.get('reason')}))})")
+        raise UserError(f"calibrate: {len(poses0)} view(s) with enough markers, fewer than min_views = {p.min_views}: "
+                        f"{rejected_files(records)}")
     refine = ((("fx", "fy") if p.refine_focal else ()) + (("cx", "cy") if p.refine_principal_point else ())
               + (("k1", "k2") if p.distortion else ()))
     used = sorted(poses0)
@@ -157,7 +174,8 @@ def validated(views: list[View], scale: float = 1.0) -> Result:
         rec = {"file": str(v.path), "split": v.split}
         if v.camera is None:
             raise UserError(f"calibrate: {v.path}: no pose given for this image")
-        problem = rigid_problem(v.camera.c2w)
+        # The same tolerance as the import's check (views.from_transforms), which names the file.
+        problem = rigid_problem(v.camera.c2w, tol=ROTATION_TOLERANCE)
         if problem:
             raise UserError(f"calibrate: frame {i} ({v.path.name}): transform_matrix {problem}")
         img, reason = _read(v.path)

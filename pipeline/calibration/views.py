@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pipeline.cameras import Camera
 from pipeline.errors import UserError
-from pipeline.formats.transforms import read_transforms
+from pipeline.formats.transforms import camera_problem, frame_label, read_transforms
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 
@@ -49,16 +49,28 @@ def from_transforms(source: Path) -> list[View]:
         if not files and (source / "transforms.json").is_file():
             files = [(source / "transforms.json", "train")]
         if not files:
-            raise UserError(f"{source}: no transforms.json or transforms_train.json in this folder")
+            raise UserError(f"calibrate: {source}: no transforms.json or transforms_train.json in this folder")
     else:
         files = [(source, "train")]
     views = []
     for file, split in files:
         try:
-            cams, paths, _ = read_transforms(file)
-        except (OSError, ValueError, KeyError) as e:
-            raise UserError(f"{file}: not a readable transforms file ({type(e).__name__}: {e})") from None
-        views += [View(resolve_image(p), split, c) for p, c in zip(paths, cams)]
+            cams, paths, doc = read_transforms(file)
+        except OSError as e:
+            raise UserError(f"calibrate: {file}: cannot read it ({e.strerror or e})") from None
+        except ValueError as e:  # JSONDecodeError included; read_transforms names the file and frame
+            raise UserError(f"calibrate: {file}: not a readable transforms file "
+                            f"({str(e).replace(str(file) + ': ', '')})") from None
+        # Checked at import, before anything is copied, and named as the user's file writes them.
+        for i, (p, c) in enumerate(zip(paths, cams)):
+            label = frame_label(i, doc["frames"][i]["file_path"])
+            problem = camera_problem(c)
+            if problem:
+                raise UserError(f"calibrate: {file}: {label}: {problem}")
+            image = resolve_image(p)
+            if not image.is_file():
+                raise UserError(f"calibrate: {file}: {label}: image not found (no file {image})")
+            views.append(View(image, split, c))
     return views
 
 

@@ -49,20 +49,98 @@ def _intrinsics(c: Camera) -> tuple:
 
 
 def read_transforms(path: Path) -> tuple[list[Camera], list[Path], dict[str, Any]]:
-    """(cameras, image paths, the document) from a transforms.json."""
+    """(cameras, image paths, the document) from a transforms.json.
+
+    Raises ValueError (a one-line message naming the file and the frame) on a document that is
+    not a transforms file; the values are not checked here (see `camera_problem`)."""
     doc = json.loads(Path(path).read_text())
+    if not isinstance(doc, dict) or not isinstance(doc.get("frames", []), list):
+        raise ValueError(f"{path}: not a transforms file (expected an object with a list of 'frames')")
     cams, files = [], []
     for i, f in enumerate(doc.get("frames", [])):
-        merged = {**doc, **f}
-        w, h = int(merged["w"]), int(merged["h"])
-        if "fl_x" in merged:
-            fx = float(merged["fl_x"])
-            fy = float(merged.get("fl_y", fx))
-        elif "camera_angle_x" in merged:
-            fx = fy = w / (2 * math.tan(float(merged["camera_angle_x"]) / 2))
-        else:
-            raise ValueError(f"{path}: frame {i} has no focal length (fl_x or camera_angle_x)")
-        cx, cy = float(merged.get("cx", w / 2)), float(merged.get("cy", h / 2))
-        cams.append(Camera(w, h, fx, fy, cx, cy, np.array(f["transform_matrix"], dtype=np.float64)))
+        if not isinstance(f, dict) or not isinstance(f.get("file_path"), str):
+            raise ValueError(f"{path}: frame {i} is not an object with a 'file_path'")
+        try:
+            cams.append(_frame_camera(doc, f))
+        except (KeyError, ValueError, TypeError, OverflowError, ZeroDivisionError) as e:
+            what = f"no {e.args[0]!r}" if isinstance(e, KeyError) else str(e)
+            raise ValueError(f"{path}: {frame_label(i, f['file_path'])}: {what}") from None
         files.append(Path(path).parent / f["file_path"])
     return cams, files, doc
+
+
+def _frame_camera(doc: dict, f: dict) -> Camera:
+    merged = {**doc, **f}
+    w, h = int(merged["w"]), int(merged["h"])
+    if "fl_x" in merged:
+        fx = float(merged["fl_x"])
+        fy = float(merged.get("fl_y", fx))
+    elif "camera_angle_x" in merged:
+        fx = fy = w / (2 * math.tan(float(merged["camera_angle_x"]) / 2))
+    else:
+        raise ValueError("no focal length (fl_x or camera_angle_x)")
+    cx, cy = float(merged.get("cx", w / 2)), float(merged.get("cy", h / 2))
+    try:
+        c2w = np.array(f["transform_matrix"], dtype=np.float64)
+    except (ValueError, TypeError):
+        raise ValueError("transform_matrix is not a 4x4 array of numbers") from None
+    return Camera(w, h, fx, fy, cx, cy, c2w)
+
+
+def frame_label(index: int, file_path: str) -> str:
+    """How messages name a frame: its index and its file_path as the file writes it."""
+    return f"frame {index} ({file_path})"
+
+
+ROTATION_TOLERANCE = 1e-3
+"""|R^T R - I| and |last row - [0, 0, 0, 1]| allowed in a pose: poses written with 6 decimals
+are off by about 1e-6; a scaled or sheared matrix by far more."""
+FAR_FACTOR = 1000.0
+"""A camera further from the scene box than this many times the box's size is refused."""
+
+
+def camera_problem(cam: Camera, box: np.ndarray | None = None, tol: float = ROTATION_TOLERANCE) -> str | None:
+    """What is wrong with a camera read from a transforms file, or None: intrinsics that are not
+    positive and finite, a camera-to-world that is not a rigid 4x4 (finite, last row [0, 0, 0, 1],
+    an orthonormal rotation of determinant +1), or, with the scene box (2, 3), a camera absurdly
+    far from it."""
+    if not (cam.width > 0 and cam.height > 0):
+        return f"image size w = {cam.width}, h = {cam.height}; expected positive pixel counts"
+    for name, value in (("fl_x", cam.fx), ("fl_y", cam.fy)):
+        if not (math.isfinite(value) and value > 0):
+            return f"{name} = {value}; expected a positive focal length in pixels"
+    for name, value in (("cx", cam.cx), ("cy", cam.cy)):
+        if not math.isfinite(value):
+            return f"{name} = {value}; expected a finite principal point"
+    m = np.asarray(cam.c2w, dtype=np.float64)
+    if m.shape != (4, 4):
+        return f"transform_matrix has shape {list(m.shape)}; expected 4x4"
+    if not np.all(np.isfinite(m)):
+        return "transform_matrix holds NaN or infinite entries"
+    if np.abs(m[3] - [0, 0, 0, 1]).max() > tol:
+        return f"transform_matrix's last row is {m[3].tolist()}; expected [0, 0, 0, 1]"
+    r = m[:3, :3]
+    off = float(np.abs(r.T @ r - np.eye(3)).max())
+    if off > tol:
+        return f"rotation is not orthonormal (R^T R off by {off:.2g}; scaled or sheared?)"
+    if np.linalg.det(r) < 0:
+        return "rotation is a reflection (determinant -1)"
+    if box is not None:
+        t = m[:3, 3]
+        size = float(np.linalg.norm(box[1] - box[0]))
+        away = float(np.linalg.norm(np.maximum(0.0, np.maximum(box[0] - t, t - box[1]))))
+        if away > FAR_FACTOR * size:
+            return (f"camera position {np.round(t, 3).tolist()} lies {away:.3g} from the scene box (aabb), more "
+                    f"than {FAR_FACTOR:g} x its size {size:.3g}: wrong units?")
+    return None
+
+
+def usable_box(doc: dict[str, Any]) -> np.ndarray | None:
+    """The document's scene box "aabb" as a (2, 3) array with min < max on each axis, or None."""
+    try:
+        box = np.asarray(doc.get("aabb") or [], dtype=np.float64)
+    except (ValueError, TypeError):
+        return None
+    if box.shape != (2, 3) or not np.all(np.isfinite(box)) or np.any(box[1] <= box[0]):
+        return None
+    return box

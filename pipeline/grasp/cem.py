@@ -12,31 +12,36 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 
 from pipeline.cameras import Camera
 from pipeline.grasp.sampler import ImageGrasps
+from pipeline.params import PositiveFloat, Range
+
+GraspCount = Annotated[int, Range(1, 100_000)]
+"""A number of grasps."""
 
 
 @dataclass
 class CemConfig:
-    seed_samples: int = 512
+    seed_samples: GraspCount = 512
     """Grasps sampled by the antipodal sampler to start from. Dex-Net 4.0 starts from 128, but
     its GQ-CNN scores a colliding grasp low rather than out: with our analytic score, 128 seeds on
     an upright wineglass held no collision-free grasp to refit to (its rim grasps are about 1 in
     200 samples); 512 find them (10 of 10 lifted), for about 0.2 s more."""
-    gmm_samples: int = 64
+    gmm_samples: GraspCount = 64
     """Grasps drawn from the mixture in each iteration."""
-    iterations: int = 3
+    iterations: Annotated[int, Range(0, 100)] = 3
     """Refits of the mixture."""
-    refit_fraction: float = 0.25
+    refit_fraction: Annotated[float, Range(0, 1, lo_open=True)] = 0.25
     """Share of the grasps, the best by score, that the mixture is fitted to."""
-    component_fraction: float = 0.4
+    component_fraction: Annotated[float, Range(0, 1, lo_open=True)] = 0.4
     """Mixture components per elite grasp (at least one)."""
-    reg_covar: float = 0.01
+    reg_covar: PositiveFloat = 0.01
     """Added to the diagonal of each component's covariance (standardised units)."""
-    max_resamples: int = 100
+    max_resamples: Annotated[int, Range(1, 10_000)] = 100
     """Draws per iteration at most, to get gmm_samples grasps whose centre lies in the image
     (and in the mask, when there is one)."""
 

@@ -16,27 +16,28 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.cameras import pixel_directions
+from pipeline.params import NonNegativeFloat, PositiveFloat
 
 
 @dataclass
 class GripperGeometry:
     """ABB YuMi smart gripper as three boxes (metres); defaults from its data sheet."""
 
-    finger_thickness: float = 0.0109
+    finger_thickness: PositiveFloat = 0.0109
     """Each finger's size along the closing axis (outward from its inner face)."""
-    finger_width: float = 0.0212
+    finger_width: PositiveFloat = 0.0212
     """Each finger's size along y (perpendicular to closing and approach axes)."""
-    finger_length: float = 0.0428
+    finger_length: PositiveFloat = 0.0428
     """Each finger's size along the approach axis, from its tip back to the palm: the YuMi's
     finger is 52.2 mm long, but its last 9.4 mm sit inside the gripper base (finger joints at
     83.7 mm, base 93.1 mm deep), which the palm box covers."""
-    palm_x: float = 0.083
+    palm_x: PositiveFloat = 0.083
     """Palm size along the closing axis."""
-    palm_y: float = 0.069
+    palm_y: PositiveFloat = 0.069
     """Palm size along y."""
-    palm_depth: float = 0.093
+    palm_depth: PositiveFloat = 0.093
     """Palm size along the approach axis, from the finger roots further back."""
-    clearance: float = 0.0
+    clearance: NonNegativeFloat = 0.0
     """Gap between the object-facing (inner) face of each finger and the nominal jaw opening:
     inner faces sit at +-(width / 2 + clearance) along the closing axis. The YuMi opens to
     exactly its 50 mm width, so 0 checks the fingers where they are (the execute stage's

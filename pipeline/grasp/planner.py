@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 from scipy import ndimage
@@ -21,43 +22,44 @@ from pipeline.grasp.collision import CollisionResult, GripperGeometry, check_gra
 from pipeline.grasp.inpaint import inpaint_depth
 from pipeline.grasp.sampler import (Contacts, ImageGrasps, SamplerConfig, depth_gradient,
                                     image_directions_to_world, jaw_contacts, sample_antipodal)
+from pipeline.params import NonNegativeFloat, NonNegativeInt, PositiveFloat, Range
 
 
 @dataclass
 class QualityConfig:
-    friction: float = 1.0
+    friction: PositiveFloat = 1.0
     """Friction coefficient of the contacts (Dex-Net 4.0: 1.0)."""
-    samples: int = 25
+    samples: Annotated[int, Range(1, 10_000)] = 25
     """Perturbed copies of each grasp in the robust metrics."""
-    sigma_translation: float = 0.005
+    sigma_translation: NonNegativeFloat = 0.005
     """Standard deviation of the grasp's position in the robust metrics, metres."""
-    sigma_rotation: float = 0.01
+    sigma_rotation: NonNegativeFloat = 0.01
     """Standard deviation of the grasp's rotation, radians."""
-    sigma_friction: float = 0.1
+    sigma_friction: NonNegativeFloat = 0.1
     """Standard deviation of the friction coefficient."""
-    top_k: int = 10
+    top_k: NonNegativeInt = 10
     """Candidates (the best by robust force closure, collision-free first) that also get robust
     Ferrari-Canny (over the same perturbations, about 30 ms each) and gravity resistance."""
-    mass: float = 0.2
+    mass: PositiveFloat = 0.2
     """Mass assumed for the object in the gravity-resistance metric, kg (the planner does not
     know it)."""
-    force_limit: float = 20.0
+    force_limit: PositiveFloat = 20.0
     """Grip force per finger, N (YuMi: 20 N)."""
-    torque_scaling: float = 1000.0
+    torque_scaling: PositiveFloat = 1000.0
     """Torque scaling of Ferrari-Canny's wrench space (Dex-Net's robust Ferrari-Canny)."""
 
 
 @dataclass
 class CollisionConfig:
-    approach_distance: float = 0.10
+    approach_distance: NonNegativeFloat = 0.10
     """The gripper is swept from this far back along the approach to the grasp pose, metres."""
-    table_offset: float = 0.005
+    table_offset: NonNegativeFloat = 0.005
     """No part of the gripper may come closer to the table plane than this, metres."""
-    margin: float = 0.003
+    margin: NonNegativeFloat = 0.003
     """Every box of the gripper is grown by this much for the point test, metres: room for the
     robot's execution error (the execute stage's default is 1 mm per axis; with no margin and
     2 mm, 2 of the 10 best grasps on a singulated tape dispenser brought the palm down on it)."""
-    point_stride: int = 2
+    point_stride: Annotated[int, Range(1, 64)] = 2
     """Every n-th pixel of the depth image (each way) goes into the collision point cloud."""
     geometry: GripperGeometry = field(default_factory=GripperGeometry)
     """The gripper's palm and fingers as boxes (the ABB YuMi smart gripper's)."""

@@ -10,38 +10,45 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import cv2
 import numpy as np
 from scipy import ndimage
 
 from pipeline.cameras import Camera
+from pipeline.params import NonNegativeFloat, ParamError, PositiveFloat, Range
 
 
 @dataclass
 class SamplerConfig:
-    friction: float = 1.0
+    friction: PositiveFloat = 1.0
     """Friction coefficient of the 2D friction-cone test (Dex-Net 4.0 PJ: 1.0)."""
-    depth_grad_thresh: float = 0.0025
+    depth_grad_thresh: PositiveFloat = 0.0025
     """Depth step between neighbouring pixels of the downsampled image that makes an edge, metres."""
-    depth_grad_sigma: float = 1.0
+    depth_grad_sigma: Annotated[float, Range(0, 100)] = 1.0
     """Gaussian smoothing of the depth before edges and normals, pixels."""
-    downsample: int = 4
+    downsample: Annotated[int, Range(1, 64)] = 4
     """Edges are found on the depth image shrunk by this factor."""
-    max_rejection_samples: int = 4000
+    max_rejection_samples: Annotated[int, Range(1, 1_000_000)] = 4000
     """Antipodal pairs drawn at most."""
-    min_dist_from_boundary: int = 45
+    min_dist_from_boundary: Annotated[int, Range(0, 8192)] = 45
     """Grasp centres at least this far from the image border, pixels."""
-    min_depth_offset: float = 0.015
+    min_depth_offset: NonNegativeFloat = 0.015
     """The fingertips go at least this far past the shallowest depth at the centre, metres."""
-    max_depth_offset: float = 0.05
+    max_depth_offset: NonNegativeFloat = 0.05
     """... and at most this far."""
-    depth_samples_per_grasp: int = 3
+    depth_samples_per_grasp: Annotated[int, Range(1, 100)] = 3
     """Grasp depths drawn per antipodal pair."""
-    gripper_width: float = 0.05
+    gripper_width: PositiveFloat = 0.05
     """Largest opening of the jaws, metres (YuMi: 50 mm)."""
-    max_edge_pixels: int = 3000
+    max_edge_pixels: Annotated[int, Range(1, 10_000)] = 3000
     """Edge pixels kept (at random) before pairing, to bound the pairwise test."""
+
+    def check_params(self) -> None:
+        if self.max_depth_offset < self.min_depth_offset:
+            raise ParamError("max_depth_offset", f"expected at least min_depth_offset = {self.min_depth_offset:g}, "
+                                               f"got {self.max_depth_offset:g}")
 
 
 @dataclass

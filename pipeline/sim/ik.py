@@ -12,9 +12,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
+from pipeline.params import PositiveFloat, Range
 from pipeline.robots.kinematics import matrix_to_quat
 from pipeline.robots.yumi import arm as yumi_arm
 from pipeline.robots.yumi import tables as T
@@ -23,15 +25,15 @@ from pipeline.robots.yumi.description import arm_links, tcp_link
 
 @dataclass
 class IkConfig:
-    position_tolerance: float = 0.002
+    position_tolerance: PositiveFloat = 0.002
     """Largest accepted distance of the tool centre point from its target, metres (by FK)."""
-    angle_tolerance_deg: float = 2.0
+    angle_tolerance_deg: Annotated[float, Range(0, 180, lo_open=True)] = 2.0
     """Largest accepted rotation of the tool frame from its target, degrees (by FK)."""
-    restarts: int = 8
+    restarts: Annotated[int, Range(0, 1000)] = 8
     """Random restarts (seeded) when the seed state does not converge."""
-    refinements: int = 12
+    refinements: Annotated[int, Range(1, 1000)] = 12
     """Calls of pybullet's solver per start, each from the previous answer."""
-    damping: float = 1e-3
+    damping: PositiveFloat = 1e-3
     """Joint damping of the least-squares step (pybullet's default, 0.1, stops millimetres short)."""
 
 

@@ -24,47 +24,59 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Annotated
 
 import numpy as np
 
+from pipeline.params import NonNegativeFloat, ParamError, PositiveFloat, Range
 from pipeline.robots.yumi import tables as T
 from pipeline.sim.ik import IkSolver
 from pipeline.sim.world import SceneObject, SimConfig, World
 
 OUTCOMES = ("lifted", "slipped", "missed", "collided", "unreachable")
 
+Speed = Annotated[float, Range(0.001, 10)]
+"""A speed in m/s: at least 1 mm/s, so that a trial's simulated time stays bounded."""
+Seconds = Annotated[float, Range(0, 60)]
+"""A wait in simulated seconds."""
+
 
 @dataclass
 class TrialConfig:
-    pregrasp_distance: float = 0.10
+    pregrasp_distance: Annotated[float, Range(0, 1, lo_open=True)] = 0.10
     """How far back along the approach the gripper starts, metres."""
-    approach_speed: float = 0.10
+    approach_speed: Speed = 0.10
     """m/s along the approach."""
-    close_seconds: float = 0.6
+    close_seconds: Annotated[float, Range(0, 60, lo_open=True)] = 0.6
     """Time given to the fingers to close."""
-    lift_height: float = 0.10
+    lift_height: Annotated[float, Range(0, 1, lo_open=True)] = 0.10
     """Straight up after closing, metres."""
-    lift_speed: float = 0.10
+    lift_speed: Speed = 0.10
     """m/s."""
-    hold_seconds: float = 2.0
+    hold_seconds: Seconds = 2.0
     """Held still at the top before the outcome is taken."""
-    success_height: float = 0.08
+    success_height: PositiveFloat = 0.08
     """The held object must rise this far (80 % of the lift), metres."""
-    settle_seconds: float = 0.25
+    settle_seconds: Seconds = 0.25
     """The objects settle before the robot moves (a scene.json from elsewhere, or one dropped
     with other shapes, is not exactly at rest in this world)."""
-    position_noise: float = 0.001
+    position_noise: NonNegativeFloat = 0.001
     """Standard deviation of the execution error of the grasp centre, per axis, metres (a
     well-calibrated camera-to-robot transform; the YuMi's own repeatability is 0.02 mm)."""
-    angle_noise_deg: float = 0.5
+    angle_noise_deg: Annotated[float, Range(0, 180)] = 0.5
     """Standard deviation of the execution error of the gripper's orientation, degrees."""
-    waypoint_spacing: float = 0.01
+    waypoint_spacing: Annotated[float, Range(1e-4, 1)] = 0.01
     """IK waypoints along the approach and the lift, metres apart."""
-    max_joint_step: float = 0.3
+    max_joint_step: Annotated[float, Range(0, 2 * np.pi, lo_open=True)] = 0.3
     """Largest joint change between waypoints (rad); larger means the IK jumped branches."""
-    track_tolerance: float = 0.005
+    track_tolerance: PositiveFloat = 0.005
     """At the end of the approach the tool must be this close to the grasp pose, metres; farther
     means the arm was stopped by something."""
+
+    def check_params(self) -> None:
+        if self.success_height > self.lift_height:
+            raise ParamError("success_height", f"expected at most lift_height = {self.lift_height:g} (the object "
+                                             f"rises no further than the lift), got {self.success_height:g}")
 
 
 @dataclass

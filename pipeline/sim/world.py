@@ -13,37 +13,43 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import trimesh
 
 from pipeline.errors import UserError
+from pipeline.params import Fraction, NonNegativeFloat, ParamError, PositiveFloat, Range
 from pipeline.scenes.placement import TABLE_FRICTION
 
 
 @dataclass
 class SimConfig:
-    time_step: float = 1.0 / 240.0
+    time_step: Annotated[float, Range(1e-4, 0.1)] = 1.0 / 240.0
     """Seconds per physics step."""
-    solver_iterations: int = 150
+    solver_iterations: Annotated[int, Range(1, 10_000)] = 150
     """Constraint-solver iterations per step (VGN's 150; with pybullet's default, 50, 8 of the
     default clutter's best 10 grasps held against 9 of 10 at 150)."""
-    finger_friction: float = 1.0
+    finger_friction: NonNegativeFloat = 1.0
     """Lateral friction of the finger pads (pybullet multiplies it by the object's)."""
-    finger_spinning_friction: float = 0.1
+    finger_spinning_friction: NonNegativeFloat = 0.1
     """Spinning friction of the finger pads, resisting the object's rotation about the grip axis."""
-    finger_stiffness: float = 30000.0
+    finger_stiffness: PositiveFloat = 30000.0
     """Contact stiffness of the finger pads, N/m."""
-    finger_damping: float = 1000.0
+    finger_damping: PositiveFloat = 1000.0
     """Contact damping of the finger pads."""
-    gear_erp: float = 0.1
+    gear_erp: Fraction = 0.1
     """Error reduction of the finger gear constraint."""
-    gear_force: float = 50.0
+    gear_force: PositiveFloat = 50.0
     """Largest force of the gear constraint, N."""
     robot_base: list[float] = field(default_factory=lambda: [-0.40, 0.0, 0.0])
     """Where yumi_body stands on the table (x, y, z), metres; it faces +x, over the scene."""
-    robot_yaw_deg: float = 0.0
+    robot_yaw_deg: Annotated[float, Range(-360, 360)] = 0.0
     """Rotation of the robot about z, degrees."""
+
+    def check_params(self) -> None:
+        if len(self.robot_base) != 3:
+            raise ParamError("robot_base", f"expected an array of 3 numbers (x, y, z), got {len(self.robot_base)}")
 
 
 @dataclass

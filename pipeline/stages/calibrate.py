@@ -15,12 +15,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 
 from pipeline.errors import UserError
-from pipeline.params import InputPath
+from pipeline.params import InputPath, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, PositiveInt, Range
 
 
 @dataclass
@@ -34,17 +34,17 @@ class Params:
     colmap: the folder holding cameras.txt, images.txt and points3D.txt."""
     board: InputPath | None = None
     """The board description (marker ids and world corners); default: the input's gt/board.json."""
-    fx: float = 0.0
+    fx: NonNegativeFloat = 0.0
     """Initial focal length in pixels; 0 takes the input dataset's, else `fov`."""
-    fy: float = 0.0
+    fy: NonNegativeFloat = 0.0
     """Initial vertical focal length; 0 takes fx."""
-    cx: float = 0.0
+    cx: NonNegativeFloat = 0.0
     """Initial principal point x (pixel centres at +0.5); 0 takes the dataset's or the centre."""
-    cy: float = 0.0
+    cy: NonNegativeFloat = 0.0
     """Initial principal point y."""
-    fov: float = 60.0
+    fov: Annotated[float, Range(0, 180, lo_open=True, hi_open=True)] = 60.0
     """Horizontal field of view, degrees, when nothing else gives the focal length."""
-    focal_scale: float = 1.0
+    focal_scale: PositiveFloat = 1.0
     """Multiplies the initial focal lengths (1.03: start 3 % off, to exercise self-calibration)."""
     refine_focal: bool = True
     """aruco: refine the shared focal lengths fx, fy together with the poses."""
@@ -53,19 +53,27 @@ class Params:
     off against the camera rotations, and freeing it cost pose accuracy in our tests."""
     distortion: bool = False
     """aruco: also estimate radial distortion k1, k2, and write undistorted images."""
-    min_markers: int = 2
+    min_markers: PositiveInt = 2
     """A view needs at least this many board markers to be used."""
-    min_views: int = 3
+    min_views: PositiveInt = 3
     """Fail when fewer usable views than this remain."""
-    max_view_rms: float = 2.0
+    max_view_rms: PositiveFloat = 2.0
     """Reject a view whose reprojection RMS after adjustment exceeds this, pixels."""
-    outlier_px: float = 1.0
+    outlier_px: PositiveFloat = 1.0
     """Drop markers with a corner that reprojects further off than this, pixels (markers seen
     through glass are displaced as a whole)."""
-    scale: float = 1.0
+    scale: PositiveFloat = 1.0
     """transforms / colmap without markers: metres per unit of the dataset."""
-    test_every: int = 0
+    test_every: NonNegativeInt = 0
     """For a folder of photos: every n-th goes to the test split (0: none)."""
+
+    def check_params(self) -> None:
+        if self.fy and not self.fx:
+            raise ParamError("fy", "expected fx as well: fy is used only with fx (with fx = 0 both come from the "
+                                 "dataset or fov)")
+        if self.method == "colmap" and self.dataset is None:
+            raise ParamError("dataset", "expected the folder with cameras.txt and images.txt: method = \"colmap\" "
+                                      "needs it")
 
 
 def run(ctx, p: Params) -> None:
@@ -102,10 +110,16 @@ def run(ctx, p: Params) -> None:
 
     usable = [v for v in result.views if v.camera is not None]
     if len(usable) < p.min_views:
-        reasons = "; ".join(f"{r['file']}: {r['reason']}" for r in result.report["views"] if r.get("reason"))
+        from pipeline.calibration.solve import rejected_files
+
         raise UserError(f"calibrate: {len(usable)} usable view(s), fewer than min_views = {p.min_views}"
-                        + (f" ({reasons})" if reasons else ""))
-    _write_dataset(ctx, usable, result, upstream, _scene_box(upstream, p.dataset))
+                        + (f": {rejected_files(result.report['views'])}" if result.report["views"] else ""))
+    # The box comes first from where the views came from (a dataset file or folder, or the input
+    # stage), scaled as their poses are (method transforms' `scale`).
+    own = p.dataset if p.method in ("transforms", "known") and p.dataset is not None else (
+        None if p.images is not None or p.method == "colmap" else upstream)
+    _write_dataset(ctx, usable, result, upstream,
+                   _scene_box(own, [upstream, p.dataset], p.scale if p.method == "transforms" else 1.0))
 
 
 def _write_dataset(ctx, usable, result, upstream, aabb) -> None:
@@ -140,15 +154,27 @@ def _write_dataset(ctx, usable, result, upstream, aabb) -> None:
     ctx.write_metrics(metrics)
 
 
-def _scene_box(upstream: Path | None, dataset) -> list | None:
-    """The scene box ("aabb") the NeRF samples in, passed on from the upstream stage's or the
-    dataset's transforms files, whichever has one."""
-    for folder in (upstream, Path(dataset) if dataset else None):
-        for name in ("transforms.json", "transforms_train.json"):
-            if folder is not None and (folder / name).is_file():
-                aabb = json.loads((folder / name).read_text()).get("aabb")
-                if aabb is not None:
-                    return aabb
+def _scene_box(own, others, scale: float = 1.0) -> list | None:
+    """The scene box ("aabb") the NeRF samples in, passed on from transforms files: those of
+    `own` (the views' source: a transforms file, or a folder of them) first, its box multiplied
+    by `scale` as the poses are; else the first of `others` (the input stage's folder, a dataset)
+    that has one, as it is."""
+    for source, factor in [(own, scale)] + [(o, 1.0) for o in others if o is not None and o != own]:
+        if source is None:
+            continue
+        source = Path(source)
+        files = [source] if source.is_file() else [source / n for n in ("transforms.json", "transforms_train.json")]
+        for file in files:
+            try:
+                doc = json.loads(file.read_text()) if file.is_file() else None
+            except (OSError, ValueError):
+                doc = None
+            aabb = doc.get("aabb") if isinstance(doc, dict) else None
+            if aabb is not None:
+                try:
+                    return (np.asarray(aabb, dtype=np.float64) * factor).tolist() if factor != 1.0 else aabb
+                except (ValueError, TypeError):
+                    return aabb  # not numbers: the train stage says so
     return None
 
 

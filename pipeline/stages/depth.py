@@ -18,54 +18,73 @@ import time
 import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 
 from pipeline.errors import UserError
+from pipeline.params import NonNegativeFloat, ParamError, PositiveFloat, Range
 
 METHODS = ("vanilla", "threshold", "median")
 
 
 @dataclass
 class RenderCamera:
-    width: int = 516
+    width: Annotated[int, Range(1, 8192)] = 516
     """Image width, pixels (Dex-Net 4.0's PhoXi S: 516 x 386)."""
-    height: int = 386
+    height: Annotated[int, Range(1, 8192)] = 386
     """Image height, pixels."""
-    fx: float = 552.5
+    fx: PositiveFloat = 552.5
     """Horizontal focal length, pixels."""
-    fy: float = 552.5
+    fy: PositiveFloat = 552.5
     """Vertical focal length, pixels."""
-    cx: float = 256.0
+    cx: NonNegativeFloat = 256.0
     """Principal point's column, pixels, with pixel centres at +0.5 (the PhoXi S's)."""
-    cy: float = 192.25
+    cy: NonNegativeFloat = 192.25
     """Principal point's row, pixels."""
     eye: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.7])
     """Camera position, metres (the PhoXi S 0.7 m above the table)."""
     target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """The point it looks at."""
 
+    def check_params(self) -> None:
+        for key, size, side in (("cx", self.width, "width"), ("cy", self.height, "height")):
+            if getattr(self, key) > size:
+                raise ParamError(key, f"expected a principal point within the image ({side} {size} pixels), "
+                                      f"got {getattr(self, key):g}")
+        for key in ("eye", "target"):
+            if len(getattr(self, key)) != 3:
+                raise ParamError(key, f"expected an array of 3 numbers, got {len(getattr(self, key))}")
+        if np.allclose(self.eye, self.target):
+            raise ParamError("target", "expected a point other than the camera's eye")
+
 
 @dataclass
 class Params:
     model: str = "model.npz"
     """The model in the train stage's folder (or e.g. checkpoints/model_01000.npz)."""
-    checkpoint: int = 0
+    checkpoint: Annotated[int, Range(0, 10_000_000)] = 0
     """A training checkpoint's iteration, in place of `model` (0: `model`): reads
     checkpoints/model_NNNNN.npz, so a matrix can sweep training time."""
-    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    methods: list[Literal["vanilla", "threshold", "median"]] = field(default_factory=lambda: list(METHODS))
     """Depths to render: vanilla, threshold, median."""
-    threshold: float = 15.0
+    threshold: PositiveFloat = 15.0
     """m, per metre of world space: the threshold depth is where sigma first exceeds it (the
     paper's sweep: 1, 5, 15, 150, 500)."""
-    step: float = 0.001
+    step: Annotated[float, Range(0, 0.002, lo_open=True)] = 0.001
     """Marching step, metres (at most 0.002)."""
-    refine: int = 6
+    refine: Annotated[int, Range(0, 30)] = 6
     """Bisections that place the threshold crossing between two samples."""
-    min_opacity: float = 0.5
+    min_opacity: Annotated[float, Range(0, 1, lo_open=True)] = 0.5
     """Vanilla depth only where the accumulated opacity reaches this (NaN elsewhere)."""
     camera: RenderCamera = field(default_factory=RenderCamera)
     """The render camera (default: the PhoXi S looking down from 0.7 m)."""
+
+    def check_params(self) -> None:
+        if not self.model:
+            raise ParamError("model", "expected a model file in the train stage's folder, got an empty string")
+        if not self.methods:
+            raise ParamError("methods", f"expected at least one of {', '.join(METHODS)}")
 
 
 def resources(p: Params, device: str) -> dict[str, float]:

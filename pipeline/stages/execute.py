@@ -15,10 +15,12 @@ from __future__ import annotations
 import json
 import zlib
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 
 from pipeline.errors import UserError
+from pipeline.params import NonNegativeInt, ParamError, PositiveInt, Range
 from pipeline.sim.ik import IkConfig
 from pipeline.sim.trial import OUTCOMES, TrialConfig
 from pipeline.sim.world import SimConfig
@@ -28,11 +30,11 @@ from pipeline.sim.world import SimConfig
 class Params:
     grasps: str = "grasps.json"
     """The grasp file in each grasp input's folder."""
-    top: int = 10
+    top: NonNegativeInt = 10
     """Grasps executed per method: its best `top` in rank order (0: all)."""
     collision_free_only: bool = True
     """Execute only the grasps the planner found collision-free (a robot would not try the rest)."""
-    repeats: int = 1
+    repeats: Annotated[int, Range(1, 1000)] = 1
     """Trials per grasp, each with its own seed (its own execution error)."""
     trial: TrialConfig = field(default_factory=TrialConfig)
     """The pre-grasp, approach, close, lift and hold, the success criterion and the execution error."""
@@ -40,8 +42,12 @@ class Params:
     """The physics settings and where the robot stands."""
     ik: IkConfig = field(default_factory=IkConfig)
     """Inverse-kinematics tolerances and restarts."""
-    log_every: int = 8
+    log_every: PositiveInt = 8
     """Physics steps between the frames sent to Rerun (8 at 240 Hz: 30 frames a second)."""
+
+    def check_params(self) -> None:
+        if not self.grasps:
+            raise ParamError("grasps", "expected a grasp file in each grasp input's folder, got an empty string")
 
 
 def run(ctx, p: Params) -> None:

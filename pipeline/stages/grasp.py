@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 
@@ -22,6 +22,7 @@ from pipeline.errors import UserError
 from pipeline.grasp.cem import CemConfig
 from pipeline.grasp.planner import CollisionConfig, QualityConfig
 from pipeline.grasp.sampler import SamplerConfig
+from pipeline.params import NonNegativeInt, ParamError, Range
 
 
 @dataclass
@@ -33,13 +34,13 @@ class Params:
     mask: str = ""
     """Optional segmentation image in the input's folder, or an absolute path (nonzero = an
     object); grasps then start on its edges only."""
-    speckle_px: int = 150
+    speckle_px: NonNegativeInt = 150
     """Patches of depth of at most this many pixels that stand more than 1 cm apart from all
     around them (a NeRF's floaters) are removed before planning (0: keep them)."""
     policy: Literal["cem", "rank"] = "cem"
     """cem: Dex-Net 4.0's cross-entropy method (`[cem]`), which refines sampled seeds and ranks
     its last set; rank: sample `candidates` grasps and rank them all."""
-    candidates: int = 1000
+    candidates: Annotated[int, Range(1, 100_000)] = 1000
     """Grasps sampled and ranked by the rank policy."""
     cem: CemConfig = field(default_factory=CemConfig)
     """The cross-entropy method's seeds, mixture refits and iterations."""
@@ -49,10 +50,15 @@ class Params:
     """The grasp-quality metrics and their perturbations."""
     collision: CollisionConfig = field(default_factory=CollisionConfig)
     """The approach sweep of the gripper against the point cloud and the table."""
-    log_top: int = 10
+    log_top: NonNegativeInt = 10
     """Grasps drawn in Rerun (the best ones, as gripper boxes coloured by quality)."""
     log_rejected: bool = False
     """Also draw the colliding candidates in Rerun."""
+
+    def check_params(self) -> None:
+        for key in ("depth", "camera"):
+            if not getattr(self, key):
+                raise ParamError(key, "expected a file in the input stage's folder, got an empty string")
 
 
 def run(ctx, p: Params) -> None:
@@ -64,25 +70,30 @@ def run(ctx, p: Params) -> None:
     if not ctx.input_names:
         raise UserError("grasp: needs an input stage holding a depth image (the scene or depth stage)")
     folder = ctx.input(ctx.input_names[0])
+    stage = ctx.inputs(ctx.input_names[0])[0].name
     depth_file, camera_file = folder / p.depth, folder / p.camera
+    # Messages name the files as the parameters do, in the input stage, not its store folder.
+    shown = {"depth": f"{p.depth} (from stage {stage})", "camera": f"{p.camera} (from stage {stage})"}
     for f, what in ((depth_file, "depth"), (camera_file, "camera")):
         if not f.is_file():
-            raise UserError(f"grasp: {what} file {f} not found (parameter `{what}` = {getattr(p, what)!r})")
+            raise UserError(f"grasp: {what} file {getattr(p, what)} not found in stage {stage}'s folder "
+                            f"(parameter `{what}` = {getattr(p, what)!r})")
     try:
         depth = np.load(depth_file)
-    except (ValueError, OSError) as e:
-        raise UserError(f"grasp: depth {depth_file} is not a .npy array ({e.__class__.__name__}: {e})") from None
-    if depth.dtype.kind != "f":
-        raise UserError(f"grasp: depth {depth_file.name} holds {depth.dtype} values; expected float metres")
+    except (ValueError, OSError, EOFError) as e:
+        raise UserError(f"grasp: depth {shown['depth']} is not a .npy array ({e.__class__.__name__}: {e})") from None
+    if not isinstance(depth, np.ndarray):  # np.load opens a .npz archive as well
+        raise UserError(f"grasp: depth {shown['depth']} is a .npz archive, not a .npy array")
     try:
         camera = Camera.from_json(json.loads(camera_file.read_text()))
-    except (ValueError, KeyError, TypeError) as e:
-        raise UserError(f"grasp: camera {camera_file} is not a camera.json ({e.__class__.__name__}: {e})") from None
-    if depth.ndim != 2 or depth.shape != (camera.height, camera.width):
-        raise UserError(f"grasp: depth {depth_file.name} has shape {depth.shape}, but its camera is "
-                        f"{camera.width} x {camera.height}")
-    if not np.isfinite(depth).any():
-        raise UserError(f"grasp: depth {depth_file.name} has no valid pixel")
+    except (ValueError, KeyError, TypeError, OverflowError) as e:
+        raise UserError(f"grasp: camera {shown['camera']} is not a camera.json ({e.__class__.__name__}: {e})") from None
+    from pipeline.formats.transforms import camera_problem
+
+    problem = camera_problem(camera)
+    if problem:
+        raise UserError(f"grasp: camera {shown['camera']}: {problem}")
+    depth = _checked_depth(depth, shown["depth"], camera, shown["camera"])
     mask = None
     if p.mask:
         m = cv2.imread(str(folder / p.mask), cv2.IMREAD_UNCHANGED)
@@ -96,7 +107,7 @@ def run(ctx, p: Params) -> None:
         raise UserError(f"grasp: speckle_px = {p.speckle_px}; expected a pixel count (0: keep every patch)")
     depth, speckles = remove_speckles(depth, p.speckle_px)
     if not np.isfinite(depth).any():
-        raise UserError(f"grasp: depth {depth_file.name} holds nothing but speckles of at most {p.speckle_px} pixels")
+        raise UserError(f"grasp: depth {shown['depth']} holds nothing but speckles of at most {p.speckle_px} pixels")
     device = "cpu" if ctx.device in ("cpu", "auto") else ctx.device
     t = time.perf_counter()
     planned = plan_grasps(depth, camera, p.candidates, ctx.rng(), p.sampler, p.quality, p.collision, mask, device,
@@ -123,6 +134,35 @@ def run(ctx, p: Params) -> None:
         ctx.log.camera("world/camera", camera, depth=depth, static=True)
         ctx.log.points("world/points", planned.points, radii=0.001)  # the cloud the grasps were checked against
         _log_grasps(ctx, planned, p)
+
+
+def _checked_depth(depth: np.ndarray, shown: str, camera, camera_shown: str) -> np.ndarray:
+    """The depth image, checked: a 2-D float array of its camera's size, every pixel NaN (a hole),
+    0 (a hole too, as depth cameras write them) or a positive finite z-depth, at least one of them
+    valid. Returned as a float copy with NaN for every hole; bad input is a one-line UserError
+    naming the file as `shown`."""
+    if depth.ndim != 2:
+        raise UserError(f"grasp: depth {shown} is a {depth.ndim}-D array of shape {list(depth.shape)}; expected a "
+                        "2-D (h, w) image of metres")
+    if depth.dtype.kind != "f":
+        raise UserError(f"grasp: depth {shown} holds {depth.dtype} values; expected float metres")
+    if depth.shape != (camera.height, camera.width):
+        raise UserError(f"grasp: depth {shown} is {depth.shape[1]} x {depth.shape[0]} (shape {list(depth.shape)}), "
+                        f"but its camera {camera_shown} is {camera.width} x {camera.height}")
+    depth = depth.astype(depth.dtype if depth.dtype in (np.float32, np.float64) else np.float32)
+    infinite = int(np.isinf(depth).sum())
+    if infinite:
+        raise UserError(f"grasp: depth {shown}: {infinite} of {depth.size} pixels are infinite; expected metres, "
+                        "NaN (or 0) where there is no depth")
+    negative = depth < 0
+    if negative.any():
+        raise UserError(f"grasp: depth {shown}: {int(negative.sum())} of {depth.size} pixels are negative (down to "
+                        f"{float(depth[negative].min()):.3g}); expected z-depth in metres in front of the camera, "
+                        "NaN (or 0) where there is no depth")
+    depth[depth == 0] = np.nan
+    if not np.isfinite(depth).any():
+        raise UserError(f"grasp: depth {shown} holds no valid depth (every pixel NaN or 0)")
+    return depth
 
 
 def _picture(depth: np.ndarray, planned, camera, p: Params) -> np.ndarray:

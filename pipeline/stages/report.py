@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import UserError
+from pipeline.params import ParamError
 
 PAPER = ("Dex-NeRF (Ichnowski et al., CoRL 2021), Table 1, six transparent objects, 10 grasps each on "
          "a physical YuMi: Dex-NeRF threshold depth 9-10/10 per object, the PhoXi depth camera 0/10 "
@@ -32,6 +33,18 @@ class Params:
     paper_lifted: dict[str, dict[str, str]] = field(default_factory=dict)
     """The paper's grasps lifted per instance and method, "lifted/trials" (`"object=flask" =
     { threshold = "9/10" }`): set beside ours in the success grid, each with a verdict."""
+
+    def check_params(self) -> None:
+        # The instances and methods named are known only once the inputs have run; the numbers now.
+        for row, methods in self.paper_lifted.items():
+            for column, text in methods.items():
+                key = f"paper_lifted.{row}.{column}"
+                try:
+                    lifted, trials = (int(x) for x in text.split("/"))
+                except ValueError:
+                    raise ParamError(key, f"expected 'lifted/trials' (as '9/10'), got {text!r}") from None
+                if not 0 <= lifted <= trials or trials == 0:
+                    raise ParamError(key, f"expected 0 <= lifted <= trials and trials > 0, got {text!r}")
 
 
 @dataclass
@@ -311,15 +324,30 @@ def _train_grid(entries: list[Entry], summary: dict) -> list[str]:
     for e in entries:
         m = e.metrics
         label = _instance(e)
-        rows.append([label, f"{m['psnr_test']:.2f} dB" if "psnr_test" in m else None,
-                     f"{m['ssim_test']:.3f}" if "ssim_test" in m else None,
+        seconds = _timing(e, "training")
+        rows.append([label, _held_out(m, "psnr_test", "{:.2f} dB"), _held_out(m, "ssim_test", "{:.3f}"),
                      f"{m['psnr_train']:.2f} dB" if "psnr_train" in m else None,
                      _mm(m.get("expected_depth_error_opaque_median_mm")),
-                     f"{m['seconds_training']:.0f} s" if "seconds_training" in m else None])
+                     f"{seconds:.0f} s" if seconds is not None else None])
     summary["train_grid"] = {r[0]: {"psnr_test": r[1], "ssim_test": r[2], "psnr_train": r[3]} for r in rows}
     return (["## The NeRFs, per instance", ""]
             + _table(["instance", "held-out PSNR", "held-out SSIM", "training PSNR", "opaque depth error",
                       "training time"], rows))
+
+
+def _held_out(m: dict, key: str, form: str) -> str | None:
+    """A NeRF's held-out score, formatted; 'no held-out views' when it was trained on a dataset
+    without test views (its metrics say test_views = 0), else None (not known)."""
+    if isinstance(m.get(key), (int, float)):
+        return form.format(m[key])
+    return "no held-out views" if m.get("test_views") == 0 else None
+
+
+def _timing(e: Entry, name: str) -> float | None:
+    """One of the seconds (or rates) a stage timed, from its manifest's timings: wall-clock values
+    stay out of the artifacts, so that they never defeat early cutoff."""
+    value = (e.manifest.get("timings") or {}).get(name)
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
 def _instance(e: Entry) -> str:
@@ -413,14 +441,15 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
 
     m = e.metrics
     lines = [f"## The NeRF (`{e.name}`)", ""]
-    rows = [["held-out PSNR", f"{m['psnr_test']:.2f} dB" if "psnr_test" in m else None],
-            ["held-out SSIM", f"{m['ssim_test']:.3f}" if "ssim_test" in m else None],
+    seconds, rate = _timing(e, "training"), _timing(e, "samples per second")
+    rows = [["held-out PSNR", _held_out(m, "psnr_test", "{:.2f} dB")],
+            ["held-out SSIM", _held_out(m, "ssim_test", "{:.3f}")],
             ["training PSNR (last steps)", f"{m['psnr_train']:.2f} dB" if "psnr_train" in m else None],
             ["expected depth on opaque surfaces, median error",
              _mm(m.get("expected_depth_error_opaque_median_mm"))],
             ["steps", m.get("iterations")], ["device", m.get("device")],
-            ["training time", f"{m['seconds_training']:.0f} s" if "seconds_training" in m else None],
-            ["samples per second", f"{m['samples_per_second'] / 1e3:.0f} k" if "samples_per_second" in m else None]]
+            ["training time", f"{seconds:.0f} s" if seconds is not None else None],
+            ["samples per second", f"{rate / 1e3:.0f} k" if rate is not None else None]]
     lines += _table(["", ""], rows)
     if m.get("loss_curve"):
         picture = f"loss{_suffix(e)}.png"

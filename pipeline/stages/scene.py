@@ -14,12 +14,18 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 
 from pipeline.errors import UserError
-from pipeline.params import InputPath
+from pipeline.params import (Fraction, InputPath, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat,
+                             Range)
+
+ImageSide = Annotated[int, Range(8, 8192)]
+"""An image width or height in pixels (the stage refuses fewer than 8)."""
+RenderCount = Annotated[int, Range(1, 4096)]
+"""Samples per pixel of a render."""
 
 
 @dataclass
@@ -29,19 +35,29 @@ class ObjectSpec:
     turbine_housing, mount, tape_dispenser, safety_glasses, lion), or "file"."""
     file: InputPath | None = None
     """The mesh file (.obj, .stl, .ply, ...) when shape = "file"."""
-    scale: float = 1.0
+    scale: PositiveFloat = 1.0
     """Scale that turns the mesh file's units into metres (0.001 for millimetres)."""
     material: Literal["default", "glass", "plastic", "diffuse"] = "default"
     """"default" is the library's choice: glass, or clear plastic for the tape dispenser and glasses;
     a mesh file defaults to glass."""
-    color: list[float] = field(default_factory=lambda: [0.7, 0.2, 0.15])
+    color: list[Fraction] = field(default_factory=lambda: [0.7, 0.2, 0.15])
     """Linear RGB albedo of a diffuse object."""
-    checker: float = 0.0
+    checker: NonNegativeFloat = 0.0
     """Checker texture size in metres on a diffuse object (0: plain colour)."""
     upright: bool = True
     """Start upright (with a random yaw); false drops it in a random orientation."""
-    mass: float = 0.0
+    mass: NonNegativeFloat = 0.0
     """Mass in kg; 0 takes volume x the material's density."""
+
+    def check_params(self) -> None:
+        if not self.shape:
+            raise ParamError("shape", "expected a library object's name or \"file\", got an empty string")
+        if self.shape == "file" and self.file is None:
+            raise ParamError("file", "expected a mesh file: shape = \"file\" needs one")
+        if self.shape != "file" and self.file is not None:
+            raise ParamError("file", f"expected no file for the library object {self.shape!r} (set shape = \"file\" "
+                                     "to load the mesh file)")
+        _vector3(self.color, "color", "linear RGB values")
 
 
 @dataclass
@@ -49,38 +65,57 @@ class CameraRig:
     rig: Literal["hemisphere", "grid", "explicit"] = "hemisphere"
     """hemisphere: rings aimed at `target`; grid: the paper's workcell, grid_n x grid_n cameras on a
     grid_size square grid_height above the table; explicit: `poses`."""
-    radius: float = 0.55
+    radius: PositiveFloat = 0.55
     """Hemisphere radius, metres."""
-    elevations: list[float] = field(default_factory=lambda: [20.0, 40.0, 60.0, 80.0])
+    elevations: list[Annotated[float, Range(0, 90)]] = field(default_factory=lambda: [20.0, 40.0, 60.0, 80.0])
     """Hemisphere ring elevations, degrees above the table."""
-    per_ring: list[int] = field(default_factory=lambda: [16, 16, 12, 4])
+    per_ring: list[Annotated[int, Range(1, 1024)]] = field(default_factory=lambda: [16, 16, 12, 4])
     """Cameras on each ring."""
     target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.05])
     """Where hemisphere cameras look."""
-    grid_n: int = 5
+    grid_n: Annotated[int, Range(2, 13)] = 5
     """Workcell grid: cameras per side (2 to 13)."""
-    grid_size: float = 2.0
+    grid_size: PositiveFloat = 2.0
     """Workcell grid side, metres."""
-    grid_height: float = 1.0
+    grid_height: PositiveFloat = 1.0
     """Workcell grid height above the table, metres."""
-    poses: list[dict[str, list[float]]] = field(default_factory=list)
+    poses: list[dict[str, list[float | list[float]]]] = field(default_factory=list)
     """Explicit poses: tables with `eye` and `target` (and optional `up`), or `matrix` (4x4 rows)."""
-    width: int = 200
+    width: ImageSide = 200
     """Image width, pixels."""
-    height: int = 150
+    height: ImageSide = 150
     """Image height, pixels."""
-    fov: float = 50.0
+    fov: Annotated[float, Range(0, 180, lo_open=True, hi_open=True)] = 50.0
     """Horizontal field of view in degrees (used when fx is 0)."""
-    fx: float = 0.0
+    fx: NonNegativeFloat = 0.0
     """Focal length in pixels; 0 derives it from `fov`."""
-    fy: float = 0.0
+    fy: NonNegativeFloat = 0.0
     """Vertical focal length in pixels; 0 takes fx."""
-    cx: float = 0.0
+    cx: NonNegativeFloat = 0.0
     """Principal point x (pixel centres at +0.5); 0 puts it at the image centre."""
-    cy: float = 0.0
+    cy: NonNegativeFloat = 0.0
     """Principal point y; 0 puts it at the image centre."""
-    test_every: int = 8
+    test_every: NonNegativeInt = 8
     """Every n-th view goes to the test split (0: no test split)."""
+
+    def check_params(self) -> None:
+        if self.rig == "hemisphere":
+            if not self.elevations:
+                raise ParamError("elevations", "expected at least one ring elevation for rig = \"hemisphere\"")
+            if len(self.per_ring) != len(self.elevations):
+                raise ParamError("per_ring", f"expected one camera count per elevation ({len(self.elevations)}), "
+                                           f"got {len(self.per_ring)}")
+        if self.rig == "explicit" and not self.poses:
+            raise ParamError("poses", "expected at least one pose for rig = \"explicit\"")
+        _vector3(self.target, "target")
+        for i, pose in enumerate(self.poses):
+            _check_pose(pose, f"poses[{i}]")
+        if self.fy and not self.fx:
+            raise ParamError("fy", "expected fx as well: fy is used only with fx (with fx = 0 both come from fov)")
+        for key, size, side in (("cx", self.width, "width"), ("cy", self.height, "height")):
+            if getattr(self, key) > size:
+                raise ParamError(key, f"expected a principal point within the image ({side} {size} pixels; 0: the "
+                                      f"centre), got {getattr(self, key):g}")
 
 
 @dataclass
@@ -91,14 +126,20 @@ class SensorParams:
     """Sensor position, metres (Dex-Net's PhoXi S looks down from about 0.7 m)."""
     target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Where the sensor looks."""
-    projector_baseline: float = 0.1
+    projector_baseline: NonNegativeFloat = 0.1
     """Projector offset along the camera's x axis, metres."""
-    grazing_deg: float = 75.0
+    grazing_deg: Annotated[float, Range(0, 90)] = 75.0
     """No depth where the ray meets glass more obliquely than this, degrees from the normal."""
-    highlight_radiance: float = 2.0
+    highlight_radiance: NonNegativeFloat = 2.0
     """No depth where the Fresnel-weighted radiance of a light seen in glass exceeds this."""
-    noise_sigma: float = 0.0003
+    noise_sigma: NonNegativeFloat = 0.0003
     """Depth noise, metres."""
+
+    def check_params(self) -> None:
+        _vector3(self.eye, "eye")
+        _vector3(self.target, "target")
+        if np.allclose(self.eye, self.target):
+            raise ParamError("target", "expected a point other than the sensor's eye")
 
 
 @dataclass
@@ -109,7 +150,7 @@ class Params:
     object: str = ""
     """One library object by name in place of `objects` (with its defaults), so that a matrix
     can sweep objects: `matrix = { object = ["wineglass", "flask"] }`."""
-    layout_seed: int | None = None
+    layout_seed: NonNegativeInt | None = None
     """Seed of the objects' placement and drop. Unset: from the pipeline seed and the stage's
     name, so each instance of a sweep drops its own way; set it to keep one arrangement across a
     sweep (one light against an array, camera grids)."""
@@ -117,36 +158,88 @@ class Params:
     """singulated: apart from each other (one object: at the centre); clutter: dropped together."""
     lights: Literal["single", "array"] = "array"
     """One overhead panel, or light_grid x light_grid panels with the same total power."""
-    light_grid: int = 5
+    light_grid: Annotated[int, Range(1, 32)] = 5
     """Panels per side of the array (the paper uses 5)."""
-    light_height: float = 1.2
+    light_height: PositiveFloat = 1.2
     """Height of the lights above the table, metres."""
-    light_radiance: float = 30.0
+    light_radiance: NonNegativeFloat = 30.0
     """Radiance of the single panel; the array's panels share its power."""
-    environment: float = 0.25
+    environment: NonNegativeFloat = 0.25
     """Brightness of the surrounding room seen in reflections."""
     cameras: CameraRig = field(default_factory=CameraRig)
     """The training and test cameras."""
-    spp: int = 4
+    spp: RenderCount = 4
     """Samples per pixel (stratified) of the training views."""
-    test_spp: int = 16
+    test_spp: RenderCount = 16
     """Samples per pixel of the held-out test views: less render noise, so that a NeRF's
     test PSNR measures the NeRF rather than the noise of 4-sample renders."""
-    max_bounces: int = 8
+    max_bounces: Annotated[int, Range(1, 64)] = 8
     """Interfaces and bounces a path may take (glass needs at least 4 to be seen through)."""
-    light_samples: int = 4
+    light_samples: Annotated[int, Range(1, 256)] = 4
     """Light samples at each surface the camera sees directly."""
-    exposure: float = 1.0
+    exposure: PositiveFloat = 1.0
     """Scale from radiance to image brightness before the sRGB curve."""
     sensor: SensorParams = field(default_factory=SensorParams)
     """The structured-light depth camera (the PhoXi baseline)."""
-    board_half: float = 0.3
+    board_half: Annotated[float, Range(0, 1, lo_open=True)] = 0.3
     """Half the side of the printed ArUco board, metres."""
-    table_half: float = 0.4
+    table_half: Annotated[float, Range(0, 10, lo_open=True)] = 0.4
     """Half the side of the square table top, metres. Beyond it lies the room, seen only far
     away, so a NeRF's box can hold the whole table and treat the rest as an environment."""
-    board_marker: float = 0.09
+    board_marker: PositiveFloat = 0.09
     """Side of each ArUco marker, metres (16 markers ring the board's 36 cm work area)."""
+
+    def check_params(self) -> None:
+        if not self.object and not self.objects:
+            raise ParamError("objects", "expected at least one object (or `object`, a library object's name)")
+        if len(self.objects) > 255:
+            raise ParamError("objects", f"expected at most 255 objects (the masks store ids in 8 bits), "
+                                      f"got {len(self.objects)}")
+        if self.board_half > self.table_half:
+            raise ParamError("board_half", f"expected a board within the table (table_half = {self.table_half:g}), "
+                                         f"got {self.board_half:g}")
+        slot = 2 * self.board_half / 5  # the board's 5 x 5 slots, markers in the outer ring
+        if self.board_marker >= slot:
+            raise ParamError("board_marker", f"expected a marker smaller than its slot on the board (2 x board_half / "
+                                           f"5 = {slot:g} m), got {self.board_marker:g}")
+
+
+def _vector3(values: list, key: str, what: str = "numbers") -> None:
+    if len(values) != 3:
+        raise ParamError(key, f"expected an array of 3 {what}, got {len(values)}")
+
+
+def _check_pose(pose: dict, key: str) -> None:
+    """An explicit camera pose: `eye` and `target` (and optional `up`), 3 numbers each, or `matrix`,
+    a rigid 4x4 camera-to-world given as 4 rows of 4 numbers."""
+    for name in pose:
+        if name not in ("eye", "target", "up", "matrix"):
+            raise ParamError(f"{key}.{name}", "unknown pose key; expected eye, target and up, or matrix")
+    if "matrix" in pose:
+        if len(pose) > 1:
+            raise ParamError(key, "expected either `matrix` or `eye` and `target`, not both")
+        rows = pose["matrix"]
+        if len(rows) != 4 or not all(isinstance(r, list) and len(r) == 4 for r in rows):
+            raise ParamError(f"{key}.matrix", "expected 4 rows of 4 numbers (a camera-to-world matrix)")
+        m = np.asarray(rows, np.float64)
+        rot = m[:3, :3]
+        if not (np.allclose(m[3], [0, 0, 0, 1]) and np.allclose(rot.T @ rot, np.eye(3), atol=1e-3)
+                and np.linalg.det(rot) > 0):
+            raise ParamError(f"{key}.matrix", "expected a rigid camera-to-world matrix (a rotation, a translation "
+                                          "and a last row of 0, 0, 0, 1)")
+        return
+    for name in ("eye", "target", "up"):
+        if name not in pose:
+            if name == "up":
+                continue
+            raise ParamError(key, f"expected `eye` and `target` (or `matrix`); no `{name}`")
+        v = pose[name]
+        if len(v) != 3 or not all(isinstance(x, float) for x in v):
+            raise ParamError(f"{key}.{name}", f"expected an array of 3 numbers, got {len(v)} values")
+    if np.allclose(pose["eye"], pose["target"]):
+        raise ParamError(f"{key}.target", "expected a point other than the eye")
+    if "up" in pose and not np.any(pose["up"]):
+        raise ParamError(f"{key}.up", "expected a direction, got the zero vector")
 
 
 def run(ctx, p: Params) -> None:

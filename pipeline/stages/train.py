@@ -2,8 +2,9 @@
 
 Reads a dataset (transforms_train.json, transforms_test.json, images) from its input stage;
 writes model.npz (every parameter, the occupancy grid, the scene box, the configuration),
-metrics.json (loss curve, train and test PSNR, seconds, samples per second), checkpoints/model_NNNNN.npz
-at the iterations asked for, and test-view renders under test/.
+metrics.json (loss curve, train and test PSNR; no wall-clock values: the seconds and samples per
+second go to the manifest's timings), checkpoints/model_NNNNN.npz at the iterations asked for,
+and test-view renders under test/ (none when the dataset has no test views).
 """
 
 from __future__ import annotations
@@ -14,55 +15,68 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
 from pipeline.errors import UserError
+from pipeline.formats.transforms import usable_box
+from pipeline.params import NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, Range
+
+Steps = Annotated[int, Range(1, 10_000_000)]
+"""A count of training steps."""
 
 
 @dataclass
 class Params:
-    iterations: int = 5000
+    iterations: Steps = 5000
     """Training steps (about 3.7 minutes for the default scene on 2 CPU cores)."""
-    target_samples: int | None = None
+    target_samples: Annotated[int, Range(1, 1 << 22)] | None = None
     """Samples per step; the rays per step adapt to it. Unset: 16384 on the CPU (on 2 cores many
     small steps learn faster than few large ones, see benchmarks/RESULTS.md), 2^18 on CUDA."""
-    lr: float = 0.01
+    lr: PositiveFloat = 0.01
     """Adam learning rate (decayed by 3x at 60 % and 10x at 85 % of training)."""
-    step_size: float = 0.0015
+    step_size: Annotated[float, Range(1e-5, 0.1)] = 0.0015
     """Ray-marching step in world units (metres): fine enough for millimetre depth."""
-    levels: int | None = None
+    levels: Annotated[int, Range(1, 32)] | None = None
     """Hash-grid levels. Unset: 8 (on CUDA too; Instant-NGP's 16 levels of 2^19 entries
     overfit a capture of the default scene's size, see DEVICE_DEFAULTS)."""
-    log2_table: int | None = None
+    log2_table: Annotated[int, Range(1, 24)] | None = None
     """log2 of the hash-table entries per level. Unset: 16."""
-    base_resolution: int = 16
+    base_resolution: Annotated[int, Range(1, 1 << 16)] = 16
     """Coarsest grid resolution."""
-    max_resolution: int | None = None
+    max_resolution: Annotated[int, Range(1, 1 << 16)] | None = None
     """Finest grid resolution over the scene box. Unset: 1024 (0.8 mm cells over the default
     0.8 m table)."""
-    hidden: int | None = None
+    hidden: Annotated[int, Range(1, 256)] | None = None
     """Hidden-layer width of both networks. Unset: 32."""
-    occupancy_cell: float = 0.006
+    occupancy_cell: PositiveFloat = 0.006
     """Edge of an occupancy-grid cell in metres (each axis of the scene box gets as many cells
     as fit, at most 512)."""
-    occupancy_threshold: float = 5.0
+    occupancy_threshold: Annotated[float, Range(0, 15, hi_open=True)] = 5.0
     """Density per metre above which a cell is marched through; must stay below the depth
     threshold m (15 per metre), or glass is skipped as empty."""
-    occupancy_warmup: int = 64
+    occupancy_warmup: Annotated[int, Range(0, 10_000_000)] = 64
     """Steps before empty space is skipped."""
-    checkpoints: list[int] = field(default_factory=list)
+    checkpoints: list[Steps] = field(default_factory=list)
     """Iterations at which to save checkpoints/model_NNNNN.npz as well."""
-    preview_every: int = 100
+    preview_every: NonNegativeInt = 100
     """Log a preview of a held-out view to Rerun every this many steps (0: never)."""
-    occupancy_log_every: int = 500
+    occupancy_log_every: NonNegativeInt = 500
     """Log the occupied cells of the occupancy grid to Rerun as points every this many steps
     (0: never)."""
-    test_views: int = 0
+    test_views: NonNegativeInt = 0
     """Held-out views to evaluate at the end (0: all)."""
-    distortion: float = 0.0
+    distortion: NonNegativeFloat = 0.0
     """Weight of Mip-NeRF 360's distortion loss, which gathers each ray's weight in one place
     (0: off, the paper's plain photometric loss)."""
+
+    def check_params(self) -> None:
+        finest = self.max_resolution if self.max_resolution is not None else min(
+            d["max_resolution"] for d in DEVICE_DEFAULTS.values())
+        if self.base_resolution > finest:
+            raise ParamError("base_resolution", f"expected at most the finest resolution (max_resolution = {finest}), "
+                                              f"got {self.base_resolution}")
 
 
 DEVICE_DEFAULTS = {
@@ -93,23 +107,28 @@ def run(ctx, p: Params) -> None:
     if not ctx.input_names:
         raise UserError("train: needs an input stage with transforms_train.json (a scene or calibrate stage)")
     data = ctx.input(ctx.input_names[0])
+    stage = ctx.inputs(ctx.input_names[0])[0].name
+    # Messages name the input stage's file, not its folder in the store (objects/<id>/).
+    shown = f"transforms_train.json (from stage {stage})"
+    if not (data / "transforms_train.json").is_file():
+        raise UserError(f"train: stage {stage} wrote no transforms_train.json (a scene or calibrate stage does)")
     if not (p.distortion >= 0 and math.isfinite(p.distortion)):
         raise UserError(f"train: distortion = {p.distortion}; expected a weight of 0 or more")
     if p.occupancy_threshold >= 15.0:
         raise UserError("train: occupancy_threshold must stay below the depth threshold m = 15 per metre")
-    arch = init_taichi(ctx.device, ctx.seed, "train")
-    train, doc, _ = _load_views(data / "transforms_train.json")
-    box = np.asarray(doc.get("aabb") or [], dtype=np.float64)
+    train, doc, _ = _load_views(data / "transforms_train.json", shown, need_box=True)
+    box = usable_box(doc)
     # World units: metres unless the dataset says otherwise; the depth stage states its density
     # threshold per metre and converts with this.
     metres_per_unit = doc.get("metres_per_unit", 1.0)
     if not isinstance(metres_per_unit, (int, float)) or not metres_per_unit > 0:
-        raise UserError(f"train: {data / 'transforms_train.json'}: metres_per_unit = {metres_per_unit!r}; "
-                        "expected a positive number")
-    if box.shape != (2, 3) or np.any(box[1] <= box[0]):
-        raise UserError(f"train: {data / 'transforms_train.json'} has no usable 'aabb' (the scene box)")
-    test, _, test_cams = _load_views(data / "transforms_test.json") if (data / "transforms_test.json").exists() \
-        else (None, None, [])
+        raise UserError(f"train: {shown}: metres_per_unit = {metres_per_unit!r}; expected a positive number")
+    # No test split (a scene's cameras.test_every = 0, a dataset of training views only): train,
+    # and report no held-out scores.
+    test, _, test_cams = (_load_views(data / "transforms_test.json", f"transforms_test.json (from stage {stage})",
+                                      box=box, allow_empty=True)
+                          if (data / "transforms_test.json").exists() else (None, None, []))
+    arch = init_taichi(ctx.device, ctx.seed, "train")
 
     sizes = {k: v if getattr(p, k) is None else getattr(p, k)
              for k, v in (DEVICE_DEFAULTS["cuda" if arch == "cuda" else "cpu"]).items()}
@@ -123,7 +142,7 @@ def run(ctx, p: Params) -> None:
     try:
         trainer = Trainer(fcfg, tcfg, train, box)
     except OverflowError as e:  # a capture too large to index
-        raise UserError(f"train: {data / 'transforms_train.json'}: {e}") from None
+        raise UserError(f"train: {shown}: {e}") from None
     setup = time.perf_counter() - started
     (ctx.out / "checkpoints").mkdir()
     curve, samples_total = [], 0
@@ -155,46 +174,71 @@ def run(ctx, p: Params) -> None:
             bar.advance()
     train_seconds = time.perf_counter() - t0
     np.savez(ctx.out / "model.npz", **_model(trainer, fcfg, tcfg, p.iterations, metres_per_unit))
-    ctx.timings.update({"setup and compile": setup, "training": train_seconds})
+    # The model's cost goes to the manifest (`pipeline show`, the report's training time), not
+    # to metrics.json: CPU training is deterministic, and a retrained model of the same bytes
+    # must leave what reads it fresh (early cutoff), which a wall-clock field would defeat.
+    ctx.timings.update({"setup and compile": setup, "training": train_seconds,
+                        "samples per second": samples_total / max(train_seconds, 1e-9)})
 
     metrics = {"iterations": p.iterations, "loss_curve": curve, "final_loss": curve[-1][1],
                "psnr_train": -10 * math.log10(max(curve[-1][1], 1e-12)), "device": arch,
                "parameters": trainer.field.n_params, "samples_per_step_target": sizes["target_samples"],
-               # DESIGN.md's contract: the model's own cost. (A retrained model differs anyway, so
-               # the timings here cost no early cutoff.)
-               "seconds_training": train_seconds, "seconds_setup_and_compile": setup,
-               "samples_per_second": samples_total / max(train_seconds, 1e-9), "samples_total": samples_total}
-    ctx.timings["samples per second"] = metrics["samples_per_second"]
+               "samples_total": samples_total, "test_views": 0}
     if test is not None:
         metrics.update(_evaluate(ctx, trainer, test, test_cams, p.test_views, data))
     ctx.write_metrics(metrics)
 
 
-def _load_views(path: Path):
+def _load_views(path: Path, shown: str | None = None, box: np.ndarray | None = None, need_box: bool = False,
+                allow_empty: bool = False):
+    """(views, document, cameras) of a transforms file, every frame checked first: its camera
+    (intrinsics, a rigid pose, not absurdly far from the scene box `box` or the file's own) and
+    its image. Messages name the file as `shown` (default: its path) and the frame by index and
+    file_path as written. With `allow_empty`, a file of no frames gives (None, document, [])."""
     import cv2
 
-    from pipeline.formats.transforms import read_transforms
+    from pipeline.formats.transforms import camera_problem, frame_label, read_transforms
     from pipeline.nerf.trainer import Views
 
-    cams, files, doc = read_transforms(path)
+    shown = shown or str(path)
+    try:
+        cams, files, doc = read_transforms(path)
+    except OSError as e:
+        raise UserError(f"train: {shown}: cannot read it ({e.strerror or e})") from None
+    except ValueError as e:  # JSONDecodeError included
+        raise UserError(f"train: {shown}: not a transforms file ({str(e).replace(str(path) + ': ', '')})") from None
     if not cams:
-        raise UserError(f"train: {path} lists no frames")
+        if allow_empty:
+            return None, doc, []
+        raise UserError(f"train: {shown} lists no frames")
+    box = usable_box(doc) if box is None else box
+    if need_box and box is None:
+        raise UserError(f"train: {shown} has no usable 'aabb' (the scene box): add \"aabb\": [[xmin, ymin, zmin], "
+                        "[xmax, ymax, zmax]] in the poses' units to the dataset's transforms file (the calibrate "
+                        "stage passes it on)")
+    labels = [frame_label(i, f["file_path"]) for i, f in enumerate(doc["frames"])]
+    for label, cam in zip(labels, cams):
+        problem = camera_problem(cam, box)
+        if problem:
+            raise UserError(f"train: {shown}: {label}: {problem}")
     images = []
-    for cam, f in zip(cams, files):
+    for label, cam, f in zip(labels, cams, files):
+        if not f.is_file():
+            raise UserError(f"train: {shown}: {label}: image not found")
         img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
         if img is None:
-            raise UserError(f"train: {f}: unreadable image")
+            raise UserError(f"train: {shown}: {label}: unreadable image")
         if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
-            raise UserError(f"train: {f} is {img.shape[1]}x{img.shape[0]} but its camera in {path.name} is "
-                            f"{cam.width}x{cam.height}")
+            raise UserError(f"train: {shown}: {label}: {f.name} is {img.shape[1]}x{img.shape[0]} but its camera in "
+                            f"{path.name} is {cam.width}x{cam.height}")
         if img.dtype not in (np.uint8, np.uint16):
-            raise UserError(f"train: {f}: {img.dtype} pixels; expected 8- or 16-bit")
+            raise UserError(f"train: {shown}: {label}: {img.dtype} pixels; expected 8- or 16-bit")
         img = img.astype(np.float32) / np.iinfo(img.dtype).max
         if img.ndim == 2:
             img = np.repeat(img[..., None], 3, axis=2)
         images.append(np.concatenate([img[..., 2::-1], img[..., 3:]], axis=2))  # BGR(A) -> RGB(A)
     if len({im.shape for im in images}) != 1:
-        raise UserError(f"train: the images of {path} differ in size or channels (all RGB, or all RGBA)")
+        raise UserError(f"train: the images of {shown} differ in size or channels (all RGB, or all RGBA)")
     stack = np.stack(images)
     views = Views(stack[..., :3], np.stack([c.c2w for c in cams]).astype(np.float32),
                   np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32),
@@ -255,7 +299,7 @@ def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
             first, opaque = truth
             z = expected_z_depth(dist, opacity, intr, cam.width, cam.height)
             depth_errors.append(opaque_depth_errors(z, opacity, first, opaque))
-    metrics = {"psnr_test": float(np.mean(psnrs)), "psnr_test_per_view": psnrs,
+    metrics = {"test_views": len(psnrs), "psnr_test": float(np.mean(psnrs)), "psnr_test_per_view": psnrs,
                "ssim_test": float(np.mean(ssims)), "ssim_test_per_view": ssims}
     e = np.concatenate(depth_errors) if depth_errors else np.zeros(0)
     if e.size:
