@@ -15,6 +15,28 @@ from dataclasses import dataclass
 import numpy as np
 
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+ROTATION_TOLERANCE = 1e-3
+"""|R^T R - I| and |last row - [0, 0, 0, 1]| allowed in a pose: poses written with 6 decimals
+are off by about 1e-6; a scaled or sheared matrix by far more."""
+
+
+def rigid_problem(m, tol: float = ROTATION_TOLERANCE) -> str | None:
+    """Why a matrix is not a rigid 4x4 transform (finite, last row [0, 0, 0, 1], an orthonormal
+    rotation of determinant +1), or None."""
+    m = np.asarray(m, dtype=np.float64)
+    if m.shape != (4, 4):
+        return f"has shape {list(m.shape)}; expected 4x4"
+    if not np.all(np.isfinite(m)):
+        return "holds NaN or infinite entries"
+    if np.abs(m[3] - [0, 0, 0, 1]).max() > tol:
+        return f"last row is {m[3].tolist()}; expected [0, 0, 0, 1]"
+    r = m[:3, :3]
+    off = float(np.abs(r.T @ r - np.eye(3)).max())
+    if off > tol:
+        return f"rotation is not orthonormal (R^T R off by {off:.2g}; scaled or sheared?)"
+    if np.linalg.det(r) < 0:
+        return "rotation is a reflection (determinant -1)"
+    return None
 
 
 @dataclass

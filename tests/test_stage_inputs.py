@@ -140,9 +140,9 @@ def test_a_bad_pose_from_a_users_own_kind_stops_train_in_one_line(project):
                    f'source = "{src}"\n[stages.train]\nkind = "train"\ninputs = ["data"]\n' + TINY_TRAIN)
     code, _, err = project.cli("run", "--rerun", "off")
     line = _failure(err, "train")
-    assert code != 0
-    assert ("train: transforms_train.json (from stage data): frame 1 (images/0001.png): rotation is not "
-            "orthonormal") in line
+    assert code == 2
+    assert ("train: transforms_train.json (from stage data): frame 1 (images/0001.png): transform_matrix rotation "
+            "is not orthonormal") in line
     assert not (project.root / "outputs" / "t" / "train").exists()
 
 

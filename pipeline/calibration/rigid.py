@@ -5,24 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def rigid_problem(m: np.ndarray, tol: float = 1e-4) -> str | None:
-    """Why a 4x4 matrix is not a rigid transform (rotation and translation), or None."""
-    m = np.asarray(m, dtype=np.float64)
-    if m.shape != (4, 4):
-        return f"is {m.shape[0]}x{m.shape[1] if m.ndim > 1 else 1}, not 4x4"
-    if not np.all(np.isfinite(m)):
-        return "has NaN or infinite entries"
-    if not np.allclose(m[3], [0, 0, 0, 1], atol=tol):
-        return f"bottom row is {m[3].tolist()}, not [0, 0, 0, 1]"
-    r = m[:3, :3]
-    err = np.abs(r.T @ r - np.eye(3)).max()
-    if err > tol:
-        return f"rotation part is not orthonormal (|R^T R - I| = {err:.2g}; scaled or sheared?)"
-    if np.linalg.det(r) < 0:
-        return "rotation part is a reflection (determinant -1)"
-    return None
-
-
 def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """(s, R, t) minimising sum |s R src_i + t - dst_i|^2 (Umeyama 1991); (n, 3) points, n >= 3."""
     src, dst = np.asarray(src, float), np.asarray(dst, float)

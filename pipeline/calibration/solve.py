@@ -13,11 +13,11 @@ import numpy as np
 
 from pipeline.calibration.bundle import Intrinsics, adjust, initial_pose
 from pipeline.calibration.markers import BoardSpec, Detection, detect, make_detector
-from pipeline.calibration.rigid import rigid_problem, similarity
+from pipeline.calibration.rigid import similarity
+from pipeline.cameras import rigid_problem
 from pipeline.calibration.views import View, resolve_image
 from pipeline.cameras import OPENGL_TO_OPENCV, Camera
 from pipeline.errors import UserError
-from pipeline.formats.transforms import ROTATION_TOLERANCE
 
 
 @dataclass
@@ -174,8 +174,7 @@ def validated(views: list[View], scale: float = 1.0) -> Result:
         rec = {"file": str(v.path), "split": v.split}
         if v.camera is None:
             raise UserError(f"calibrate: {v.path}: no pose given for this image")
-        # The same tolerance as the import's check (views.from_transforms), which names the file.
-        problem = rigid_problem(v.camera.c2w, tol=ROTATION_TOLERANCE)
+        problem = rigid_problem(v.camera.c2w)  # the import's tolerance (views.from_transforms)
         if problem:
             raise UserError(f"calibrate: frame {i} ({v.path.name}): transform_matrix {problem}")
         img, reason = _read(v.path)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.cameras import Camera
+from pipeline.cameras import ROTATION_TOLERANCE, Camera, rigid_problem
 
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
 
@@ -92,9 +92,6 @@ def frame_label(index: int, file_path: str) -> str:
     return f"frame {index} ({file_path})"
 
 
-ROTATION_TOLERANCE = 1e-3
-"""|R^T R - I| and |last row - [0, 0, 0, 1]| allowed in a pose: poses written with 6 decimals
-are off by about 1e-6; a scaled or sheared matrix by far more."""
 FAR_FACTOR = 1000.0
 """A camera further from the scene box than this many times the box's size is refused."""
 
@@ -113,18 +110,9 @@ def camera_problem(cam: Camera, box: np.ndarray | None = None, tol: float = ROTA
         if not math.isfinite(value):
             return f"{name} = {value}; expected a finite principal point"
     m = np.asarray(cam.c2w, dtype=np.float64)
-    if m.shape != (4, 4):
-        return f"transform_matrix has shape {list(m.shape)}; expected 4x4"
-    if not np.all(np.isfinite(m)):
-        return "transform_matrix holds NaN or infinite entries"
-    if np.abs(m[3] - [0, 0, 0, 1]).max() > tol:
-        return f"transform_matrix's last row is {m[3].tolist()}; expected [0, 0, 0, 1]"
-    r = m[:3, :3]
-    off = float(np.abs(r.T @ r - np.eye(3)).max())
-    if off > tol:
-        return f"rotation is not orthonormal (R^T R off by {off:.2g}; scaled or sheared?)"
-    if np.linalg.det(r) < 0:
-        return "rotation is a reflection (determinant -1)"
+    problem = rigid_problem(m, tol)
+    if problem:
+        return f"transform_matrix {problem}"
     if box is not None:
         t = m[:3, 3]
         size = float(np.linalg.norm(box[1] - box[0]))

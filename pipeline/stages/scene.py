@@ -221,12 +221,11 @@ def _check_pose(pose: dict, key: str) -> None:
         rows = pose["matrix"]
         if len(rows) != 4 or not all(isinstance(r, list) and len(r) == 4 for r in rows):
             raise ParamError(f"{key}.matrix", "expected 4 rows of 4 numbers (a camera-to-world matrix)")
-        m = np.asarray(rows, np.float64)
-        rot = m[:3, :3]
-        if not (np.allclose(m[3], [0, 0, 0, 1]) and np.allclose(rot.T @ rot, np.eye(3), atol=1e-3)
-                and np.linalg.det(rot) > 0):
-            raise ParamError(f"{key}.matrix", "expected a rigid camera-to-world matrix (a rotation, a translation "
-                                          "and a last row of 0, 0, 0, 1)")
+        from pipeline.cameras import rigid_problem
+
+        problem = rigid_problem(rows)
+        if problem:
+            raise ParamError(f"{key}.matrix", f"expected a rigid camera-to-world matrix; this one {problem}")
         return
     for name in ("eye", "target", "up"):
         if name not in pose:
