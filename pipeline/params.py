@@ -104,6 +104,10 @@ def type_name(tp: Any) -> str:
         return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
     if origin in (Union, types.UnionType):
         return " or ".join(type_name(a) for a in typing.get_args(tp) if a is not type(None))
+    if origin is list and typing.get_args(tp):
+        return f"array of {type_name(typing.get_args(tp)[0])}"
+    if origin is tuple and len(typing.get_args(tp)) == 2 and typing.get_args(tp)[1] is Ellipsis:
+        return f"array of {type_name(typing.get_args(tp)[0])}"
     if origin in (list, tuple):
         return "array"
     if origin is dict or dataclasses.is_dataclass(tp):
@@ -136,14 +140,16 @@ def coerce(value: Any, tp: Any, key: str, base_dir: pathlib.Path) -> Any:
             return value
         raise fail()
     if origin in (Union, types.UnionType):
+        arms = [a for a in typing.get_args(tp) if a is not type(None)]
         errors = []
-        for arm in typing.get_args(tp):
-            if arm is type(None):
-                continue
+        for arm in arms:
             try:
                 return coerce(value, arm, key, base_dir)
             except ParamError as e:
-                errors.append(e)
+                if _container(arm) == _container_of(value):
+                    errors.append(e)
+        if len(errors) == 1:  # one arm of the value's shape (an array, a table): its own, precise error
+            raise errors[0]
         raise fail()
     if origin is list:
         (item,) = typing.get_args(tp) or (Any,)
@@ -193,6 +199,20 @@ def coerce(value: Any, tp: Any, key: str, base_dir: pathlib.Path) -> Any:
             return pathlib.Path(value)
         raise fail()
     raise ParamError(key, f"parameter type {tp!r} is not supported by the engine")
+
+
+def _container(tp: Any) -> str:
+    """'array', 'table' or 'value': the TOML shape a type takes."""
+    origin = typing.get_origin(tp)
+    if origin is Annotated:
+        return _container(typing.get_args(tp)[0])
+    if origin in (list, tuple):
+        return "array"
+    return "table" if origin is dict or dataclasses.is_dataclass(tp) else "value"
+
+
+def _container_of(value: Any) -> str:
+    return "array" if isinstance(value, list) else "table" if isinstance(value, dict) else "value"
 
 
 def hints(cls: type) -> dict[str, Any]:

@@ -91,7 +91,7 @@ OUT_OF_RANGE = [
     ("scene", {"cameras": {"poses": [{"matrix": [[2.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]}]}},
      "cameras.poses[0].matrix"),
     ("scene", {"cameras": {"poses": [{"matrix": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, math.inf]]}]}},
-     "cameras.poses[0].matrix[3]"),
+     "cameras.poses[0].matrix[3][3]"),
     ("scene", {"layout_seed": -1}, "layout_seed"),
     ("scene", {"spp": 0}, "spp"),
     ("scene", {"test_spp": 10**6}, "test_spp"),
