@@ -424,3 +424,54 @@ def test_hashing_a_large_input_reports_its_progress(tmp_path, monkeypatch):
     quiet: list[str] = []
     hashing.file_digest(big, hashing.HashProgress(str(big), 1, say=quiet.append))
     assert not quiet
+
+
+@pytest.mark.parametrize("case", ["nan_pose", "sheared_pose", "missing_image", "no_box", "negative_depth",
+                                  "depth_of_another_size"])
+def test_hostile_data_fails_its_stage_in_one_line_and_touches_nothing(hostile, case):
+    """Data a stage is given (from a user's own kind, which checks nothing): the stage refuses
+    it in one line naming the file, exit 2, nothing cached for it, nothing outside outputs."""
+    import numpy as np
+    from test_stage_inputs import DEPTHS_KIND, FILES_KIND, TINY_TRAIN, _dataset, _failure
+
+    from pipeline.formats.transforms import read_transforms, write_transforms
+
+    hostile.write("kinds/files.py", FILES_KIND)
+    hostile.write("kinds/depths.py", DEPTHS_KIND)
+    data = hostile.root.parent / "user" / "capture"
+    _dataset(data, box=None if case == "no_box" else [[-0.2, -0.2, -0.01], [0.2, 0.2, 0.2]])
+    if case in ("nan_pose", "sheared_pose"):
+        cams, files, doc = read_transforms(data / "transforms_train.json")
+        c2w = cams[1].c2w.copy()
+        c2w[0, 0] = np.nan if case == "nan_pose" else c2w[0, 0] + 0.3
+        cams[1] = cams[1].with_pose(c2w)
+        write_transforms(data / "transforms_train.json", cams, [f"images/{k:04d}.png" for k in range(len(cams))],
+                         {"aabb": doc["aabb"]})
+    if case == "missing_image":
+        (data / "images" / "0003.png").unlink()
+    if case.endswith("depth"):
+        stage, words = "grasp", "3072 of 3072 pixels are negative"
+        depth = "negative.npy"
+    elif case == "depth_of_another_size":
+        stage, words, depth = "grasp", "its camera camera.json (from stage depths) is 64 x 48", "small.npy"
+    else:
+        stage = "train"
+        words = {"nan_pose": "frame 1 (images/0001.png): transform_matrix holds NaN",
+                 "sheared_pose": "frame 1 (images/0001.png): transform_matrix rotation is not orthonormal",
+                 "missing_image": "frame 3 (images/0003.png): image not found",
+                 "no_box": "no usable 'aabb'"}[case]
+    if stage == "grasp":
+        hostile.stages('[stages.depths]\nkind = "kinds.depths"\n[stages.grasp]\nkind = "grasp"\ninputs = ["depths"]\n'
+                       f'depth = "{depth}"\ncamera = "camera.json"\npolicy = "rank"\ncandidates = 10\n')
+    else:
+        hostile.stages(f'[pipeline]\ndevice = "cpu"\n[stages.data]\nkind = "kinds.files"\nsource = "{data}"\n'
+                       '[stages.train]\nkind = "train"\ninputs = ["data"]\n' + TINY_TRAIN)
+    top = hostile.root.parent
+    before = snapshot(top, skip=hostile.root / "outputs")
+    code, out, err = hostile.cli("run", "--rerun", "off")
+    assert code == 2, err
+    line = _failure(err, stage)
+    assert words in line, line
+    assert "objects/" not in line
+    assert snapshot(top, skip=hostile.root / "outputs") == before
+    assert not (hostile.root / "outputs" / "stages" / stage).exists()

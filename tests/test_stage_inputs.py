@@ -63,11 +63,19 @@ def _dataset(folder: Path, n: int = 5, box=BOX, name: str = "transforms_train.js
     return cams, names
 
 
+PROGRESS = ("[", "  ", "pybullet build time", "Warp ")
+"""How the lines of a run's progress start (stage started and finished, inner loops, the
+libraries' banners); the rest is the failure's report."""
+
+
 def _failure(err: str, stage: str) -> str:
-    """The engine's one line for a failed stage; checks that nothing else said more."""
+    """The engine's one line for a failed stage; checks that nothing else said more: besides
+    the progress, at most 3 lines (the error and the run's summary)."""
     assert "Traceback" not in err, err
     lines = [line for line in err.splitlines() if f"stage {stage} failed: " in line]
     assert len(lines) == 1, err
+    assert lines[0].startswith("error: "), err
+    assert len([line for line in err.splitlines() if not line.startswith(PROGRESS)]) <= 3, err
     return lines[0][lines[0].index(f"stage {stage} failed: "):]
 
 
@@ -198,7 +206,7 @@ def test_a_bad_grasp_depth_is_one_line_naming_the_file(project, name, words):
                    'camera = "camera.json"\npolicy = "rank"\ncandidates = 10\n')
     code, _, err = project.cli("run", "--rerun", "off")
     line = _failure(err, "grasp")
-    assert code != 0
+    assert code == 2
     assert f"grasp: depth {name}.npy (from stage depths)" in line and words in line, line
     assert "objects/" not in line
 
@@ -240,7 +248,7 @@ def test_calibrating_only_bad_images_names_the_files(project):
     _calibrate_stages(project, images=str(photos), board=str(board), min_views=1)
     code, _, err = project.cli("run", "--rerun", "off")
     line = _failure(err, "calibrate")
-    assert code != 0
+    assert code == 2
     assert (f"0 view(s) with enough markers, fewer than min_views = 1: in {photos}: 0000.png (unreadable image), "
             "0001.png (unreadable image), 0002.png (0 board marker(s) found, min_markers = 2), "
             "... (6 files rejected)") in line, line
@@ -265,7 +273,7 @@ def test_calibrate_import_names_a_missing_image_as_the_transforms_file_writes_it
     _calibrate_stages(project, method="known", dataset=str(data if as_folder else file), min_views=1)
     code, _, err = project.cli("run", "--rerun", "off")
     line = _failure(err, "calibrate")
-    assert code != 0
+    assert code == 2
     assert f"calibrate: {file}: frame 2 (images/0002.png): image not found" in line, line
     assert not (project.root / "outputs" / "t" / "calibrate").exists()
 
@@ -279,7 +287,7 @@ def test_train_names_a_missing_image_by_its_frame_and_input_stage(project):
                    f'source = "{src}"\n[stages.train]\nkind = "train"\ninputs = ["data"]\n' + TINY_TRAIN)
     code, _, err = project.cli("run", "--rerun", "off")
     line = _failure(err, "train")
-    assert code != 0
+    assert code == 2
     assert "train: transforms_train.json (from stage data): frame 4 (images/0004.png): image not found" in line
     assert "objects/" not in line
 
@@ -311,7 +319,7 @@ def test_a_dataset_without_a_box_is_refused_by_train_saying_how_to_give_one(proj
                    '[stages.train]\nkind = "train"\ninputs = ["data"]\n' + TINY_TRAIN)
     code, _, err = project.cli("run", "--rerun", "off")
     line = _failure(err, "train")
-    assert code != 0
+    assert code == 2
     assert "transforms_train.json (from stage data) has no usable 'aabb' (the scene box): add \"aabb\"" in line
 
 
