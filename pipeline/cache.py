@@ -47,6 +47,8 @@ OWNER = ".stages-file"
 KEY_NAME = re.compile(r"[0-9a-f]{32}")
 OBJECT_NAME = re.compile(r"[0-9a-f]{16}-[0-9a-f]{8}")
 TMP_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}-[0-9a-f]{12}(-[0-9]+\.rrd)?")
+HALF_WRITTEN = re.compile(r"\..+\.[0-9a-f]{8}\.(tmp|lnk)")
+"""What an atomic write or link swap killed halfway leaves beside its target."""
 POINTER_TARGET = re.compile(r"\.\./cache/([0-9a-f]{32})")
 _PLAIN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.,=@+-]*")
 _MAX_FILE_NAME = 160
@@ -248,11 +250,17 @@ class Store:
     # -- housekeeping ---------------------------------------------------------------------------
 
     def _tmp_entries(self) -> list[Path]:
-        """What interrupted stages left in tmp/: only names the engine gives (`new_tmp`, and a
-        Ray task's recordings beside its folder)."""
-        if not self.tmp.is_dir() or self.tmp.is_symlink():
-            return []
-        return [c for c in sorted(self.tmp.iterdir()) if TMP_NAME.fullmatch(c.name)]
+        """What interrupted runs left: in tmp/, only names the engine gives (`new_tmp`, and a
+        Ray task's recordings beside its folder); beside the pointers, states, cache entries
+        and the marker, the temporary files of a write that was killed halfway."""
+        out = []
+        if self.tmp.is_dir() and not self.tmp.is_symlink():
+            out += [c for c in sorted(self.tmp.iterdir()) if TMP_NAME.fullmatch(c.name)]
+        folders = [self.root, self.cache, *self.pipelines(), *(p / ".state" for p in self.pipelines())]
+        for folder in folders:
+            if folder.is_dir() and not folder.is_symlink():
+                out += [c for c in sorted(folder.iterdir()) if HALF_WRITTEN.fullmatch(c.name) and not c.is_dir()]
+        return out
 
     def clear_tmp(self) -> int:
         """Remove folders left by interrupted stages (call only while holding the lock)."""

@@ -256,8 +256,12 @@ def test_clean_removes_only_entries_with_the_engines_names(hostile):
         p.parent.mkdir(exist_ok=True)
         p.write_text("mine")
     (outputs / "tmp" / "mine").mkdir()
+    halves = [outputs / "stages" / ".state" / ".a.json.0123abcd.tmp", outputs / "stages" / ".a.89abcdef.lnk"]
+    halves[0].write_text("{")  # what a write killed halfway leaves
+    halves[1].symlink_to("../cache/" + "0" * 32)
     hostile.stages(COUNTER_A.replace("[stages.a]", "[stages.b]"))  # a is gone: its entry may go
     assert hostile.cli("clean")[0] == 0
+    assert not any(p.exists() or p.is_symlink() for p in halves)
     assert all(p.read_text() == "mine" for p in strays)
     assert (outputs / "tmp" / "mine").is_dir()
     assert not list((outputs / "cache").glob("[0-9a-f]" * 32))
