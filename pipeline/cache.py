@@ -203,15 +203,15 @@ class Store:
         if not self.root.exists():
             return None
         if not self.root.is_dir():
-            return "is a file, not a folder"
+            return f"{self.root} is a file, not a folder"
         if (self.root / MARKER).is_file():
             return None
         try:
             if next(os.scandir(self.root), None) is None:
                 return None
         except OSError as e:
-            return f"cannot be read: {e.strerror}"
-        return (f"holds files but was not made by the pipeline (it has no {MARKER} marker); "
+            return f"{self.root} cannot be read: {e.strerror}"
+        return (f"{self.root} holds files but was not made by the pipeline (it has no {MARKER} marker); "
                 f"name a new or empty folder")
 
     def create(self) -> None:

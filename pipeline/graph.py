@@ -144,7 +144,7 @@ def load(path: str | Path) -> Graph:
             msg = msg[: m.start()].strip()
             raise UserError(f"{file}:{m.group(1)}:{m.group(2)}: invalid TOML: {msg}") from None
         raise UserError(f"{file}: invalid TOML: {msg}") from None
-    if _nesting(doc) > MAX_NESTING:
+    if _nested_deeper_than(doc, MAX_NESTING):
         raise UserError(f"{file}: tables or arrays nested more than {MAX_NESTING} deep")
 
     for key in doc:
@@ -188,28 +188,26 @@ def _outputs_folder(settings: dict[str, Any], root: Path, file: Path, where: _Wh
     given = root / settings["outputs"]
     outputs = given.resolve()
     store = Store(outputs)
-    problem = ("is a broken symbolic link" if given.is_symlink() and not given.exists() else
+    problem = (f"{given} is a broken symbolic link" if given.is_symlink() and not given.exists() else
                store.check_folder() or (store.check_owner(settings["name"], file) if outputs.is_dir() else None))
     if problem:
         key = "outputs" if "outputs" in where.pipeline_keys else None
-        raise where.error(None, key, f"{outputs} {problem}" if not problem.startswith(str(outputs)) else problem,
-                          table="pipeline" if key else None)
+        raise where.error(None, key, problem, table="pipeline" if key else None)
     return outputs
 
 
-def _nesting(value: Any) -> int:
-    """How deeply tables and arrays nest in a parsed TOML value (without recursion)."""
-    deepest, todo = 0, [(value, 1)]
+def _nested_deeper_than(value: Any, limit: int) -> bool:
+    """Whether tables and arrays nest more than `limit` deep in a parsed TOML value (walked
+    without recursion, so that any depth is safe)."""
+    todo = [(value, 1)]
     while todo:
         v, depth = todo.pop()
-        children = v.values() if isinstance(v, dict) else v if isinstance(v, list) else ()
-        for c in children:
-            if isinstance(c, (dict, list)):
-                if depth + 1 > MAX_NESTING:
-                    return depth + 1
-                todo.append((c, depth + 1))
-        deepest = max(deepest, depth)
-    return deepest
+        for child in v.values() if isinstance(v, dict) else v:
+            if isinstance(child, (dict, list)):
+                if depth + 1 > limit:
+                    return True
+                todo.append((child, depth + 1))
+    return False
 
 
 # ---------------------------------------------------------------------------------------------
@@ -288,7 +286,7 @@ def _pipeline_settings(table: Any, file: Path, where: _Where) -> dict[str, Any]:
                 raise err(f"expected an integer from 0 to 2^63 - 1, got {value}")
         elif not isinstance(value, str) or not value:
             raise err(f"expected string, got {P.describe(value)}")
-        elif _has_control(value):
+        elif unprintable(value):
             raise err(f"{value!r} holds unprintable characters (control, format or unassigned)")
         if key == "device" and value not in DEVICES:
             raise err(f"expected one of {', '.join(DEVICES)}, got {value!r}")
@@ -303,8 +301,9 @@ def _pipeline_settings(table: Any, file: Path, where: _Where) -> dict[str, Any]:
     return out
 
 
-def _has_control(text: str) -> bool:
-    """Control, format, surrogate or line-separator characters: never shown or used as a name."""
+def unprintable(text: str) -> bool:
+    """Whether a text holds control, format, surrogate, unassigned or line-separator characters:
+    never shown or used as a name."""
     return any(unicodedata.category(c)[0] == "C" or unicodedata.category(c) in ("Zl", "Zp") for c in text)
 
 
@@ -401,7 +400,7 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
         for v in values:
             if not isinstance(v, (str, int, float, bool)):
                 raise where.error(name, f"matrix.{key}", f"values must be strings, numbers or booleans, got {P.describe(v)}")
-            if isinstance(v, str) and _has_control(v):
+            if isinstance(v, str) and unprintable(v):
                 raise where.error(name, f"matrix.{key}", f"{v!r}: a matrix value names stage instances and may "
                                   f"not hold unprintable characters (control, format or unassigned)")
         if len({_label(v) for v in values}) != len(values):

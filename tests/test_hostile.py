@@ -297,19 +297,15 @@ def _random_labels(rng, n: int) -> list[str]:
     return list(dict.fromkeys(labels))
 
 
-def _has_control(text: str) -> bool:
-    import unicodedata
-
-    return any(unicodedata.category(c)[0] == "C" or unicodedata.category(c) in ("Zl", "Zp") for c in text)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_any_matrix_label_runs_inside_outputs_or_is_refused_at_load(hostile, seed):
     """Random labels (any unicode, slashes, dots, control characters): the file either runs
     with every artifact, pointer and state inside outputs/, or is refused at load."""
+    from pipeline.graph import unprintable
+
     labels = _random_labels(seed, 60)
-    runnable = [t for t in labels if not _has_control(t)]
-    refused = [t for t in labels if _has_control(t)]
+    runnable = [t for t in labels if not unprintable(t)]
+    refused = [t for t in labels if unprintable(t)]
     top = hostile.root.parent
     for label in refused[:5]:
         hostile.stages(COUNTER_A + f'[stages.b]\nkind = "kinds.text"\nmatrix = {{ text = [{_toml_string(label)}] }}\n')
