@@ -130,7 +130,6 @@ def cmd_run(args) -> int:
         problem = store.check_owner(graph.name, graph.file)  # again, now that no other run can claim it
         if problem:
             raise UserError(problem)
-        store.claim(graph.name, graph.file)
         store.clear_tmp()
         started = time.monotonic()
         executor = None
@@ -138,6 +137,7 @@ def cmd_run(args) -> int:
             from pipeline.ray_executor import RayExecutor
 
             executor = RayExecutor(args.address, recording)
+        store.claim(graph.name, graph.file)
         with RunProgress() as progress:
             runner = Runner(graph, store, planner, progress, recording, executor)
             try:

@@ -72,7 +72,7 @@ def _run_task(root: str, payload: bytes, scratch: str, rerun: dict | None) -> di
     except Exception as e:  # noqa: BLE001 - reported by the engine, not retried
         f = failure(e)
         shutil.rmtree(out, ignore_errors=True)
-        return {"out": None, "error": f.error, "trace": f.trace, "attempt": attempt}
+        return {"out": None, "error": f.error, "trace": f.trace, "refused": f.refused, "attempt": attempt}
     finally:
         if recording is not None:
             recording.close()
@@ -137,7 +137,8 @@ class RayExecutor:
                                         scratch=scratch)
         note = f"its first Ray worker died; attempt {r['attempt']} ran it" if r["attempt"] > 1 else None
         if r["out"] is None:
-            return by_ref[ref], Outcome(None, error=r["error"], trace=r["trace"], note=note, scratch=scratch)
+            return by_ref[ref], Outcome(None, error=r["error"], trace=r["trace"], refused=r["refused"], note=note,
+                                        scratch=scratch)
         return by_ref[ref], Outcome(Path(r["out"]), r["timings"], note=note, scratch=scratch)
 
     def close(self) -> None:

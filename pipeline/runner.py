@@ -110,11 +110,13 @@ class Outcome:
     """Said when the stage ends (e.g. that it was retried)."""
     scratch: Path | None = None
     """A folder to remove once `out` is promoted (a Ray task's attempts)."""
+    refused: bool = False
+    """The stage refused what it was given (a UserError), as opposed to crashing."""
 
 
 def failure(e: BaseException) -> Outcome:
     if isinstance(e, UserError):  # the stage found a problem with what it was given
-        return Outcome(None, error=str(e))
+        return Outcome(None, error=str(e), refused=True)
     return Outcome(None, error=f"{type(e).__name__}: {e}".strip(), trace=traceback.format_exc().rstrip())
 
 
@@ -230,7 +232,7 @@ class Runner:
         if outputs[name] is None:
             states[name] = "failed"
             report.failed.append(name)
-            if outcome.trace:
+            if not outcome.refused:
                 report.crashed.append(name)
         else:
             report.ran.append(name)
@@ -244,8 +246,10 @@ class Runner:
         if outcome.out is None:
             if outcome.trace:
                 self.progress.say(f"stage {stage.name} failed:\n" + outcome.trace)
+            elif outcome.refused:
+                self.progress.say(f"error: stage {stage.name} failed: {outcome.error}")
             else:
-                self.progress.say(f"error: stage {stage.name} failed: {outcome.error}")  # refused its input
+                self.progress.say(f"stage {stage.name} failed: {outcome.error}")
             seconds = self.progress.stage_finished(stage.name, index, total, "FAILED")
             self.store.set_state(self.graph.name, stage.name, status="failed", key=key,
                                  error=(outcome.error or "failed").splitlines()[0][:300], seconds=seconds)
