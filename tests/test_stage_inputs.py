@@ -421,7 +421,7 @@ target = [0.0, 0.0, 0.02]
     metrics = json.loads((first / "metrics.json").read_text())
     assert not any("second" in k for k in metrics), metrics
     timings = json.loads((first / ".pipeline.json").read_text())["timings"]
-    assert {"training", "setup and compile", "samples per second"} <= set(timings)
+    assert {"training", "setup and compile"} <= set(timings)  # seconds only: `show` prints each in s
 
     project.edit("stages.toml", "preview_every = 100", "preview_every = 50")  # Rerun is off: no preview
     code, _, err = project.cli("run", "--rerun", "off")

@@ -65,7 +65,7 @@ def test_train_learns_and_writes_model_and_metrics(project):
     # Wall-clock values live in the manifest, not in the artifact (they would defeat early cutoff).
     assert not any("second" in k for k in metrics)
     timings = json.loads((art / ".pipeline.json").read_text())["timings"]
-    assert timings["training"] > 0 and timings["samples per second"] > 0
+    assert timings["training"] > 0 and set(timings) == {"training", "setup and compile"}
     assert np.isfinite(metrics["expected_depth_error_opaque_median_mm"])
     model = np.load(art / "model.npz")
     assert model["field/table"].shape == (4, 4096, 2) and np.all(np.isfinite(model["field/density_w1"]))

@@ -441,7 +441,8 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
 
     m = e.metrics
     lines = [f"## The NeRF (`{e.name}`)", ""]
-    seconds, rate = _timing(e, "training"), _timing(e, "samples per second")
+    seconds = _timing(e, "training")
+    rate = m["samples_total"] / seconds if seconds and m.get("samples_total") else None
     rows = [["held-out PSNR", _held_out(m, "psnr_test", "{:.2f} dB")],
             ["held-out SSIM", _held_out(m, "ssim_test", "{:.3f}")],
             ["training PSNR (last steps)", f"{m['psnr_train']:.2f} dB" if "psnr_train" in m else None],

@@ -2,8 +2,8 @@
 
 Reads a dataset (transforms_train.json, transforms_test.json, images) from its input stage;
 writes model.npz (every parameter, the occupancy grid, the scene box, the configuration),
-metrics.json (loss curve, train and test PSNR; no wall-clock values: the seconds and samples per
-second go to the manifest's timings), checkpoints/model_NNNNN.npz at the iterations asked for,
+metrics.json (loss curve, train and test PSNR, samples; no wall-clock values: the seconds go to
+the manifest's timings), checkpoints/model_NNNNN.npz at the iterations asked for,
 and test-view renders under test/ (none when the dataset has no test views).
 """
 
@@ -177,8 +177,7 @@ def run(ctx, p: Params) -> None:
     # The model's cost goes to the manifest (`pipeline show`, the report's training time), not
     # to metrics.json: CPU training is deterministic, and a retrained model of the same bytes
     # must leave what reads it fresh (early cutoff), which a wall-clock field would defeat.
-    ctx.timings.update({"setup and compile": setup, "training": train_seconds,
-                        "samples per second": samples_total / max(train_seconds, 1e-9)})
+    ctx.timings.update({"setup and compile": setup, "training": train_seconds})
 
     metrics = {"iterations": p.iterations, "loss_curve": curve, "final_loss": curve[-1][1],
                "psnr_train": -10 * math.log10(max(curve[-1][1], 1e-12)), "device": arch,
