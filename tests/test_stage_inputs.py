@@ -429,3 +429,21 @@ target = [0.0, 0.0, 0.02]
     second = (out / "train").resolve()
     assert second != first and _files(second) == _files(first)
     assert "depth fresh: its inputs' outputs did not change" in err and "cut off early" in err, err
+
+
+def test_calibrate_names_an_upstream_stages_file_not_its_cache_folder(project):
+    """Poses taken from an input stage (a user's own kind here): a missing image or a bad pose
+    is named by the stage's file and frame, not by its place under objects/."""
+    project.write("kinds/files.py", FILES_KIND)
+    src = project.root / "user_data"
+    _dataset(src)
+    (src / "images" / "0002.png").unlink()
+    project.stages(f'[pipeline]\nname = "t"\ndevice = "cpu"\n[stages.data]\nkind = "kinds.files"\n'
+                   f'source = "{src}"\n[stages.calibrate]\nkind = "calibrate"\nmethod = "known"\n'
+                   'inputs = ["data"]\nmin_views = 1\n')
+    code, _, err = project.cli("run", "--rerun", "off")
+    line = _failure(err, "calibrate")
+    assert code == 2
+    assert ("calibrate: transforms_train.json (from stage data): frame 2 (images/0002.png): image not found"
+            in line), line
+    assert "objects/" not in line

@@ -40,16 +40,20 @@ def resolve_image(path: Path) -> Path:
     return path
 
 
-def from_transforms(source: Path) -> list[View]:
-    """Views of a NeRF-format dataset: a transforms file, or a folder holding split files."""
+def from_transforms(source: Path, stage: str | None = None) -> list[View]:
+    """Views of a NeRF-format dataset: a transforms file, or a folder holding split files.
+    `stage`: the input stage whose artifact folder `source` is, so that messages name its files
+    (`transforms_train.json (from stage scene)`) rather than their place in the cache."""
     source = Path(source)
+    shown = (lambda f: f"{f.name} (from stage {stage})") if stage else str
     if source.is_dir():
         files = [(source / f"transforms_{s}.json", s) for s in ("train", "test")]
         files = [(f, s) for f, s in files if f.is_file()]
         if not files and (source / "transforms.json").is_file():
             files = [(source / "transforms.json", "train")]
         if not files:
-            raise UserError(f"calibrate: {source}: no transforms.json or transforms_train.json in this folder")
+            where = f"stage {stage}" if stage else str(source)
+            raise UserError(f"calibrate: {where}: no transforms.json or transforms_train.json in this folder")
     else:
         files = [(source, "train")]
     views = []
@@ -57,19 +61,20 @@ def from_transforms(source: Path) -> list[View]:
         try:
             cams, paths, doc = read_transforms(file)
         except OSError as e:
-            raise UserError(f"calibrate: {file}: cannot read it ({e.strerror or e})") from None
+            raise UserError(f"calibrate: {shown(file)}: cannot read it ({e.strerror or e})") from None
         except ValueError as e:  # JSONDecodeError included; read_transforms names the file and frame
-            raise UserError(f"calibrate: {file}: not a readable transforms file "
+            raise UserError(f"calibrate: {shown(file)}: not a readable transforms file "
                             f"({str(e).replace(str(file) + ': ', '')})") from None
         # Checked at import, before anything is copied, and named as the user's file writes them.
         for i, (p, c) in enumerate(zip(paths, cams)):
             label = frame_label(i, doc["frames"][i]["file_path"])
             problem = camera_problem(c)
             if problem:
-                raise UserError(f"calibrate: {file}: {label}: {problem}")
+                raise UserError(f"calibrate: {shown(file)}: {label}: {problem}")
             image = resolve_image(p)
             if not image.is_file():
-                raise UserError(f"calibrate: {file}: {label}: image not found (no file {image})")
+                raise UserError(f"calibrate: {shown(file)}: {label}: image not found"
+                                + ("" if stage else f" (no file {image})"))
             views.append(View(image, split, c))
     return views
 

@@ -87,7 +87,7 @@ def run(ctx, p: Params) -> None:
         elif p.images is not None:
             views = V.from_folder(p.images, p.test_every)
         elif upstream is not None:
-            views = V.from_transforms(upstream)
+            views = V.from_transforms(upstream, ctx.inputs(ctx.input_names[0])[0].name)
         else:
             raise UserError(f"calibrate ({p.method}): no images; give an input stage, `images` or `dataset`")
 
