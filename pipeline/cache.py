@@ -256,7 +256,8 @@ class Store:
         out = []
         if self.tmp.is_dir() and not self.tmp.is_symlink():
             out += [c for c in sorted(self.tmp.iterdir()) if TMP_NAME.fullmatch(c.name)]
-        folders = [self.root, self.cache, *self.pipelines(), *(p / ".state" for p in self.pipelines())]
+        pipelines = self.pipelines()
+        folders = [self.root, self.cache, *pipelines, *(p / ".state" for p in pipelines)]
         for folder in folders:
             if folder.is_dir() and not folder.is_symlink():
                 out += [c for c in sorted(folder.iterdir()) if HALF_WRITTEN.fullmatch(c.name) and not c.is_dir()]

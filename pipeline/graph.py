@@ -189,7 +189,7 @@ def _outputs_folder(settings: dict[str, Any], root: Path, file: Path, where: _Wh
     outputs = given.resolve()
     store = Store(outputs)
     problem = (f"{given} is a broken symbolic link" if given.is_symlink() and not given.exists() else
-               store.check_folder() or (store.check_owner(settings["name"], file) if outputs.is_dir() else None))
+               store.check_folder() or store.check_owner(settings["name"], file))
     if problem:
         key = "outputs" if "outputs" in where.pipeline_keys else None
         raise where.error(None, key, problem, table="pipeline" if key else None)

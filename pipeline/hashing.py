@@ -79,18 +79,21 @@ class HashProgress:
     """Says how far the hashing of a large input has got, every few seconds once it has taken
     more than a couple (a no-op run over cached digests says nothing)."""
 
-    def __init__(self, label: str, total: int, say=lambda msg: print(msg, file=sys.stderr, flush=True),
+    def __init__(self, label: str, total: Callable[[], int], say=lambda msg: print(msg, file=sys.stderr, flush=True),
                  every: float = 3.0):
         self.label, self.total, self.say, self.every = label, total, say, every
         self.done = 0
         self.started = self.last = time.monotonic()
+        self._total: int | None = None
 
     def advance(self, n: int) -> None:
         self.done += n
         now = time.monotonic()
         if now - self.started > 2.0 and now - self.last >= self.every:
             self.last = now
-            self.say(f"  hashing {self.label}: {self.done / 2**30:.1f} of {self.total / 2**30:.1f} GiB, "
+            if self._total is None:  # sized only once it speaks: a quick digest costs no extra stats
+                self._total = self.total()
+            self.say(f"  hashing {self.label}: {self.done / 2**30:.1f} of {self._total / 2**30:.1f} GiB, "
                      f"{now - self.started:.0f} s")
 
 
@@ -189,7 +192,7 @@ and with `db` None, in memory for this process only)."""
         """Digest of a file, or of every file below a folder (names included); a large one's
         hashing reports its progress."""
         files = walk_files(path) if path.is_dir() else [(path.name, path)]
-        progress = HashProgress(str(path), sum(p.stat().st_size for _, p in files))
+        progress = HashProgress(str(path), lambda: sum(p.stat().st_size for _, p in files))
         digests = {rel: self.file(p, progress) for rel, p in files}
         return "dir:" + combine(digests) if path.is_dir() else digests[path.name]
 

@@ -415,14 +415,14 @@ def test_hashing_a_large_input_reports_its_progress(tmp_path, monkeypatch):
     said: list[str] = []
     big = tmp_path / "big.bin"
     big.write_bytes(b"x" * (16 << 10))
-    progress = hashing.HashProgress(str(big), big.stat().st_size, say=said.append)
+    progress = hashing.HashProgress(str(big), lambda: big.stat().st_size, say=said.append)
     hashing.file_digest(big, progress)
     assert said and all(f"hashing {big}" in line and "GiB" in line for line in said)
     assert len(said) <= 16 // 3 + 1
 
     monkeypatch.setattr(hashing.time, "monotonic", lambda: 0.0)
     quiet: list[str] = []
-    hashing.file_digest(big, hashing.HashProgress(str(big), 1, say=quiet.append))
+    hashing.file_digest(big, hashing.HashProgress(str(big), lambda: 1, say=quiet.append))
     assert not quiet
 
 
