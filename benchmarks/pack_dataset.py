@@ -3,14 +3,19 @@ GPU machine): train and test images (uint8), cameras, the scene box, and the tes
 ground-truth depth and masks, and the depth sensor's camera with its truth.
 
     python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
+    python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz.xz   # LZMA: about 25 % smaller
+
+A name ending in .xz is the same arrays, stored uncompressed and then LZMA-compressed as a whole
+(a call to the GPU carries at most 64 MiB); `load` reads either.
 """
 
 from __future__ import annotations
 
+import io
+import lzma
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -18,6 +23,8 @@ from pipeline.formats.transforms import read_transforms  # noqa: E402
 
 
 def main(src: str, dst: str) -> None:
+    import cv2
+
     root = Path(src)
     out = {}
     for split in ("train", "test"):
@@ -35,8 +42,20 @@ def main(src: str, dst: str) -> None:
         for name in ("gt_depth", "gt_depth_opaque", "depth"):
             out[f"sensor_{name}"] = np.load(sensor / f"{name}.npy").astype(np.float32)
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(dst, **out)
+    if dst.endswith(".xz"):
+        buffer = io.BytesIO()
+        np.savez(buffer, **out)
+        Path(dst).write_bytes(lzma.compress(buffer.getvalue(), preset=6))
+    else:
+        np.savez_compressed(dst, **out)
     print(dst, f"{Path(dst).stat().st_size / 2**20:.1f} MiB")
+
+
+def load(path: str | Path):
+    """The packed arrays of `path` (.npz, or .npz.xz), as np.load gives them."""
+    if str(path).endswith(".xz"):
+        return np.load(io.BytesIO(lzma.decompress(Path(path).read_bytes())))
+    return np.load(path)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,6 +85,14 @@ class StageContext:
             yield from items
         else:
             yield from self._progress.track(items, description, total)
+
+    def warn(self, message: str) -> None:
+        """A warning line for the user, kept above the progress display (stderr without one)."""
+        line = f"warning: {self.name}: {message}"
+        if self._progress is not None:
+            self._progress.say(line)
+        else:
+            print(line, file=sys.stderr, flush=True)
 
     def write_metrics(self, metrics: dict[str, Any], name: str = "metrics.json") -> Path:
         """Write a JSON metrics file into the artifact (shown by `pipeline show`)."""

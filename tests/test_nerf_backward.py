@@ -404,3 +404,20 @@ def test_environment_map_backward():
     grad = zeros((h, w, 3))
     envmap.env_backward(dirs, nd(weights), grad, n)
     assert rel_error(grad.to_numpy(), finite_difference(loss, tex.copy())) < TOL
+
+
+def test_near_camera_gradient_scaling():
+    """Not a gradient of the loss but a deliberate reweighting of it: each sample's density and
+    colour gradients times min(1, (t / d)^2), untouched beyond d and past n_samples."""
+    from kernels.nerf import gradient_scaling
+
+    rng = np.random.default_rng(3)
+    n, d = 8, 0.4
+    t = np.array([0.0, 0.1, 0.2, 0.39, 0.4, 0.6, 0.05, 1.0])
+    gs, gr = rng.normal(size=n), rng.normal(size=(n, 3))
+    s_nd, r_nd = nd(gs), nd(gr)
+    gradient_scaling.scale_near_camera(nd(t), s_nd, r_nd, n - 1, d)
+    k = np.minimum(1.0, (t / d) ** 2)
+    k[n - 1] = 1.0  # past n_samples
+    np.testing.assert_allclose(s_nd.to_numpy(), gs * k, rtol=1e-6)  # d passes as f32
+    np.testing.assert_allclose(r_nd.to_numpy(), gr * k[:, None], rtol=1e-6)

@@ -188,3 +188,28 @@ def test_the_train_stage_itself_refuses_images_that_do_not_match_their_cameras(t
     write_transforms(tmp_path / "transforms_train.json", cams, ["images/0.png", "images/1.png"])
     with pytest.raises(UserError, match=r"1\.png is 32x24 but its camera in transforms_train.json is 64x48"):
         _load_views(tmp_path / "transforms_train.json")
+
+
+def test_early_stop_ends_training_once_the_overhead_depth_has_settled(project):
+    # A change share of 1 counts every check as settled: the first check has nothing to compare
+    # with, the next two settle, so training stops at the third check.
+    project.stages(STAGES.replace("checkpoints = [50]", "checkpoints = [50]\nearly_stop_every = 40\nearly_stop_change = 1.0"))
+    code, _, err = project.cli("run")
+    assert code == 0, err
+    art = project.root / "outputs" / "t" / "train"
+    metrics = json.loads((art / "metrics.json").read_text())
+    assert metrics["iterations"] == 120 and metrics["early_stop"]["stopped_at"] == 120
+    assert [c[0] for c in metrics["early_stop"]["checks"]] == [80, 120]
+    assert all(0 <= c[1] <= 1 for c in metrics["early_stop"]["checks"])
+    assert json.loads(str(np.load(art / "model.npz")["config"]))["iteration"] == 120
+    assert metrics["loss_curve"][-1][0] <= 120
+
+
+def test_metrics_carry_the_failure_signals(project):
+    project.stages(STAGES)
+    code, _, err = project.cli("run")
+    assert code == 0, err
+    health = json.loads((project.root / "outputs" / "t" / "train" / "metrics.json").read_text())["health"]
+    assert len(health["blocked_near_cameras"]) == 14  # the training views
+    assert 0 <= health["blocked_near_cameras_mean"] <= health["blocked_near_cameras_max"] <= 1
+    assert isinstance(health["warnings"], list)

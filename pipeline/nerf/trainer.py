@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from kernels.nerf import adam, envmap, march, occupancy, rays, render
+from kernels.nerf import adam, envmap, gradient_scaling, march, occupancy, rays, render
 from kernels.nerf.device import on_cpu
 from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import FieldConfig, NerfField
@@ -56,6 +56,13 @@ class TrainConfig:
     distortion: float = 0.0
     """Weight of Mip-NeRF 360's distortion loss (kernels/nerf/render.py), which gathers each
     ray's weight into one place: a haze of low density around glass becomes empty space."""
+    distortion_ramp: float = 0.0
+    """Fraction of the training over which the distortion weight rises linearly from 0 to
+    `distortion` (0: the full weight from the first step)."""
+    near_gradient: float = 0.0
+    """Near-camera gradient scaling (kernels/nerf/gradient_scaling.py): samples nearer their camera
+    than this fraction of the cameras' median distance to the box's centre have their gradients
+    scaled by the square of their distance over it (0: off)."""
     l2: float = 1e-6
     seed: int = 0
 
@@ -131,6 +138,9 @@ class Trainer:
         self.ts = _nd(np.zeros(s, np.float32))
         self.g_sigma = _nd(np.zeros(s, np.float32))
         self.g_rgb = _nd(np.zeros((s, 3), np.float32))
+        centre = self.box.mean(axis=0)
+        self.near_distance = cfg.near_gradient * float(np.median(np.linalg.norm(train.c2w[:, :3, 3] - centre, axis=1)))
+        """World distance within which gradients are scaled down (0: none)."""
         self.step_count = 0
         self.last_distortion = 0.0
         """The distortion term of the latest step (weighted), for logging."""
@@ -163,6 +173,13 @@ class Trainer:
         frac = it / max(self.cfg.iterations, 1)
         return self.cfg.lr * (1.0 if frac < 0.6 else 0.33 if frac < 0.85 else 0.1)
 
+    def distortion_at(self, it: int) -> float:
+        """The distortion loss's weight at step `it`."""
+        cfg = self.cfg
+        if cfg.distortion <= 0 or cfg.distortion_ramp <= 0:
+            return cfg.distortion
+        return cfg.distortion * min(1.0, it / (cfg.distortion_ramp * max(cfg.iterations, 1)))
+
     def step(self, want_loss: bool = True) -> tuple[float, int]:
         """One training step on random pixels of random training images; (loss, samples). The
         loss costs a copy from the device, so a caller that logs it now and then asks for it
@@ -193,9 +210,12 @@ class Trainer:
             loss = float(self.ray_loss.to_numpy()[:n_rays].sum(dtype=np.float64))
             if not math.isfinite(loss):
                 raise FloatingPointError(f"the loss is {loss} at step {it}")
-        if cfg.distortion > 0:
+        weight = self.distortion_at(it)
+        if weight > 0:
             self.last_distortion = render.distortion_backward(sigma, self.delta, self.ts, self.starts, self.counts,
-                                                              self.g_sigma, n_rays, cfg.t_stop, cfg.distortion)
+                                                              self.g_sigma, n_rays, cfg.t_stop, weight)
+        if self.near_distance > 0:
+            gradient_scaling.scale_near_camera(self.ts, self.g_sigma, self.g_rgb, n_samples, self.near_distance)
         # The gradients are zero here: they start so, and each Adam step zeroes them.
         f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp)
         if self.alpha is None:

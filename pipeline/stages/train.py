@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.errors import UserError
 from pipeline.formats.transforms import usable_box
-from pipeline.params import NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, Range
+from pipeline.params import Fraction, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, Range
 
 Steps = Annotated[int, Range(1, 10_000_000)]
 """A count of training steps."""
@@ -70,6 +70,16 @@ class Params:
     distortion: NonNegativeFloat = 0.0
     """Weight of Mip-NeRF 360's distortion loss, which gathers each ray's weight in one place
     (0: off, the paper's plain photometric loss)."""
+    early_stop_every: NonNegativeInt = 0
+    """Every this many steps, render the threshold depth (m = 15 per metre) of a view straight
+    down on the scene box and stop once it has settled: at two checks in a row, at most
+    `early_stop_change` of its pixels moved by more than 2 mm (0: train all `iterations`). The
+    learning-rate schedule stays that of `iterations`."""
+    early_stop_change: Fraction = 0.01
+    """Share of the overhead view's pixels that may still change when training stops early."""
+    seed: Annotated[int, Range(0, 2**63 - 1)] | None = None
+    """Training seed: the field's initialisation and the rays drawn each step. Unset: the
+    pipeline seed. A matrix over it trains one dataset under several seeds."""
 
     def check_params(self) -> None:
         finest = self.max_resolution if self.max_resolution is not None else min(
@@ -128,7 +138,8 @@ def run(ctx, p: Params) -> None:
     test, _, test_cams = (_load_views(data / "transforms_test.json", f"transforms_test.json (from stage {stage})",
                                       box=box, allow_empty=True)
                           if (data / "transforms_test.json").exists() else (None, None, []))
-    arch = init_taichi(ctx.device, ctx.seed, "train")
+    seed = ctx.seed if p.seed is None else p.seed
+    arch = init_taichi(ctx.device, seed, "train")
 
     sizes = {k: v if getattr(p, k) is None else getattr(p, k)
              for k, v in (DEVICE_DEFAULTS["cuda" if arch == "cuda" else "cpu"]).items()}
@@ -137,7 +148,7 @@ def run(ctx, p: Params) -> None:
     tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
                        max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
-                       occupancy_warmup=p.occupancy_warmup, distortion=p.distortion, seed=ctx.seed)
+                       occupancy_warmup=p.occupancy_warmup, distortion=p.distortion, seed=seed)
     started = time.perf_counter()
     try:
         trainer = Trainer(fcfg, tcfg, train, box)
@@ -146,6 +157,12 @@ def run(ctx, p: Params) -> None:
     setup = time.perf_counter() - started
     (ctx.out / "checkpoints").mkdir()
     curve, samples_total = [], 0
+    convergence = None
+    if p.early_stop_every:
+        from pipeline.nerf.convergence import DepthConvergence
+
+        convergence = DepthConvergence(box)
+    checks, settled, stopped = [], 0, None
     t0 = time.perf_counter()
     with ctx.progress(p.iterations, "training") as bar:
         for it in range(1, p.iterations + 1):
@@ -172,20 +189,72 @@ def run(ctx, p: Params) -> None:
                 ctx.log.points("occupancy", trainer.occupied_cells(), colors=[90, 160, 255],
                                radii=0.4 * tcfg.occupancy_cell)
             bar.advance()
+            if convergence is not None and it % p.early_stop_every == 0 and it < p.iterations:
+                change = convergence.check(_model(trainer, fcfg, tcfg, it, metres_per_unit))
+                if change is not None:
+                    checks.append([it, change])
+                    ctx.log.scalar("depth_change", change)
+                    settled = settled + 1 if change <= p.early_stop_change else 0
+                    if settled >= 2:
+                        stopped = it
+                        break
     train_seconds = time.perf_counter() - t0
-    np.savez(ctx.out / "model.npz", **_model(trainer, fcfg, tcfg, p.iterations, metres_per_unit))
+    steps_run = stopped or p.iterations
+    np.savez(ctx.out / "model.npz", **_model(trainer, fcfg, tcfg, steps_run, metres_per_unit))
     # The model's cost goes to the manifest (`pipeline show`, the report's training time), not
     # to metrics.json: CPU training is deterministic, and a retrained model of the same bytes
     # must leave what reads it fresh (early cutoff), which a wall-clock field would defeat.
     ctx.timings.update({"setup and compile": setup, "training": train_seconds})
 
-    metrics = {"iterations": p.iterations, "loss_curve": curve, "final_loss": curve[-1][1],
+    metrics = {"iterations": steps_run, "loss_curve": curve, "final_loss": curve[-1][1],
                "psnr_train": -10 * math.log10(max(curve[-1][1], 1e-12)), "device": arch,
                "parameters": trainer.field.n_params, "samples_per_step_target": sizes["target_samples"],
                "samples_total": samples_total, "test_views": 0}
+    if convergence is not None:
+        metrics["early_stop"] = {"stopped_at": stopped, "iterations_asked": p.iterations, "checks": checks}
     if test is not None:
         metrics.update(_evaluate(ctx, trainer, test, test_cams, p.test_views, data))
+    metrics["health"] = _health(trainer, train, metrics, metres_per_unit)
+    for warning in metrics["health"]["warnings"]:
+        ctx.warn(warning)
     ctx.write_metrics(metrics)
+
+
+FLOATER_WARNING = 0.1
+"""Mean share of the training cameras' rays blocked near the camera (pipeline/nerf/floaters.py)
+above which the run is flagged: the failing training seeds measured 0.14-0.x, the good ones
+0.0x-0.0y (benchmarks/RESULTS.md, "Training over seeds")."""
+
+SPREAD_WARNING = 3.0
+"""Held-out PSNR of the worst view this many dB or more under the median view's: a few views
+spoiled by density in front of their cameras."""
+
+
+def _health(trainer, train, metrics: dict, metres_per_unit: float) -> dict:
+    """Signs of a failed training that the training loss does not show: density close in front
+    of the cameras, and held-out views far worse than the rest."""
+    from pipeline.nerf.floaters import NEAR_FRACTION, blocked_near_cameras
+
+    blocked = blocked_near_cameras(trainer.density_grid.to_numpy(), trainer.box, train.c2w, train.intrinsics,
+                                   train.images.shape[2], train.images.shape[1], 15.0 * metres_per_unit)
+    health = {"blocked_near_cameras_mean": float(blocked.mean()), "blocked_near_cameras_max": float(blocked.max()),
+              "blocked_near_cameras": [round(float(b), 4) for b in blocked], "warnings": []}
+    if blocked.mean() > FLOATER_WARNING:
+        worst = np.argsort(blocked)[::-1][:3]
+        health["warnings"].append(
+            f"density close in front of the cameras: {100 * blocked.mean():.0f} % of the training cameras' rays meet "
+            f"it within {NEAR_FRACTION:g} of their distance to the scene (most: training views "
+            f"{', '.join(str(int(i)) for i in worst)}). Views from near those cameras will show floaters; training "
+            "again with another seed (train's `seed`) usually clears it")
+    views = metrics.get("psnr_test_per_view") or []
+    if len(views) >= 3:
+        spread = float(np.median(views) - np.min(views))
+        health["psnr_test_spread_db"] = spread
+        if spread >= SPREAD_WARNING:
+            health["warnings"].append(
+                f"held-out view {int(np.argmin(views))} scores {np.min(views):.1f} dB against a median of "
+                f"{np.median(views):.1f} dB: part of the scene is wrong from some directions (floaters)")
+    return health
 
 
 def _load_views(path: Path, shown: str | None = None, box: np.ndarray | None = None, need_box: bool = False,
