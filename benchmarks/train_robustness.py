@@ -9,10 +9,11 @@ trainings in one call) and runs on the CPU too. Needs only numpy and taichi.
 A setting is NAME or NAME:key=value,key=value with keys of TrainConfig or FieldConfig (levels,
 log2_table, max_resolution, hidden); every run starts from the train stage's CPU defaults
 (16384 samples a step, 5000 steps). Per run, one JSON line in OUT/runs.jsonl: held-out PSNR
-(mean and per view), training PSNR, the density footprint and the rays blocked near each
-training camera (pipeline/nerf/floaters.py), the depth camera's threshold and vanilla depth
+(mean and per view), training PSNR, the table's cover of the box's floor and the footprint of
+what stands above it (pipeline/nerf/health.py), the depth camera's threshold and vanilla depth
 scored against the truth, and the seconds. The depth maps go to OUT/depths.npz (0.1 mm steps,
-0 where none), for planning and executing grasps on a CPU (benchmarks/gpu_depth_grasps.py).
+0 where none), for planning and executing grasps on a CPU (benchmarks/gpu_depth_grasps.py), with
+each run's occupancy density grid (float16).
 """
 
 from __future__ import annotations
@@ -45,13 +46,6 @@ def parse_setting(text: str) -> tuple[str, dict]:
     return name, values
 
 
-def footprint(density: np.ndarray, box: np.ndarray, threshold: float, above: float = 0.025) -> float:
-    """Share of the box's floor plan whose column holds a cell denser than `threshold` at least
-    `above` over the box's floor."""
-    z = box[0][2] + (np.arange(density.shape[2]) + 0.5) * (box[1][2] - box[0][2]) / density.shape[2]
-    return float((density[:, :, z >= box[0][2] + above] > threshold).any(axis=2).mean())
-
-
 def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int | None):
     import taichi as ti
 
@@ -60,7 +54,7 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer
     from pipeline.nerf.evaluation import psnr
     from pipeline.nerf.field import FieldConfig
-    from pipeline.nerf.floaters import blocked_near_cameras
+    from pipeline.nerf.health import floor_coverage, footprint
     from pipeline.nerf.trainer import TrainConfig, Trainer, Views
 
     sizes = {"levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32}
@@ -95,8 +89,6 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     state = trainer.state()
     density = state["density_grid"]
     box = np.asarray(d["aabb"], np.float64)
-    blocked = blocked_near_cameras(density, box, d["train_c2w"], d["train_intrinsics"], train.images.shape[2],
-                                   train.images.shape[1], 15.0)
     state["config"] = np.array(json.dumps({"field": asdict(fcfg), "metres_per_unit": 1.0}))
     camera = Camera.from_json(json.loads(str(d["sensor_camera"])))
     out = DepthRenderer(DensityModel.from_state(state), DepthConfig()).render(camera)
@@ -111,11 +103,11 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
            "psnr_test_per_view": [round(float(p), 2) for p in per_view],
            "psnr_spread": float(np.median(per_view) - np.min(per_view)),
            "psnr_train": float(-10 * np.log10(np.mean(losses))) if losses else None,
-           "footprint": footprint(density, box, 15.0), "blocked_near_max": float(blocked.max()),
-           "blocked_near_mean": float(blocked.mean()), "blocked_near_per_camera": [round(float(b), 3) for b in blocked],
+           "footprint": footprint(density, box, 15.0), "floor_coverage": floor_coverage(density, box, 15.0),
            "occupied": trainer.occupied_fraction, "seconds": seconds, "depth": scores}
     depths = {m: np.where(np.isfinite(out[m]), np.round(out[m] * 1e4), 0).astype(np.uint16)
               for m in ("threshold", "vanilla")}
+    depths["density_grid"] = density.astype(np.float16)
     return row, depths
 
 
@@ -159,7 +151,7 @@ def main() -> None:
                     t = row["depth"]["threshold"]
                     print(f"{tag:10s} {name:14s} seed {seed}: {num(row['psnr_test'], '.2f')} dB (spread "
                           f"{num(row['psnr_spread'], '.2f')}), train {num(row['psnr_train'], '.2f')}, footprint "
-                          f"{num(row['footprint'])}, blocked near max {num(row['blocked_near_max'])}, glass median "
+                          f"{num(row['footprint'])}, floor coverage {num(row['floor_coverage'])}, glass median "
                           f"{num(t['median_abs_error_mm_transparent'], '.1f')} mm, false "
                           f"{num(t['false_surface_fraction_transparent'])}, see-through "
                           f"{num(t['see_through_fraction_transparent'])}; {row['seconds']:.1f} s", flush=True)

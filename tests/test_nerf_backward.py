@@ -331,10 +331,12 @@ def test_distortion_loss_backward(t_stop):
         assert (g.to_numpy() == 0.25).any()  # some samples lie past the stopping point
 
 
-@pytest.mark.parametrize("hidden,major,fused", [(4, False, False), (20, False, False), (20, True, False),
-                                                (4, False, True), (20, False, True)])
-def test_full_loss_backward_through_field_and_renderer(hidden, major, fused):
-    # narrow and wide layers; both layouts; layer by layer and per sample (mlp_fused)
+@pytest.mark.parametrize("hidden,major,fused,levels_scaled", [
+    (4, False, False, False), (20, False, False, False), (20, True, False, False), (4, False, True, False),
+    (20, False, True, False), (4, False, False, True), (4, False, True, True)])
+def test_full_loss_backward_through_field_and_renderer(hidden, major, fused, levels_scaled):
+    # narrow and wide layers; both layouts; layer by layer and per sample (mlp_fused); with the
+    # coarse-to-fine level weights (kernels/nerf/level_weights.py)
     """Pixels from a whole field (hash grid, both MLPs, activations) through volume rendering
     and the MSE loss, differentiated with respect to every parameter."""
     from kernels.nerf import render
@@ -348,6 +350,8 @@ def test_full_loss_backward_through_field_and_renderer(hidden, major, fused):
     field = NerfField(cfg, max_samples=s, dtype=ti.f64, seed=5)
     field.major = major  # the GPU's layout of the weights, on the CPU
     field.fused = fused
+    if levels_scaled:
+        field.set_level_weights(np.array([1.0, 0.3]))
     # Bigger parameters than the initial ones, so every path carries gradient.
     for name in PARAM_NAMES:
         shape = field.params[name].shape
@@ -421,3 +425,19 @@ def test_near_camera_gradient_scaling():
     k[n - 1] = 1.0  # past n_samples
     np.testing.assert_allclose(s_nd.to_numpy(), gs * k, rtol=1e-6)  # d passes as f32
     np.testing.assert_allclose(r_nd.to_numpy(), gr * k[:, None], rtol=1e-6)
+
+
+def test_rays_leaving_through_the_box_floor_see_black():
+    from kernels.nerf import envmap
+
+    lo, hi = ti.math.vec3(-1.0, -1.0, 0.0), ti.math.vec3(1.0, 1.0, 1.0)
+    o = np.array([[0.0, 0.0, 2.0],    # straight down through the box: out through the floor
+                  [0.0, 0.0, 0.5],    # inside, going down at a slant: the floor first
+                  [0.0, 0.0, 0.5],    # inside, nearly level: out through a side
+                  [0.0, 0.0, 0.5],    # inside, going up: the top
+                  [5.0, 0.0, 2.0]])   # beside the box, going down: misses it
+    d = np.array([[0.0, 0.0, -1.0], [0.3, 0.0, -1.0], [1.0, 0.0, -0.1], [0.2, 0.1, 1.0], [0.0, 0.0, -1.0]])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    values = nd(np.ones((5, 3)))
+    envmap.zero_floor_rays(nd(o), nd(d), lo, hi, values, 5)
+    np.testing.assert_array_equal(values.to_numpy()[:, 0], [0, 0, 1, 1, 1])

@@ -1,9 +1,9 @@
-"""The early-stop signal's pieces and the floater signal on hand-made density grids."""
+"""The early-stop signal's pieces, and the health signals on hand-made density grids."""
 
 import numpy as np
 
 from pipeline.nerf.convergence import changed_share, overhead_camera
-from pipeline.nerf.floaters import blocked_near_cameras
+from pipeline.nerf.health import floor_coverage, footprint
 
 
 def test_changed_share_counts_moved_appeared_and_vanished_pixels():
@@ -28,16 +28,12 @@ def test_overhead_camera_sees_the_whole_floor_of_the_box():
             assert -1e-6 <= u <= cam.width + 1e-6 and -1e-6 <= v <= cam.height + 1e-6
 
 
-def test_blocked_near_cameras_finds_density_just_in_front_of_one_camera():
-    box = np.array([[-0.5, -0.5, 0.0], [0.5, 0.5, 0.5]])
+def test_floor_coverage_and_footprint_of_a_table_with_a_hole_and_a_floater():
+    box = np.array([[-0.5, -0.5, -0.01], [0.5, 0.5, 0.49]])
     density = np.zeros((50, 50, 25), np.float32)
-    density[:, :, 0] = 100.0  # the table: far from both cameras
-    eye_a, eye_b = np.array([0.0, -0.45, 0.3]), np.array([0.0, 0.45, 0.3])
-    # A slab of density 5 cm in front of camera a, across its whole view.
-    density[:, 5:8, 5:25] = 100.0
-    from pipeline.cameras import look_at
-
-    c2w = np.stack([look_at(eye_a, (0, 0, 0)), look_at(eye_b, (0, 0, 0))])
-    intr = np.array([[40.0, 40.0, 32.0, 24.0]] * 2)
-    blocked = blocked_near_cameras(density, box, c2w, intr, 64, 48, 15.0)
-    assert blocked[0] > 0.5 and blocked[1] == 0.0
+    density[:, :, 0] = 100.0  # the table, in the box's bottom 2 cm
+    density[:10, :, 0] = 1.0  # a fifth of it left out...
+    density[:10, :, 5] = 100.0  # ...and a haze floating 10 cm above
+    density[20:25, 20:25, 1:5] = 100.0  # an object standing on the table
+    assert floor_coverage(density, box, 15.0) == 0.8
+    assert footprint(density, box, 15.0) == (10 * 50 + 5 * 5) / 2500

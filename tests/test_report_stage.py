@@ -77,7 +77,7 @@ def test_report_needs_inputs(project):
 
 def test_report_of_a_sweep_has_grids_and_a_picture_per_instance(project):
     project.stages(DEPTH_STAGES.replace('inputs = ["train", "scene"]',
-                                        'inputs = ["train", "scene"]\nmatrix = { threshold = [15.0, 150.0] }') + """
+                                        'inputs = ["train", "scene"]\nmatrix = { threshold = [5.0, 15.0] }') + """
 [stages.grasp]
 kind = "grasp"
 inputs = ["depth"]
@@ -100,17 +100,17 @@ inputs = ["execute", "depth"]
     art = project.root / "outputs" / "t" / "report"
     text = (art / "report.md").read_text()
     grid = text.split("## Grasps lifted, per instance and depth method")[1].split("##")[0]
-    assert "| threshold=15.0 |" in grid and "| threshold=150.0 |" in grid and "| all |" in grid
+    assert "| threshold=15.0 |" in grid and "| threshold=5.0 |" in grid and "| all |" in grid
     depth_grid = text.split("## Depth on the glass, per instance and method")[1].split("##")[0]
-    assert "| threshold=15.0 | threshold |" in depth_grid and "| threshold=150.0 | threshold |" in depth_grid
+    assert "| threshold=15.0 | threshold |" in depth_grid and "| threshold=5.0 | threshold |" in depth_grid
     assert depth_grid.count("| sensor |") == 1
-    for picture in ("depth_threshold-15.0.png", "depth_threshold-150.0.png", "success_threshold-15.0.png",
-                    "success_threshold-150.0.png"):
+    for picture in ("depth_threshold-15.0.png", "depth_threshold-5.0.png", "success_threshold-15.0.png",
+                    "success_threshold-5.0.png"):
         assert f"]({picture})" in text and (art / picture).is_file(), picture
-    assert set(json.loads((art / "metrics.json").read_text())["grid"]) == {"threshold=15.0", "threshold=150.0"}
+    assert set(json.loads((art / "metrics.json").read_text())["grid"]) == {"threshold=15.0", "threshold=5.0"}
     # m is a number: success against it, if any grasp was tried
     tried = any(json.loads((project.root / "outputs" / "t" / f"execute@threshold={m}" / "summary.json").read_text())
-                ["methods"][f"grasp@threshold={m}"]["trials"] for m in ("15.0", "150.0"))
+                ["methods"][f"grasp@threshold={m}"]["trials"] for m in ("15.0", "5.0"))
     assert ("](success_sweep.png)" in text) == tried and (art / "success_sweep.png").is_file() == tried
 
 

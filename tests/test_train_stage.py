@@ -210,6 +210,5 @@ def test_metrics_carry_the_failure_signals(project):
     code, _, err = project.cli("run")
     assert code == 0, err
     health = json.loads((project.root / "outputs" / "t" / "train" / "metrics.json").read_text())["health"]
-    assert len(health["blocked_near_cameras"]) == 14  # the training views
-    assert 0 <= health["blocked_near_cameras_mean"] <= health["blocked_near_cameras_max"] <= 1
-    assert isinstance(health["warnings"], list)
+    assert 0 <= health["footprint"] <= 1 and 0 <= health["floor_coverage"] <= 1
+    assert isinstance(health["warnings"], list) and "psnr_test_spread_db" not in health  # 2 held-out views: too few

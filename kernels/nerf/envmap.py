@@ -8,6 +8,7 @@ import taichi as ti
 
 from kernels.launch import kernel
 from kernels.nerf.device import on_cpu
+from kernels.nerf.march import box_span
 
 
 @ti.func
@@ -52,3 +53,21 @@ def _env_backward(dirs: ti.types.ndarray(), grad_out: ti.types.ndarray(), grad_t
             grad_tex[i0, b, ch] += fu * (1.0 - fv) * g
             grad_tex[i0 + 1, a, ch] += (1.0 - fu) * fv * g
             grad_tex[i0 + 1, b, ch] += fu * fv * g
+
+
+@kernel
+def zero_floor_rays(origins: ti.types.ndarray(), dirs: ti.types.ndarray(), box_min: ti.math.vec3,
+                    box_max: ti.math.vec3, values: ti.types.ndarray(), n: ti.i32):
+    """values[r, :] = 0 for each ray r that leaves the scene box through its floor (z = box_min.z,
+    going down): such a ray has crossed the table, which no light comes through, so it sees
+    black instead of the environment map (applied to the background colours after env_forward,
+    and to their gradients before env_backward). A ray that misses the box keeps its value."""
+    for r in range(n):
+        o = ti.math.vec3(origins[r, 0], origins[r, 1], origins[r, 2])
+        d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
+        span = box_span(o, d, box_min, box_max)
+        if d[2] < -1e-12 and span[0] <= span[1]:
+            t_floor = (box_min[2] - o[2]) / d[2]
+            if t_floor <= span[1] * (1.0 + 1e-5) + 1e-7:
+                for c in range(values.shape[1]):
+                    values[r, c] = 0.0

@@ -18,7 +18,7 @@ import numpy as np
 import taichi as ti
 
 from kernels.nerf import activations as act
-from kernels.nerf import hashgrid, mlp, mlp_fused
+from kernels.nerf import hashgrid, level_weights, mlp, mlp_fused
 from kernels.nerf.device import on_cpu
 
 GEO_FEATURES = 16
@@ -81,6 +81,8 @@ class NerfField:
             self.grads[name] = self._array(shape)
             if name != "table":
                 self.transposed[name] = self._array(shape[::-1])
+        self.level_weights: ti.Ndarray | None = None
+        """Per-level scale of the encoding (coarse-to-fine training, set_level_weights), or None."""
         self.resolution = ti.ndarray(ti.i32, shape=(cfg.levels,))
         self.resolution.from_numpy(cfg.resolutions())
         # Entries in use per level: a level whose (res + 1)^3 vertices fit is indexed densely.
@@ -121,6 +123,21 @@ class NerfField:
             a.fill(0)
         return a
 
+    def set_level_weights(self, weights: np.ndarray | None) -> None:
+        """Scale each level's features by weights[l] in every forward, sigma_only and backward
+        from now on (None, or all ones: unscaled)."""
+        if weights is None or np.all(np.asarray(weights) == 1.0):
+            self.level_weights = None
+            return
+        if self.level_weights is None:
+            self.level_weights = self._array((self.cfg.levels,))
+        self.level_weights.from_numpy(np.asarray(weights, np.float64 if self.dtype == ti.f64 else np.float32))
+
+    def _encode(self, points: ti.Ndarray, n: int) -> None:
+        hashgrid.encode_forward(points, self.params["table"], self.resolution, self.enc, n)
+        if self.level_weights is not None:
+            level_weights.scale_levels(self.enc, self.level_weights, n, self.cfg.features)
+
     @property
     def n_params(self) -> int:
         return sum(int(np.prod(p.shape)) for p in self.params.values())
@@ -131,7 +148,7 @@ class NerfField:
 
     def forward(self, points: ti.Ndarray, dirs: ti.Ndarray, n: int) -> tuple[ti.Ndarray, ti.Ndarray]:
         """sigma (n,) and rgb (n, 3) of n samples; keeps what the backward needs."""
-        hashgrid.encode_forward(points, self.params["table"], self.resolution, self.enc, n)
+        self._encode(points, n)
         if self.fused:
             p = self.params
             mlp_fused.forward(self.enc, dirs, p["density_w1"], p["density_w2"], p["color_w1"], p["color_w2"],
@@ -151,7 +168,7 @@ class NerfField:
     def sigma_only(self, points: ti.Ndarray, n: int) -> ti.Ndarray:
         """sigma (n,) without the colour network (occupancy updates, depth rendering)."""
         w = self._forward_weights(("density_w1", "density_w2"))
-        hashgrid.encode_forward(points, self.params["table"], self.resolution, self.enc, n)
+        self._encode(points, n)
         mlp.linear_forward(self.enc, w["density_w1"], self.d_hidden, n, 1, self.major)
         mlp.linear_forward(self.d_hidden, w["density_w2"], self.geo, n, 0, self.major)
         act.density_forward(self.geo, self.sigma, n)
@@ -199,6 +216,8 @@ class NerfField:
                 mlp.linear_backward_weight(grad_y, x, grad_w, self.scratch, n, chunks)
         else:  # a GPU: the five layers' tiles in one launch
             mlp.linear_backward_weights(layers, self.scratch, n, chunks)
+        if self.level_weights is not None:
+            level_weights.scale_levels(self.g_enc, self.level_weights, n, self.cfg.features)
         hashgrid.encode_backward(points, self.g_enc, self.resolution, self.grads["table"], n)
 
     def _input_grad(self, grad_y: ti.Ndarray, name: str, grad_x: ti.Ndarray, n: int, gate=None) -> None:

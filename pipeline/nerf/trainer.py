@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from kernels.nerf import adam, envmap, gradient_scaling, march, occupancy, rays, render
+from kernels.nerf import adam, envmap, gradient_scaling, march, occupancy, rays, render, view_ramp
 from kernels.nerf.device import on_cpu
 from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import FieldConfig, NerfField
@@ -63,6 +63,15 @@ class TrainConfig:
     """Near-camera gradient scaling (kernels/nerf/gradient_scaling.py): samples nearer their camera
     than this fraction of the cameras' median distance to the box's centre have their gradients
     scaled by the square of their distance over it (0: off)."""
+    level_ramp: float = 0.0
+    """Fraction of the training over which the hash grid's finer levels fade in, one after
+    another (kernels/nerf/level_weights.py; 0: all levels from the start)."""
+    opaque_floor: bool = True
+    """Rays that leave the box through its floor see black, not the environment map: the floor
+    of a tabletop capture's box lies in or under the table, which nothing is seen through."""
+    view_ramp: float = 0.0
+    """Fraction of the training over which the colour network's view directions grow from 0 to
+    their full length (kernels/nerf/view_ramp.py): view-independent colour first (0: off)."""
     l2: float = 1e-6
     seed: int = 0
 
@@ -173,6 +182,19 @@ class Trainer:
         frac = it / max(self.cfg.iterations, 1)
         return self.cfg.lr * (1.0 if frac < 0.6 else 0.33 if frac < 0.85 else 0.1)
 
+    def _ramp_levels(self, it: int) -> None:
+        """BARF's weights: level l fully on once alpha = 1 + (L - 1) progress passes l + 1, fading
+        in by a raised cosine over the step before; the coarsest level always on."""
+        levels = self.field.cfg.levels
+        progress = min(1.0, it / (self.cfg.level_ramp * max(self.cfg.iterations, 1)))
+        if progress >= 1.0:
+            if self.field.level_weights is not None:
+                self.field.set_level_weights(None)
+            return
+        alpha = 1.0 + (levels - 1) * progress
+        x = np.clip(alpha - np.arange(levels), 0.0, 1.0)
+        self.field.set_level_weights(0.5 * (1.0 - np.cos(np.pi * x)))
+
     def distortion_at(self, it: int) -> float:
         """The distortion loss's weight at step `it`."""
         cfg = self.cfg
@@ -188,14 +210,20 @@ class Trainer:
         self.step_count += 1
         it = self.step_count
         n_rays = self.n_rays
+        if cfg.level_ramp > 0:
+            self._ramp_levels(it)
         first = self._next_pixels(n_rays)
         rays.pixel_rays(self.images, self.image_scale, self.c2w, self.intrinsics, self.order, first, self.origins,
                         self.dirs, self.target, self.jitter, cfg.seed, it, n_rays)
         n_samples = self._march(n_rays)
+        if cfg.view_ramp > 0 and it < cfg.view_ramp * cfg.iterations:
+            view_ramp.scale_directions(self.sdirs, n_samples, it / (cfg.view_ramp * cfg.iterations))
         f = self.field
         sigma, rgb = f.forward(self.points, self.sdirs, n_samples)
         if self.alpha is None:
             envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
+            if cfg.opaque_floor:
+                envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.bg, n_rays)
         else:
             rays.composite_target(self.alpha, self.order, first, self.bg, self.target, cfg.seed, it, n_rays)
         if on_cpu():  # a thread a ray; a GPU wants more threads than a step has rays
@@ -219,6 +247,8 @@ class Trainer:
         # The gradients are zero here: they start so, and each Adam step zeroes them.
         f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp)
         if self.alpha is None:
+            if cfg.opaque_floor:
+                envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.g_bg, n_rays)
             envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
         # The networks' weights in one launch; the table skips entries no sample touched; the
@@ -334,6 +364,8 @@ class Trainer:
                 sigma, rgb = self.field.forward(self.points, self.sdirs, ns)
                 if self.alpha is None:
                     envmap.env_forward(self.dirs, self.env, self.bg, m)
+                    if self.cfg.opaque_floor:
+                        envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.bg, m)
                 else:
                     self.bg.fill(1.0)  # cut-outs render onto white, as their references are scored
                 render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg,

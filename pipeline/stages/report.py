@@ -451,7 +451,18 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
             ["steps", m.get("iterations")], ["device", m.get("device")],
             ["training time", f"{seconds:.0f} s" if seconds is not None else None],
             ["samples per second", f"{rate / 1e3:.0f} k" if rate is not None else None]]
+    health = m.get("health", {})
+    if "floor_coverage" in health:
+        rows.append(["the box's floor covered by the table", _pct(health["floor_coverage"])])
+    if "psnr_test_spread_db" in health:
+        rows.append(["held-out PSNR, median view less the worst", f"{health['psnr_test_spread_db']:.2f} dB"])
+    stop = m.get("early_stop")
+    if stop:
+        rows.append(["early stop", f"at step {stop['stopped_at']} of {stop['iterations_asked']}" if stop["stopped_at"]
+                     else f"not reached in {stop['iterations_asked']} steps"])
     lines += _table(["", ""], rows)
+    for warning in health.get("warnings", []):
+        lines += [f"**Warning:** {warning}.", ""]
     if m.get("loss_curve"):
         picture = f"loss{_suffix(e)}.png"
         loss_curve(ctx.out / picture, m["loss_curve"])
@@ -459,6 +470,7 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
         lines += [f"![training loss]({picture})", ""]
     summary["psnr_test"] = m.get("psnr_test")
     summary["ssim_test"] = m.get("ssim_test")
+    summary["train_warnings"] = health.get("warnings", [])
     return lines
 
 

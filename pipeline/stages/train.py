@@ -70,6 +70,17 @@ class Params:
     distortion: NonNegativeFloat = 0.0
     """Weight of Mip-NeRF 360's distortion loss, which gathers each ray's weight in one place
     (0: off, the paper's plain photometric loss)."""
+    opaque_floor: bool = True
+    """Nothing is seen through the scene box's floor: rays that leave the box through it see
+    black, not the learned environment map. Right for a tabletop capture whose box floor lies in
+    or just under the table. Without it the environment's lower half, seen through a half-clear
+    table, let a field leave the table's plain margin out and float a haze 4-11 cm above it
+    instead: one training seed in four scored 23 dB held out against 26.9 so, and vanilla depth
+    lost the table's dark squares (benchmarks/RESULTS.md, "Training over seeds"). Turn it off for
+    a capture of objects in the air."""
+    view_ramp: Fraction = 0.0
+    """Fraction of the training over which the colour network's view dependence fades in (0:
+    from the start)."""
     early_stop_every: NonNegativeInt = 0
     """Every this many steps, render the threshold depth (m = 15 per metre) of a view straight
     down on the scene box and stop once it has settled: at two checks in a row, at most
@@ -148,7 +159,9 @@ def run(ctx, p: Params) -> None:
     tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
                        max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
-                       occupancy_warmup=p.occupancy_warmup, distortion=p.distortion, seed=seed)
+                       occupancy_warmup=p.occupancy_warmup, distortion=p.distortion, view_ramp=p.view_ramp,
+                       opaque_floor=p.opaque_floor,
+                       seed=seed)
     started = time.perf_counter()
     try:
         trainer = Trainer(fcfg, tcfg, train, box)
@@ -220,32 +233,28 @@ def run(ctx, p: Params) -> None:
     ctx.write_metrics(metrics)
 
 
-FLOATER_WARNING = 0.1
-"""Mean share of the training cameras' rays blocked near the camera (pipeline/nerf/floaters.py)
-above which the run is flagged: the failing training seeds measured 0.14-0.x, the good ones
-0.0x-0.0y (benchmarks/RESULTS.md, "Training over seeds")."""
+FLOOR_WARNING = 0.95
+"""Share of the box's floor plan the table must cover (pipeline/nerf/health.py) before the run
+is flagged: a failing training seed left 19 % of it out, the good ones none."""
 
 SPREAD_WARNING = 3.0
-"""Held-out PSNR of the worst view this many dB or more under the median view's: a few views
-spoiled by density in front of their cameras."""
+"""Held-out PSNR of the worst view this many dB or more under the median view's: part of the
+scene is wrong from some directions (the failing seed's lowest views: 15-18 dB against 26)."""
 
 
 def _health(trainer, train, metrics: dict, metres_per_unit: float) -> dict:
-    """Signs of a failed training that the training loss does not show: density close in front
-    of the cameras, and held-out views far worse than the rest."""
-    from pipeline.nerf.floaters import NEAR_FRACTION, blocked_near_cameras
+    """Signs of a failed training that the training loss does not show: a table with holes in
+    it (where the box's floor is opaque), and held-out views far worse than the rest."""
+    from pipeline.nerf.health import floor_coverage, footprint
 
-    blocked = blocked_near_cameras(trainer.density_grid.to_numpy(), trainer.box, train.c2w, train.intrinsics,
-                                   train.images.shape[2], train.images.shape[1], 15.0 * metres_per_unit)
-    health = {"blocked_near_cameras_mean": float(blocked.mean()), "blocked_near_cameras_max": float(blocked.max()),
-              "blocked_near_cameras": [round(float(b), 4) for b in blocked], "warnings": []}
-    if blocked.mean() > FLOATER_WARNING:
-        worst = np.argsort(blocked)[::-1][:3]
+    density, m = trainer.density_grid.to_numpy(), 15.0 * metres_per_unit
+    health = {"floor_coverage": floor_coverage(density, trainer.box, m, 0.02 / metres_per_unit),
+              "footprint": footprint(density, trainer.box, m, 0.025 / metres_per_unit), "warnings": []}
+    if trainer.cfg.opaque_floor and health["floor_coverage"] < FLOOR_WARNING:
         health["warnings"].append(
-            f"density close in front of the cameras: {100 * blocked.mean():.0f} % of the training cameras' rays meet "
-            f"it within {NEAR_FRACTION:g} of their distance to the scene (most: training views "
-            f"{', '.join(str(int(i)) for i in worst)}). Views from near those cameras will show floaters; training "
-            "again with another seed (train's `seed`) usually clears it")
+            f"the table covers only {100 * health['floor_coverage']:.0f} % of the scene box's floor: the NeRF has "
+            "left part of it out (and floats something above it), or the box's floor reaches past the table. "
+            "Training again with another seed (train's `seed`) usually clears the first")
     views = metrics.get("psnr_test_per_view") or []
     if len(views) >= 3:
         spread = float(np.median(views) - np.min(views))
