@@ -37,3 +37,35 @@ def test_floor_coverage_and_footprint_of_a_table_with_a_hole_and_a_floater():
     density[20:25, 20:25, 1:5] = 100.0  # an object standing on the table
     assert floor_coverage(density, box, 15.0) == 0.8
     assert footprint(density, box, 15.0) == (10 * 50 + 5 * 5) / 2500
+
+
+def test_coarse_to_fine_level_weights_open_one_level_after_another():
+    from types import SimpleNamespace
+
+    from pipeline.nerf.trainer import Trainer
+
+    seen = []
+    field = SimpleNamespace(cfg=SimpleNamespace(levels=4), level_weights=None)
+    field.set_level_weights = lambda w: (seen.append(None if w is None else np.round(w, 6)),
+                                         setattr(field, "level_weights", w))
+    fake = SimpleNamespace(field=field, cfg=SimpleNamespace(level_ramp=0.5, iterations=600))
+    for it in (0, 50, 100, 200, 300):
+        Trainer._ramp_levels(fake, it)
+    # alpha = 1 + 3 * it / 300: level 0 always on, level l on once alpha passes l + 1.
+    np.testing.assert_allclose(seen[0], [1, 0, 0, 0])
+    np.testing.assert_allclose(seen[1], [1, 0.5, 0, 0])
+    np.testing.assert_allclose(seen[2], [1, 1, 0, 0])
+    np.testing.assert_allclose(seen[3], [1, 1, 1, 0])
+    assert seen[4] is None and field.level_weights is None  # the ramp over: all levels unscaled
+
+
+def test_view_directions_scale_in_place():
+    import taichi as ti
+
+    from kernels.nerf import view_ramp
+
+    ti.init(arch=ti.cpu, offline_cache=True, log_level=ti.WARN)
+    d = ti.ndarray(ti.f32, shape=(4, 3))
+    d.from_numpy(np.ones((4, 3), np.float32))
+    view_ramp.scale_directions(d, 3, 0.25)
+    np.testing.assert_allclose(d.to_numpy()[:, 0], [0.25, 0.25, 0.25, 1.0])
