@@ -435,9 +435,11 @@ def test_rays_leaving_through_the_box_floor_see_black():
                   [0.0, 0.0, 0.5],    # inside, going down at a slant: the floor first
                   [0.0, 0.0, 0.5],    # inside, nearly level: out through a side
                   [0.0, 0.0, 0.5],    # inside, going up: the top
-                  [5.0, 0.0, 2.0]])   # beside the box, going down: misses it
-    d = np.array([[0.0, 0.0, -1.0], [0.3, 0.0, -1.0], [1.0, 0.0, -0.1], [0.2, 0.1, 1.0], [0.0, 0.0, -1.0]])
+                  [5.0, 0.0, 2.0],    # beside the box, going down: misses it
+                  [1.5, 0.0, 2.0]])   # beside it, steeply down towards it: below the floor first
+    d = np.array([[0.0, 0.0, -1.0], [0.3, 0.0, -1.0], [1.0, 0.0, -0.1], [0.2, 0.1, 1.0], [0.0, 0.0, -1.0],
+                  [-0.1, 0.0, -1.0]])
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    values = nd(np.ones((5, 3)))
-    envmap.zero_floor_rays(nd(o), nd(d), lo, hi, values, 5)
-    np.testing.assert_array_equal(values.to_numpy()[:, 0], [0, 0, 1, 1, 1])
+    values = nd(np.ones((6, 3)))
+    envmap.zero_floor_rays(nd(o), nd(d), lo, hi, values, 6)
+    np.testing.assert_array_equal(values.to_numpy()[:, 0], [0, 0, 1, 1, 1, 1])

@@ -33,7 +33,7 @@ def test_floor_coverage_and_footprint_of_a_table_with_a_hole_and_a_floater():
     density = np.zeros((50, 50, 25), np.float32)
     density[:, :, 0] = 100.0  # the table, in the box's bottom 2 cm
     density[:10, :, 0] = 1.0  # a fifth of it left out...
-    density[:10, :, 5] = 100.0  # ...and a haze floating 10 cm above
+    density[:10, :, 2] = 100.0  # ...and a haze floating 5 cm above it, above the table's layer
     density[20:25, 20:25, 1:5] = 100.0  # an object standing on the table
     assert floor_coverage(density, box, 15.0) == 0.8
     assert footprint(density, box, 15.0) == (10 * 50 + 5 * 5) / 2500
@@ -49,6 +49,7 @@ def test_coarse_to_fine_level_weights_open_one_level_after_another():
     field.set_level_weights = lambda w: (seen.append(None if w is None else np.round(w, 6)),
                                          setattr(field, "level_weights", w))
     fake = SimpleNamespace(field=field, cfg=SimpleNamespace(level_ramp=0.5, iterations=600))
+    fake._progress = lambda it, fraction: Trainer._progress(fake, it, fraction)
     for it in (0, 50, 100, 200, 300):
         Trainer._ramp_levels(fake, it)
     # alpha = 1 + 3 * it / 300: level 0 always on, level l on once alpha passes l + 1.

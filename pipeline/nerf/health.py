@@ -16,13 +16,17 @@ FLOOR_LAYER = 0.02
 """Metres above the box's floor in which a tabletop capture's table lies."""
 
 
+def _cell_heights(density: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """The z of each layer of cells' centres."""
+    return box[0][2] + (np.arange(density.shape[2]) + 0.5) * (box[1][2] - box[0][2]) / density.shape[2]
+
+
 def floor_coverage(density: np.ndarray, box: np.ndarray, threshold: float, layer: float = FLOOR_LAYER) -> float:
     """Share of the box's floor plan whose column holds a cell of `density` (gx, gy, gz) over
     `box` [[min], [max]] denser than `threshold` within `layer` (world units) of the floor: 1
     where the table spans the box's floor."""
     box = np.asarray(box, np.float64)
-    z = box[0][2] + (np.arange(density.shape[2]) + 0.5) * (box[1][2] - box[0][2]) / density.shape[2]
-    near = z < box[0][2] + max(layer, (box[1][2] - box[0][2]) / density.shape[2])
+    near = _cell_heights(density, box) < box[0][2] + max(layer, (box[1][2] - box[0][2]) / density.shape[2])
     return float((density[:, :, near] > threshold).any(axis=2).mean())
 
 
@@ -30,5 +34,4 @@ def footprint(density: np.ndarray, box: np.ndarray, threshold: float, above: flo
     """Share of the box's floor plan whose column holds a cell denser than `threshold` at least
     `above` (world units) over the box's floor: what stands on the table, and what floats."""
     box = np.asarray(box, np.float64)
-    z = box[0][2] + (np.arange(density.shape[2]) + 0.5) * (box[1][2] - box[0][2]) / density.shape[2]
-    return float((density[:, :, z >= box[0][2] + above] > threshold).any(axis=2).mean())
+    return float((density[:, :, _cell_heights(density, box) >= box[0][2] + above] > threshold).any(axis=2).mean())

@@ -182,11 +182,18 @@ class Trainer:
         frac = it / max(self.cfg.iterations, 1)
         return self.cfg.lr * (1.0 if frac < 0.6 else 0.33 if frac < 0.85 else 0.1)
 
+    def _progress(self, it: int, fraction: float) -> float:
+        """How far step `it` is into a ramp over the first `fraction` of the training, 0 to 1
+        (1 throughout for a fraction of 0: no ramp)."""
+        if fraction <= 0:
+            return 1.0
+        return min(1.0, it / (fraction * max(self.cfg.iterations, 1)))
+
     def _ramp_levels(self, it: int) -> None:
         """BARF's weights: level l fully on once alpha = 1 + (L - 1) progress passes l + 1, fading
         in by a raised cosine over the step before; the coarsest level always on."""
         levels = self.field.cfg.levels
-        progress = min(1.0, it / (self.cfg.level_ramp * max(self.cfg.iterations, 1)))
+        progress = self._progress(it, self.cfg.level_ramp)
         if progress >= 1.0:
             if self.field.level_weights is not None:
                 self.field.set_level_weights(None)
@@ -197,10 +204,7 @@ class Trainer:
 
     def distortion_at(self, it: int) -> float:
         """The distortion loss's weight at step `it`."""
-        cfg = self.cfg
-        if cfg.distortion <= 0 or cfg.distortion_ramp <= 0:
-            return cfg.distortion
-        return cfg.distortion * min(1.0, it / (cfg.distortion_ramp * max(cfg.iterations, 1)))
+        return self.cfg.distortion * self._progress(it, self.cfg.distortion_ramp)
 
     def step(self, want_loss: bool = True) -> tuple[float, int]:
         """One training step on random pixels of random training images; (loss, samples). The
@@ -216,8 +220,9 @@ class Trainer:
         rays.pixel_rays(self.images, self.image_scale, self.c2w, self.intrinsics, self.order, first, self.origins,
                         self.dirs, self.target, self.jitter, cfg.seed, it, n_rays)
         n_samples = self._march(n_rays)
-        if cfg.view_ramp > 0 and it < cfg.view_ramp * cfg.iterations:
-            view_ramp.scale_directions(self.sdirs, n_samples, it / (cfg.view_ramp * cfg.iterations))
+        view_scale = self._progress(it, cfg.view_ramp)
+        if view_scale < 1.0:
+            view_ramp.scale_directions(self.sdirs, n_samples, view_scale)
         f = self.field
         sigma, rgb = f.forward(self.points, self.sdirs, n_samples)
         if self.alpha is None:
