@@ -297,16 +297,40 @@ def test_pieces_of_rays_render_as_whole_rays(t_stop):
         assert (results[1][0] == 0).mean() > 0.05  # many samples past a ray's stopping point
 
 
+def _packed_rays(seed: int, counts: list[int], t_stop: float):
+    """Rays of `counts` samples packed as the kernels take them: (starts, counts, sigma, delta,
+    and per ray its weights w_i with samples past the stopping point at 0 and its opacities
+    alpha_i); denser where t_stop is set, so that some rays stop early."""
+    rng = np.random.default_rng(seed)
+    counts = np.array(counts, np.int32)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    s = int(counts.sum())
+    sigma = rng.uniform(0.5, 40.0, s) * (4.0 if t_stop else 1.0)
+    delta = rng.uniform(0.01, 0.1, s)
+    per_ray = []
+    for a, b in zip(starts, starts + counts):
+        alpha = 1 - np.exp(-sigma[a:b] * delta[a:b])
+        trans = np.cumprod(np.concatenate([[1.0], 1 - alpha]))[:-1]
+        per_ray.append((slice(a, b), np.where(trans < t_stop, 0.0, trans * alpha), np.where(trans < t_stop, 0.0, alpha)))
+    return starts, counts, sigma, delta, per_ray
+
+
+def _check_sigma_gradient(loss, sigma: np.ndarray, t_stop: float) -> None:
+    """loss(sigma, grad) adds its gradient into grad: against finite differences, and nothing
+    added past a ray's stopping point."""
+    g = nd(np.full(len(sigma), 0.25))  # added to what is there
+    loss(sigma, g)
+    assert rel_error(g.to_numpy() - 0.25, finite_difference(loss, sigma.copy())) < TOL
+    if t_stop:
+        assert (g.to_numpy() == 0.25).any()  # some samples lie past the stopping point
+
+
 @pytest.mark.parametrize("t_stop", [0.0, 1e-3])
 def test_distortion_loss_backward(t_stop):
     from kernels.nerf import render
 
-    rng = np.random.default_rng(5)
-    counts = np.array([6, 0, 1, 9], np.int32)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
-    s, r = int(counts.sum()), len(counts)
-    sigma = rng.uniform(0.5, 40.0, s) * (4.0 if t_stop else 1.0)
-    delta = rng.uniform(0.01, 0.1, s)
+    starts, counts, sigma, delta, per_ray = _packed_rays(5, [6, 0, 1, 9], t_stop)
+    s, r = len(sigma), len(counts)
     t = np.cumsum(delta)
     fixed = [nd(delta), nd(t), nd(starts), nd(counts)]
     weight = 0.75  # exact in the kernel's float32 argument
@@ -317,18 +341,30 @@ def test_distortion_loss_backward(t_stop):
 
     # The loss against its definition, summed over all pairs of samples.
     expected = 0.0
-    for k in range(r):
-        a, b = starts[k], starts[k] + counts[k]
-        alpha = 1 - np.exp(-sigma[a:b] * delta[a:b])
-        trans = np.cumprod(np.concatenate([[1.0], 1 - alpha]))[:-1]
-        w = np.where(trans < t_stop, 0.0, trans * alpha)
-        expected += (w[:, None] * w[None, :] * np.abs(t[a:b, None] - t[None, a:b])).sum() + (w ** 2 * delta[a:b]).sum() / 3
+    for ray, w, _ in per_ray:
+        tr = t[ray]
+        expected += (w[:, None] * w[None, :] * np.abs(tr[:, None] - tr[None, :])).sum() + (w ** 2 * delta[ray]).sum() / 3
     assert loss(sigma) == pytest.approx(weight * expected / r, rel=1e-12)
-    g = nd(np.full(s, 0.25))  # added to what is there
-    loss(sigma, g)
-    assert rel_error(g.to_numpy() - 0.25, finite_difference(loss, sigma.copy())) < TOL
-    if t_stop:
-        assert (g.to_numpy() == 0.25).any()  # some samples lie past the stopping point
+    _check_sigma_gradient(loss, sigma, t_stop)
+
+
+@pytest.mark.parametrize("t_stop", [0.0, 1e-3])
+def test_opacity_prior_backward(t_stop):
+    from kernels.nerf import opacity_prior
+
+    starts, counts, sigma, delta, per_ray = _packed_rays(6, [7, 0, 1, 10], t_stop)
+    s, r = len(sigma), len(counts)
+    fixed = [nd(delta), nd(starts), nd(counts)]
+    weight = 0.375
+
+    def loss(sig, grad=None):
+        return opacity_prior.opacity_prior_backward(nd(sig), *fixed, grad if grad is not None else zeros((s,)), r,
+                                                    t_stop, weight)
+
+    # The prior against its definition: every sample's opacity up to its ray's stopping point.
+    expected = sum(alpha.sum() for _, _, alpha in per_ray)
+    assert loss(sigma) == pytest.approx(weight * expected / r, rel=1e-12)
+    _check_sigma_gradient(loss, sigma, t_stop)
 
 
 @pytest.mark.parametrize("hidden,major,fused,levels_scaled", [

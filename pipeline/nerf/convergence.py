@@ -42,7 +42,7 @@ def changed_share(before: np.ndarray, after: np.ndarray, tolerance: float) -> fl
 class DepthConvergence:
     """Threshold depth of the overhead camera at successive checks, and how much it changed."""
 
-    def __init__(self, box: np.ndarray, threshold: float = 15.0, tolerance: float = 0.002):
+    def __init__(self, box: np.ndarray, threshold: float = 15.0, tolerance: float = 0.005):
         """`threshold`: m per metre; `tolerance`: metres."""
         self.camera = overhead_camera(box)
         self.threshold, self.tolerance = threshold, tolerance

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from kernels.nerf import adam, envmap, gradient_scaling, march, occupancy, rays, render, view_ramp
+from kernels.nerf import adam, envmap, gradient_scaling, march, occupancy, opacity_prior, rays, render, view_ramp
 from kernels.nerf.device import on_cpu
 from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import FieldConfig, NerfField
@@ -59,6 +59,11 @@ class TrainConfig:
     distortion_ramp: float = 0.0
     """Fraction of the training over which the distortion weight rises linearly from 0 to
     `distortion` (0: the full weight from the first step)."""
+    opacity_prior: float = 0.0
+    """Weight of the sparsity prior on the samples' opacity (kernels/nerf/opacity_prior.py): a
+    haze that only some views' pixels pay for costs what it covers (0: off). At 0.001-0.003 it
+    took the skirts round the glass away but thinned the glass and the table's dark squares
+    (benchmarks/RESULTS.md, "What the false surfaces on glass are made of")."""
     near_gradient: float = 0.0
     """Near-camera gradient scaling (kernels/nerf/gradient_scaling.py): samples nearer their camera
     than this fraction of the cameras' median distance to the box's centre have their gradients
@@ -153,6 +158,8 @@ class Trainer:
         self.step_count = 0
         self.last_distortion = 0.0
         """The distortion term of the latest step (weighted), for logging."""
+        self.last_opacity_prior = 0.0
+        """The opacity prior's term of the latest step (weighted), for logging."""
         total = train.images.shape[0] * self.n_pixels
         if total > MAX_PIXELS:
             raise OverflowError(f"{total} training pixels: more than a 32-bit index holds")
@@ -247,6 +254,9 @@ class Trainer:
         if weight > 0:
             self.last_distortion = render.distortion_backward(sigma, self.delta, self.ts, self.starts, self.counts,
                                                               self.g_sigma, n_rays, cfg.t_stop, weight)
+        if cfg.opacity_prior > 0:
+            self.last_opacity_prior = opacity_prior.opacity_prior_backward(
+                sigma, self.delta, self.starts, self.counts, self.g_sigma, n_rays, cfg.t_stop, cfg.opacity_prior)
         if self.near_distance > 0:
             gradient_scaling.scale_near_camera(self.ts, self.g_sigma, self.g_rgb, n_samples, self.near_distance)
         # The gradients are zero here: they start so, and each Adam step zeroes them.

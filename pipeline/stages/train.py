@@ -84,9 +84,11 @@ class Params:
     early_stop_every: NonNegativeInt = 0
     """Every this many steps, render the threshold depth (m = 15 per metre) of a view straight
     down on the scene box and stop once it has settled: at two checks in a row, at most
-    `early_stop_change` of its pixels moved by more than 2 mm (0: train all `iterations`). The
-    learning-rate schedule stays that of `iterations`."""
-    early_stop_change: Fraction = 0.01
+    `early_stop_change` of its pixels moved by more than 5 mm (0: train all `iterations`). The
+    learning-rate schedule stays that of `iterations`. Replayed on a default-scene training's
+    checkpoints every 250 steps, it stops at 3750 of 5000, where the grasps lift 10/10
+    (benchmarks/RESULTS.md, "Early stop against lifts")."""
+    early_stop_change: Fraction = 0.05
     """Share of the overhead view's pixels that may still change when training stops early."""
     seed: Annotated[int, Range(0, 2**63 - 1)] | None = None
     """Training seed: the field's initialisation and the rays drawn each step. Unset: the
