@@ -3,11 +3,12 @@
 "9/10 lifts after at most 5 s of training", judged by the same grasp and execute stages as the
 default pipeline.
 
-    python benchmarks/gpu_depth_grasps.py DIR/depth_5s_threshold.npy [more.npy ...]
+    python benchmarks/gpu_depth_grasps.py DIR/depth_5s_threshold.npy [more.npy ...] [--stages FILE]
 
-Writes a stages file into a scratch folder whose outputs are the repository's outputs/ (the
-default scene's stage is then cached, not rendered again), with one grasp stage per depth map
-and one execute stage over them all; prints each map's lifts.
+Writes a stages file into a scratch folder whose outputs are those of the stages file the scene
+comes from (the default `stages.toml`, or `--stages`; its scene stage, run there before, is then
+cached, not rendered again), with one grasp stage per depth map and one execute stage over them
+all; prints each map's lifts.
 """
 
 from __future__ import annotations
@@ -56,23 +57,34 @@ def toml_table(name: str, table: dict) -> str:
 
 
 def main() -> None:
-    maps = [Path(a).resolve() for a in sys.argv[1:]]
+    args = sys.argv[1:]
+    source = REPO / "stages.toml"
+    if "--stages" in args:
+        i = args.index("--stages")
+        if i + 1 >= len(args):
+            raise SystemExit("--stages needs a stages file")
+        source = Path(args[i + 1]).resolve()
+        del args[i:i + 2]
+    maps = [Path(a).resolve() for a in args]
     if not maps:
         raise SystemExit(__doc__)
     for m in maps:
         if not m.is_file():
             raise SystemExit(f"{m}: no such depth map")
-    default = tomllib.loads((REPO / "stages.toml").read_text())
-    scene = default["stages"]["scene"]
-    camera = REPO / "outputs" / "dexnerf" / "scene" / "sensor" / "camera.json"
+    doc = tomllib.loads(source.read_text())
+    scene = doc["stages"]["scene"]
+    outputs = (source.parent / doc["pipeline"].get("outputs", "outputs")).resolve()
+    camera = outputs / doc["pipeline"]["name"] / "scene" / "sensor" / "camera.json"
     if not camera.is_file():
-        raise SystemExit(f"{camera} is missing: run `pipeline run stages.toml --only scene` first")
-    folder = Path(tempfile.mkdtemp(prefix="gpu_depth_grasps_"))
-    (folder / "gpu_kinds").mkdir()
+        raise SystemExit(f"{camera} is missing: run `pipeline run {source} --only scene` first")
+    # One scratch folder for every call: the engine keeps an outputs' pipeline name for one
+    # stages file, and this one's name is always "gpudepth".
+    folder = Path(tempfile.gettempdir()) / "gpu_depth_grasps"
+    (folder / "gpu_kinds").mkdir(parents=True, exist_ok=True)
     (folder / "gpu_kinds" / "__init__.py").write_text("")
     (folder / "gpu_kinds" / "gpu_depth.py").write_text(COPY_KIND)
     names = [re.sub(r"[^a-z0-9_]", "_", m.stem.lower()) for m in maps]
-    parts = [f'[pipeline]\nname = "gpudepth"\noutputs = "{REPO / "outputs"}"\nseed = 0\n',
+    parts = [f'[pipeline]\nname = "gpudepth"\noutputs = "{outputs}"\nseed = 0\n',
              _scene_tables(scene)]
     for name, m in zip(names, maps):
         parts.append(f'[stages.map_{name}]\nkind = "gpu_kinds.gpu_depth"\ndepth = "{m}"\ncamera = "{camera}"\n')
@@ -86,7 +98,7 @@ def main() -> None:
     r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(stages), "--rerun", "off"], cwd=folder, env=env)
     if r.returncode != 0:
         raise SystemExit(f"the grasp run failed (stages file {stages})")
-    metrics = json.loads((REPO / "outputs" / "gpudepth" / "execute" / "metrics.json").read_text())
+    metrics = json.loads((outputs / "gpudepth" / "execute" / "metrics.json").read_text())
     for name, m in zip(names, maps):
         o = metrics["outcomes"][f"grasp_{name}"]
         tried = sum(o.values())
@@ -95,7 +107,7 @@ def main() -> None:
 
 
 def _scene_tables(scene: dict) -> str:
-    """The default stages file's scene stage, nested tables included, so its cache entry is used."""
+    """The source stages file's scene stage, nested tables included, so its cache entry is used."""
     flat = {k: v for k, v in scene.items() if not isinstance(v, dict)}
     out = [toml_table("scene", flat)]
     for k, v in scene.items():

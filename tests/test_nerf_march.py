@@ -127,7 +127,8 @@ def test_pixels_come_from_the_order_and_the_jitter_is_a_repeatable_uniform_hash(
     origins, dirs, target, jitter = (nd(np.zeros(s, np.float32)) for s in ((r, 3), (r, 3), (r, 3), (r,)))
 
     def run(seed, step):
-        rays.pixel_rays(nd(images), 1.0, nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, seed, step, r)
+        rays.pixel_rays(nd(images), 1.0, nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, seed, step, r,
+                        0.0)
         return jitter.to_numpy()
 
     first = run(0, 1)
@@ -138,8 +139,15 @@ def test_pixels_come_from_the_order_and_the_jitter_is_a_repeatable_uniform_hash(
     assert first.min() >= 0 and first.max() < 1
     assert np.histogram(first, 8, (0, 1))[0].min() > r / 8 * 0.8  # about uniform
     codes = np.round(images * 255)  # 8-bit images: the bytes and their scale
-    rays.pixel_rays(nd(codes, ti.u8), 1 / 255, nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, 0, 1, r)
+    rays.pixel_rays(nd(codes, ti.u8), 1 / 255, nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, 0, 1, r,
+                    0.0)
     assert np.allclose(target.to_numpy(), codes.reshape(-1, 3)[flat] / 255, atol=1e-7)
+    # A near plane moves each origin along its own unit direction, from the camera's centre.
+    c2w[:, :3, 3] = [0.1, -0.2, 0.3]
+    rays.pixel_rays(nd(images), 1.0, nd(c2w), nd(intr), nd(order), 10, origins, dirs, target, jitter, 0, 1, r, 0.25)
+    d = dirs.to_numpy()
+    assert np.allclose(np.linalg.norm(d, axis=1), 1, atol=1e-6)
+    assert np.allclose(origins.to_numpy(), np.float32([0.1, -0.2, 0.3]) + 0.25 * d, atol=1e-6)
 
 
 def test_eight_bit_images_stay_on_the_device_as_bytes():
@@ -156,6 +164,35 @@ def test_eight_bit_images_stay_on_the_device_as_bytes():
     assert eight_bit.images.dtype == ti.u8 and np.array_equal(eight_bit.images.to_numpy(), codes)
     floats = Trainer(field, cfg, Views(rng.uniform(size=(2, 6, 8, 3)).astype(np.float32), c2w, intr), box)
     assert floats.images.dtype == ti.f32
+
+
+def test_a_near_plane_keeps_every_training_sample_that_far_from_its_camera():
+    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+
+    rng = np.random.default_rng(3)
+    # Two cameras 3 units from the centre of a box of half-width 1, looking at it along -z and -x.
+    c2w = np.tile(np.eye(4, dtype=np.float32), (2, 1, 1))
+    c2w[0, :3, 3] = [0, 0, 3]
+    c2w[1, :3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]
+    c2w[1, :3, 3] = [3, 0, 0]
+    intr = np.tile(np.float32([8.0, 8.0, 4.0, 3.0]), (2, 1))
+    box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    field = FieldConfig(levels=2, log2_table=8, max_resolution=32)
+    views = Views(rng.uniform(size=(2, 6, 8, 3)).astype(np.float32), c2w, intr)
+    for near, nearest in ((0.0, 2.0), (0.8, 2.4)):  # the box's near face; 0.8 of the cameras' distance
+        trainer = Trainer(field, TrainConfig(target_samples=4096, max_rays=512, near_plane=near), views, box)
+        k = trainer.n_rays  # this step's rays (the next step's count adapts)
+        trainer.step()
+        starts, counts = trainer.starts.to_numpy()[:k], trainer.counts.to_numpy()[:k]
+        dirs = trainer.dirs.to_numpy()[:k]
+        cams = trainer.origins.to_numpy()[:k] - near * 3 * dirs  # back along each ray to its camera
+        gap = np.minimum(np.linalg.norm(cams - c2w[0, :3, 3], axis=1), np.linalg.norm(cams - c2w[1, :3, 3], axis=1))
+        used = counts > 0
+        assert used.sum() >= 10 and gap[used].max() < 1e-4  # (1.5 mm steps: the buffers hold a few dozen rays)
+        points = trainer.points.to_numpy() * 2 - 1  # box-normalised to world
+        dist = [np.linalg.norm(points[starts[r]:starts[r] + counts[r]] - cams[r], axis=1).min() for r in np.flatnonzero(used)]
+        assert nearest - 1e-3 <= min(dist) < nearest + 0.05
 
 
 @pytest.mark.parametrize("ordered", [False, True])

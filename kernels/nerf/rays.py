@@ -38,7 +38,11 @@ def pixel_of(order: ti.template(), first: ti.i32, r: ti.i32, h: ti.i32, w: ti.i3
 @kernel
 def pixel_rays(images: ti.types.ndarray(), scale: ti.f32, c2w: ti.types.ndarray(), intrinsics: ti.types.ndarray(),
                order: ti.types.ndarray(), first: ti.i32, origins: ti.types.ndarray(), dirs: ti.types.ndarray(),
-               target: ti.types.ndarray(), jitter: ti.types.ndarray(), seed: ti.i32, step: ti.i32, n_rays: ti.i32):
+               target: ti.types.ndarray(), jitter: ti.types.ndarray(), seed: ti.i32, step: ti.i32, n_rays: ti.i32,
+               near: ti.f32):
+    """Rays of the pixels order[first:first + n_rays]: unit directions, origins `near` (world
+    units) in front of their camera (a near plane: nothing closer is sampled), target colours,
+    and each ray's jitter."""
     h, w = images.shape[1], images.shape[2]
     for r in range(n_rays):
         p = pixel_of(order, first, r, h, w)
@@ -51,7 +55,7 @@ def pixel_rays(images: ti.types.ndarray(), scale: ti.f32, c2w: ti.types.ndarray(
         d = d.normalized()
         for k in ti.static(range(3)):
             dirs[r, k] = d[k]
-            origins[r, k] = c2w[img, k, 3]
+            origins[r, k] = c2w[img, k, 3] + near * d[k]
             target[r, k] = ti.f32(images[img, p[1], p[2], k]) * scale
         jitter[r] = hash_uniform(ti.u32(seed), ti.u32(step), ti.u32(r))
 

@@ -64,6 +64,11 @@ class TrainConfig:
     haze that only some views' pixels pay for costs what it covers (0: off). At 0.001-0.003 it
     took the skirts round the glass away but thinned the glass and the table's dark squares
     (benchmarks/RESULTS.md, "What the false surfaces on glass are made of")."""
+    near_plane: float = 0.0
+    """A near plane for every training camera, as a fraction of the cameras' median distance to the
+    box's centre: a ray's samples start that far from its camera, so that no view can paint the
+    space just in front of it, which the other views cross at a distance (0: from the camera).
+    Held-out views are rendered with the same near plane."""
     near_gradient: float = 0.0
     """Near-camera gradient scaling (kernels/nerf/gradient_scaling.py): samples nearer their camera
     than this fraction of the cameras' median distance to the box's centre have their gradients
@@ -155,6 +160,8 @@ class Trainer:
         centre = self.box.mean(axis=0)
         self.near_distance = cfg.near_gradient * float(np.median(np.linalg.norm(train.c2w[:, :3, 3] - centre, axis=1)))
         """World distance within which gradients are scaled down (0: none)."""
+        self.near_plane = cfg.near_plane * float(np.median(np.linalg.norm(train.c2w[:, :3, 3] - centre, axis=1)))
+        """World distance from its camera at which a ray's samples start."""
         self.step_count = 0
         self.last_distortion = 0.0
         """The distortion term of the latest step (weighted), for logging."""
@@ -225,7 +232,7 @@ class Trainer:
             self._ramp_levels(it)
         first = self._next_pixels(n_rays)
         rays.pixel_rays(self.images, self.image_scale, self.c2w, self.intrinsics, self.order, first, self.origins,
-                        self.dirs, self.target, self.jitter, cfg.seed, it, n_rays)
+                        self.dirs, self.target, self.jitter, cfg.seed, it, n_rays, self.near_plane)
         n_samples = self._march(n_rays)
         view_scale = self._progress(it, cfg.view_ramp)
         if view_scale < 1.0:
@@ -351,7 +358,7 @@ class Trainer:
         n = width * height
         d = pixel_directions(width, height, *intr).reshape(n, 3) @ c2w[:3, :3].T
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        o = np.broadcast_to(c2w[:3, 3], d.shape)
+        o = c2w[:3, 3] + self.near_plane * d
         out = np.zeros((n, 5), np.float32)
         r = self.cfg.max_rays
         for first in range(0, n, r):

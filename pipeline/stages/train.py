@@ -78,6 +78,13 @@ class Params:
     instead: one training seed in four scored 23 dB held out against 26.9 so, and vanilla depth
     lost the table's dark squares (benchmarks/RESULTS.md, "Training over seeds"). Turn it off for
     a capture of objects in the air."""
+    near_plane: Annotated[float, Range(0, 0.9)] = 0.0
+    """Every camera's rays start this fraction of the cameras' median distance to the scene box's
+    centre in front of it (0: at the camera), held-out views alike. Nothing a single view
+    crosses just in front of itself is trained, so no view can paint floaters there for itself:
+    on `experiments/seeds.toml`'s layout 1, whose box top passes a few cm from the 40-degree ring,
+    0.3 took the floaters off the box's top that the grasps had closed on (benchmarks/RESULTS.md,
+    "Why layout 1's grasps miss"). Keep it short of the nearest object."""
     view_ramp: Fraction = 0.0
     """Fraction of the training over which the colour network's view dependence fades in (0:
     from the start)."""
@@ -162,7 +169,7 @@ def run(ctx, p: Params) -> None:
                        max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
                        occupancy_warmup=p.occupancy_warmup, distortion=p.distortion, view_ramp=p.view_ramp,
-                       opaque_floor=p.opaque_floor,
+                       near_plane=p.near_plane, opaque_floor=p.opaque_floor,
                        seed=seed)
     started = time.perf_counter()
     try:
