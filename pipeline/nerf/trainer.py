@@ -68,7 +68,8 @@ class TrainConfig:
     """A near plane for every training camera, as a fraction of the cameras' median distance to the
     box's centre: a ray's samples start that far from its camera, so that no view can paint the
     space just in front of it, which the other views cross at a distance (0: from the camera).
-    Held-out views are rendered with the same near plane."""
+    Held-out views are rendered with the same near plane; `near_gradient` then measures its
+    distances from the near plane, where the samples start."""
     near_gradient: float = 0.0
     """Near-camera gradient scaling (kernels/nerf/gradient_scaling.py): samples nearer their camera
     than this fraction of the cameras' median distance to the box's centre have their gradients
@@ -157,16 +158,14 @@ class Trainer:
         self.ts = _nd(np.zeros(s, np.float32))
         self.g_sigma = _nd(np.zeros(s, np.float32))
         self.g_rgb = _nd(np.zeros((s, 3), np.float32))
-        centre = self.box.mean(axis=0)
-        self.near_distance = cfg.near_gradient * float(np.median(np.linalg.norm(train.c2w[:, :3, 3] - centre, axis=1)))
+        camera_distance = float(np.median(np.linalg.norm(train.c2w[:, :3, 3] - self.box.mean(axis=0), axis=1)))
+        self.near_distance = cfg.near_gradient * camera_distance
         """World distance within which gradients are scaled down (0: none)."""
-        self.near_plane = cfg.near_plane * float(np.median(np.linalg.norm(train.c2w[:, :3, 3] - centre, axis=1)))
+        self.near_plane = cfg.near_plane * camera_distance
         """World distance from its camera at which a ray's samples start."""
         self.step_count = 0
         self.last_distortion = 0.0
         """The distortion term of the latest step (weighted), for logging."""
-        self.last_opacity_prior = 0.0
-        """The opacity prior's term of the latest step (weighted), for logging."""
         total = train.images.shape[0] * self.n_pixels
         if total > MAX_PIXELS:
             raise OverflowError(f"{total} training pixels: more than a 32-bit index holds")
@@ -262,8 +261,8 @@ class Trainer:
             self.last_distortion = render.distortion_backward(sigma, self.delta, self.ts, self.starts, self.counts,
                                                               self.g_sigma, n_rays, cfg.t_stop, weight)
         if cfg.opacity_prior > 0:
-            self.last_opacity_prior = opacity_prior.opacity_prior_backward(
-                sigma, self.delta, self.starts, self.counts, self.g_sigma, n_rays, cfg.t_stop, cfg.opacity_prior)
+            opacity_prior.opacity_prior_backward(sigma, self.delta, self.starts, self.counts, self.g_sigma, n_rays,
+                                                 cfg.t_stop, cfg.opacity_prior)
         if self.near_distance > 0:
             gradient_scaling.scale_near_camera(self.ts, self.g_sigma, self.g_rgb, n_samples, self.near_distance)
         # The gradients are zero here: they start so, and each Adam step zeroes them.
