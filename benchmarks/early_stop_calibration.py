@@ -28,23 +28,25 @@ TOLERANCES_MM = (2.0, 5.0, 10.0)
 SHARES = (0.01, 0.02, 0.03, 0.05, 0.1)
 
 
-def series(train: Path, tolerance_mm: float) -> list[tuple[int, float]]:
-    """(step, share of the overhead view's pixels changed since the previous checkpoint)."""
-    from pipeline.nerf.convergence import DepthConvergence
+def series(train: Path, tolerances_mm: tuple[float, ...]) -> dict[float, list[tuple[int, float]]]:
+    """Per tolerance, (step, share of the overhead view's pixels changed since the previous
+    checkpoint); each checkpoint's depth rendered once."""
+    from pipeline.nerf.convergence import DepthConvergence, changed_share
 
     files = sorted((train / "checkpoints").glob("model_*.npz"))
     if len(files) < 3:
         raise SystemExit(f"early_stop_calibration: {train}/checkpoints holds {len(files)} checkpoints; at least 3 needed")
-    checker, out = None, []
+    checker, depths = None, []
     for f in files:
         with np.load(f) as state:
             state = dict(state)
         if checker is None:
-            checker = DepthConvergence(state["box"], tolerance=tolerance_mm / 1000)
-        share = checker.check(state)
-        if share is not None:
-            out.append((int(re.search(r"(\d+)", f.stem).group(1)), share))
-    return out
+            checker = DepthConvergence(state["box"])
+            metres = float(json.loads(str(state["config"])).get("metres_per_unit", 1.0))
+        checker.check(state)
+        depths.append((int(re.search(r"(\d+)", f.stem).group(1)), checker.previous))
+    return {tol: [(step, changed_share(before, after, tol / 1000 / metres))
+                  for (_, before), (step, after) in zip(depths, depths[1:])] for tol in tolerances_mm}
 
 
 def stop_step(points: list[tuple[int, float]], share: float, settled: int = 2) -> int | None:
@@ -81,7 +83,7 @@ def main() -> None:
     metrics = train / "metrics.json"
     total = json.loads(metrics.read_text())["iterations"] if metrics.is_file() else None
     print("share of the overhead view's pixels moved since the previous checkpoint")
-    table = {tol: series(train, tol) for tol in TOLERANCES_MM}
+    table = series(train, TOLERANCES_MM)
     steps = [s for s, _ in table[TOLERANCES_MM[0]]]
     print("step   " + "  ".join(f"> {t:g} mm" for t in TOLERANCES_MM) + "  lifts")
     for i, step in enumerate(steps):
