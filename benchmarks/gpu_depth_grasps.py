@@ -4,6 +4,10 @@
 default pipeline.
 
     python benchmarks/gpu_depth_grasps.py DIR/depth_5s_threshold.npy [more.npy ...] [--stages FILE]
+    python benchmarks/gpu_depth_grasps.py OUT/depths.npz:default/np/0/threshold [...] --stages FILE
+
+A map is a .npy of metres (NaN where none) or a key of train_robustness.py's depths.npz (0.1 mm
+steps, 0 where none).
 
 Writes a stages file into a scratch folder whose outputs are those of the stages file the scene
 comes from (the default `stages.toml`, or `--stages`; its scene stage, run there before, is then
@@ -65,12 +69,10 @@ def main() -> None:
             raise SystemExit("--stages needs a stages file")
         source = Path(args[i + 1]).resolve()
         del args[i:i + 2]
-    maps = [Path(a).resolve() for a in args]
-    if not maps:
+    if not args:
         raise SystemExit(__doc__)
-    for m in maps:
-        if not m.is_file():
-            raise SystemExit(f"{m}: no such depth map")
+    folder = Path(tempfile.gettempdir()) / "gpu_depth_grasps"
+    maps = [_depth_map(a, folder / "maps") for a in args]
     doc = tomllib.loads(source.read_text())
     scene = doc["stages"]["scene"]
     outputs = (source.parent / doc["pipeline"].get("outputs", "outputs")).resolve()
@@ -79,7 +81,6 @@ def main() -> None:
         raise SystemExit(f"{camera} is missing: run `pipeline run {source} --only scene` first")
     # One scratch folder for every call: the engine keeps an outputs' pipeline name for one
     # stages file, and this one's name is always "gpudepth".
-    folder = Path(tempfile.gettempdir()) / "gpu_depth_grasps"
     (folder / "gpu_kinds").mkdir(parents=True, exist_ok=True)
     (folder / "gpu_kinds" / "__init__.py").write_text("")
     (folder / "gpu_kinds" / "gpu_depth.py").write_text(COPY_KIND)
@@ -104,6 +105,27 @@ def main() -> None:
         tried = sum(o.values())
         others = ", ".join(f"{k} {v}" for k, v in o.items() if v and k != "lifted")
         print(f"{m}: {o['lifted']}/{tried} lifted" + (f" ({others})" if others else ""))
+
+
+def _depth_map(arg: str, scratch: Path) -> Path:
+    """The .npy a map argument names, a depths.npz key written out as one first."""
+    path, _, key = arg.partition(".npz:")
+    if not key:
+        m = Path(arg).resolve()
+        if not m.is_file():
+            raise SystemExit(f"{m}: no such depth map")
+        return m
+    import numpy as np
+
+    with np.load(path + ".npz") as z:
+        if key not in z:
+            raise SystemExit(f"{path}.npz has no map {key!r} (it has {', '.join(sorted(z.files)[:8])}, ...)")
+        depth = z[key].astype(np.float32) / 1e4
+    depth[depth == 0] = np.nan
+    scratch.mkdir(parents=True, exist_ok=True)
+    out = scratch / (re.sub(r"[^A-Za-z0-9_]", "_", f"{Path(path).parent.name}_{key}") + ".npy")
+    np.save(out, depth)
+    return out
 
 
 def _scene_tables(scene: dict) -> str:

@@ -67,7 +67,7 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     target = values.get("target_samples", samples or 16384)
     # The train stage's values where they differ from TrainConfig's own defaults.
     base = {"iterations": iterations, "target_samples": target, "max_rays": max(8192, target // 4),
-            "occupancy_warmup": 64, "seed": seed}
+            "occupancy_warmup": 64, "near_plane": 0.5, "seed": seed}
     base.update({k: v for k, v in values.items() if k in known})
     tcfg = TrainConfig(**base)
     train = Views(d["train_images"].astype(np.float32) / 255, d["train_c2w"], d["train_intrinsics"])

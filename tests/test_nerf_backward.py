@@ -349,6 +349,38 @@ def test_distortion_loss_backward(t_stop):
 
 
 @pytest.mark.parametrize("t_stop", [0.0, 1e-3])
+@pytest.mark.parametrize("cap", [0.12, 10.0])
+def test_capped_distortion_backward(t_stop, cap):
+    from kernels.nerf import capped_distortion
+
+    starts, counts, sigma, delta, per_ray = _packed_rays(7, [8, 0, 1, 11], t_stop)
+    s, r = len(sigma), len(counts)
+    t = np.cumsum(delta)
+    fixed = [nd(delta), nd(t), nd(starts), nd(counts)]
+    weight = 0.625
+
+    def loss(sig, grad=None):
+        return capped_distortion.capped_distortion_backward(nd(sig), *fixed, grad if grad is not None else zeros((s,)),
+                                                            zeros((s,)), zeros((s,)), r, t_stop, weight, cap)
+
+    # The loss against its definition, every pair's distance capped; a cap longer than every
+    # ray is the full distortion loss.
+    expected = 0.0
+    for ray, w, _ in per_ray:
+        gap = np.minimum(np.abs(t[ray][:, None] - t[ray][None, :]), cap)
+        expected += (w[:, None] * w[None, :] * gap).sum() + (w ** 2 * delta[ray]).sum() / 3
+    assert loss(sigma) == pytest.approx(weight * expected / r, rel=1e-5)
+    if cap > t[-1]:
+        from kernels.nerf import render
+
+        full = render.distortion_backward(nd(sigma), *fixed, zeros((s,)), r, t_stop, weight)
+        assert loss(sigma) == pytest.approx(full, rel=1e-5)
+    else:
+        assert any((np.abs(t[ray][:, None] - t[ray][None, :]) >= cap).any() for ray, _, _ in per_ray)
+    _check_sigma_gradient(loss, sigma, t_stop)
+
+
+@pytest.mark.parametrize("t_stop", [0.0, 1e-3])
 def test_opacity_prior_backward(t_stop):
     from kernels.nerf import opacity_prior
 

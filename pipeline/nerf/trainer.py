@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from kernels.nerf import adam, envmap, gradient_scaling, march, occupancy, opacity_prior, rays, render, view_ramp
+from kernels.nerf import (adam, capped_distortion, envmap, gradient_scaling, march, occupancy, opacity_prior, rays,
+                          render, view_ramp)
 from kernels.nerf.device import on_cpu
 from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import FieldConfig, NerfField
@@ -56,6 +57,10 @@ class TrainConfig:
     distortion: float = 0.0
     """Weight of Mip-NeRF 360's distortion loss (kernels/nerf/render.py), which gathers each
     ray's weight into one place: a haze of low density around glass becomes empty space."""
+    distortion_cap: float = 0.0
+    """Longest distance (world units) the distortion loss charges a pair of samples for
+    (kernels/nerf/capped_distortion.py): a tall glass pays for the table behind it no more than
+    a small object's haze pays for the table under it (0: no cap, Mip-NeRF 360's)."""
     distortion_ramp: float = 0.0
     """Fraction of the training over which the distortion weight rises linearly from 0 to
     `distortion` (0: the full weight from the first step)."""
@@ -166,6 +171,8 @@ class Trainer:
         self.step_count = 0
         self.last_distortion = 0.0
         """The distortion term of the latest step (weighted), for logging."""
+        self._capped_buffers = None
+        """The capped distortion loss's per-sample weights and gradients, made at its first step."""
         total = train.images.shape[0] * self.n_pixels
         if total > MAX_PIXELS:
             raise OverflowError(f"{total} training pixels: more than a 32-bit index holds")
@@ -257,7 +264,13 @@ class Trainer:
             if not math.isfinite(loss):
                 raise FloatingPointError(f"the loss is {loss} at step {it}")
         weight = self.distortion_at(it)
-        if weight > 0:
+        if weight > 0 and cfg.distortion_cap > 0:
+            if self._capped_buffers is None:
+                self._capped_buffers = (ti.ndarray(ti.f32, shape=self.capacity), ti.ndarray(ti.f32, shape=self.capacity))
+            self.last_distortion = capped_distortion.capped_distortion_backward(
+                sigma, self.delta, self.ts, self.starts, self.counts, self.g_sigma, *self._capped_buffers, n_rays,
+                cfg.t_stop, weight, cfg.distortion_cap)
+        elif weight > 0:
             self.last_distortion = render.distortion_backward(sigma, self.delta, self.ts, self.starts, self.counts,
                                                               self.g_sigma, n_rays, cfg.t_stop, weight)
         if cfg.opacity_prior > 0:

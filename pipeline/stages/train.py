@@ -70,6 +70,12 @@ class Params:
     distortion: NonNegativeFloat = 0.0
     """Weight of Mip-NeRF 360's distortion loss, which gathers each ray's weight in one place
     (0: off, the paper's plain photometric loss)."""
+    distortion_cap: Annotated[float, Range(0, 10)] = 0.0
+    """Metres: the longest distance the distortion loss charges a pair of a ray's samples for (0:
+    no cap). Uncapped, a glass pays for the whole distance to the table it shows, so a weight that
+    clears a small object's halo pushes a tall vessel's walls out of the field; capped at 0.03
+    with a weight of 0.05 the tape dispenser's halo went from 28-32 % of its glass to 8 %
+    (benchmarks/RESULTS.md, "The near plane over five seeds")."""
     opaque_floor: bool = True
     """Nothing is seen through the scene box's floor: rays that leave the box through it see
     black, not the learned environment map. Right for a tabletop capture whose box floor lies in
@@ -78,13 +84,15 @@ class Params:
     instead: one training seed in four scored 23 dB held out against 26.9 so, and vanilla depth
     lost the table's dark squares (benchmarks/RESULTS.md, "Training over seeds"). Turn it off for
     a capture of objects in the air."""
-    near_plane: Annotated[float, Range(0, 0.9)] = 0.0
+    near_plane: Annotated[float, Range(0, 0.9)] = 0.5
     """Every camera's rays start this fraction of the cameras' median distance to the scene box's
     centre in front of it (0: at the camera), held-out views alike. Nothing a single view
-    crosses just in front of itself is trained, so no view can paint floaters there for itself:
-    on `experiments/seeds.toml`'s layout 1, whose box top passes a few cm from the 40-degree ring,
-    0.3 took the floaters off the box's top that the grasps had closed on (benchmarks/RESULTS.md,
-    "Why layout 1's grasps miss"). Keep it short of the nearest object."""
+    crosses just in front of itself is trained, so no view can paint floaters there for itself.
+    On `experiments/seeds.toml`'s layout 1, whose box top passes a few cm from the 40-degree
+    ring, the grasps had closed on such floaters (2/10, 7/10 and 0/10 lifted under three seeds);
+    at 0.5 five seeds lift 6-10/10 there and 9-10/10 on the default scene (benchmarks/RESULTS.md,
+    "The near plane over five seeds"). Keep it short of the nearest object: a capture whose
+    cameras come closer to the objects than half their median distance to the box wants less."""
     view_ramp: Fraction = 0.0
     """Fraction of the training over which the colour network's view dependence fades in (0:
     from the start)."""
@@ -168,7 +176,8 @@ def run(ctx, p: Params) -> None:
     tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
                        max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
-                       occupancy_warmup=p.occupancy_warmup, distortion=p.distortion, view_ramp=p.view_ramp,
+                       occupancy_warmup=p.occupancy_warmup, distortion=p.distortion,
+                       distortion_cap=p.distortion_cap / metres_per_unit, view_ramp=p.view_ramp,
                        near_plane=p.near_plane, opaque_floor=p.opaque_floor,
                        seed=seed)
     started = time.perf_counter()
