@@ -73,9 +73,10 @@ class Params:
     distortion_cap: Annotated[float, Range(0, 10)] = 0.0
     """Metres: the longest distance the distortion loss charges a pair of a ray's samples for (0:
     no cap). Uncapped, a glass pays for the whole distance to the table it shows, so a weight that
-    clears a small object's halo pushes a tall vessel's walls out of the field; capped at 0.03
-    with a weight of 0.05 the tape dispenser's halo went from 28-32 % of its glass to 8 %
-    (benchmarks/RESULTS.md, "The near plane over five seeds")."""
+    clears a small object's halo pushes a tall vessel's walls out of the field. Capped at 0.03
+    with a weight of 0.05, the tape dispenser's halo went from 28-32 % of its glass to 8 %, and
+    the default clutter kept its glass under one training seed but not another (38 %
+    see-through; benchmarks/RESULTS.md, "The near plane over five seeds")."""
     opaque_floor: bool = True
     """Nothing is seen through the scene box's floor: rays that leave the box through it see
     black, not the learned environment map. Right for a tabletop capture whose box floor lies in
