@@ -116,6 +116,9 @@ class Params:
         if self.base_resolution > finest:
             raise ParamError("base_resolution", f"expected at most the finest resolution (max_resolution = {finest}), "
                                               f"got {self.base_resolution}")
+        if self.distortion_cap > 0 and self.distortion == 0:
+            raise ParamError("distortion_cap", f"caps the distortion loss, which is off: set `distortion` too "
+                                              f"(got distortion_cap = {self.distortion_cap}, distortion = 0)")
 
 
 DEVICE_DEFAULTS = {
