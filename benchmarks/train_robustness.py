@@ -121,6 +121,7 @@ def main() -> None:
     ap.add_argument("--arch", default="cuda")
     ap.add_argument("--out", default="robustness")
     ap.add_argument("--budget", type=float, default=1e9, help="seconds: start no run after this")
+    ap.add_argument("--part", default="0/1", help="J/N: only every N-th run, from the J-th (for N processes sharing a GPU)")
     args = ap.parse_args()
     import taichi as ti
 
@@ -129,15 +130,21 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = [parse_setting(s) for s in (args.setting or ["base"])]
+    part, parts = (int(x) for x in args.part.split("/"))
     start = time.perf_counter()
     depths = {}
+    index = -1
     with open(out / "runs.jsonl", "a") as log:
         # Seeds outermost: a call cut short still has every setting on the first seeds.
         for seed in args.seeds:
             for path in args.data:
-                d = load(path)
+                d = None
                 tag = Path(path).name.split(".")[0]
                 for name, values in settings:
+                    index += 1
+                    if index % parts != part:
+                        continue
+                    d = d if d is not None else load(path)
                     if time.perf_counter() - start > args.budget:
                         print("budget spent", flush=True)
                         np.savez_compressed(out / "depths.npz", **depths)
@@ -155,7 +162,8 @@ def main() -> None:
                           f"{num(t['median_abs_error_mm_transparent'], '.1f')} mm, false "
                           f"{num(t['false_surface_fraction_transparent'])}, see-through "
                           f"{num(t['see_through_fraction_transparent'])}; {row['seconds']:.1f} s", flush=True)
-            np.savez_compressed(out / "depths.npz", **depths)
+                    # After every run: a call cut off by its time limit keeps what it made.
+                    np.savez_compressed(out / "depths.npz", **depths)
     np.savez_compressed(out / "depths.npz", **depths)
 
 
