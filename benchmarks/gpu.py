@@ -200,12 +200,13 @@ def layer_sweep(samples: int, hidden: int) -> None:
 
 # -- set-up ---------------------------------------------------------------------------------------
 
-def field_config(args):
-    from pipeline.nerf.field import FieldConfig
+def field_config(args, box):
+    """The field as the train stage makes it: cubic cells over the scene box."""
+    from pipeline.nerf.field import FieldConfig, box_aspect
 
     levels, log2_table, max_res, hidden = FIELDS[args.field]
     return FieldConfig(args.levels or levels, 2, args.log2_table or log2_table, 16, args.max_res or max_res,
-                       args.hidden or hidden)
+                       args.hidden or hidden, aspect=box_aspect(box))
 
 
 def train_config(args):
@@ -427,7 +428,7 @@ def startup(args) -> None:
 
     d = np.load(args.data)
     t = time.perf_counter()
-    trainer = choose_mlp(Trainer(field_config(args), train_config(args), views(d), d["aabb"]), args)
+    trainer = choose_mlp(Trainer(field_config(args, d["aabb"]), train_config(args), views(d), d["aabb"]), args)
     ti.sync()
     t_setup = time.perf_counter() - t
     t = time.perf_counter()
@@ -463,7 +464,7 @@ def scale_one(args) -> None:
 
     n, w, h = args.scale_one
     d = np.load(args.data)
-    trainer = choose_mlp(Trainer(field_config(args), train_config(args), views(d, n, (w, h)), d["aabb"]), args)
+    trainer = choose_mlp(Trainer(field_config(args, d["aabb"]), train_config(args), views(d, n, (w, h)), d["aabb"]), args)
     for _ in range(args.warmup + 50):  # past the warm-up, the occupancy grid settled
         trainer.step(want_loss=False)
     ti.sync()
@@ -487,7 +488,7 @@ def device_times(args) -> None:
     from pipeline.nerf.trainer import Trainer
 
     d = np.load(args.data)
-    trainer = choose_mlp(Trainer(field_config(args), train_config(args), views(d), d["aabb"]), args)
+    trainer = choose_mlp(Trainer(field_config(args, d["aabb"]), train_config(args), views(d), d["aabb"]), args)
     for _ in range(args.warmup + 50):
         trainer.step(want_loss=False)
     ti.sync()
@@ -590,7 +591,7 @@ def main() -> None:
     d = np.load(args.data)
     train = views(d)
     test_images = d["test_images"].astype(np.float32) / 255
-    fcfg = field_config(args)
+    fcfg = field_config(args, d["aabb"])
     t = time.perf_counter()
     trainer = choose_mlp(Trainer(fcfg, train_config(args), train, d["aabb"]), args)
     ti.sync()

@@ -5,13 +5,14 @@ default pipeline.
 
     python benchmarks/gpu_depth_grasps.py DIR/depth_5s_threshold.npy [more.npy ...] [--stages FILE]
     python benchmarks/gpu_depth_grasps.py OUT/depths.npz:default/np/0/threshold [...] --stages FILE
+    python benchmarks/gpu_depth_grasps.py MAP [...] --stages experiments/own_meshes.toml --scene scene_duck
 
 A map is a .npy of metres (NaN where none) or a key of train_robustness.py's depths.npz (0.1 mm
 steps, 0 where none).
 
 Writes a stages file into a scratch folder whose outputs are those of the stages file the scene
-comes from (the default `stages.toml`, or `--stages`; its scene stage, run there before, is then
-cached, not rendered again), with one grasp stage per depth map and one execute stage over them
+comes from (the default `stages.toml`, or `--stages`; its scene stage, `scene` or `--scene NAME`,
+run there before, is then cached, not rendered again), with one grasp stage per depth map and one execute stage over them
 all; prints each map's lifts.
 """
 
@@ -53,10 +54,18 @@ def run(ctx, p):
 '''
 
 
+def toml_value(v) -> str:
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, list):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return json.dumps(v)
+
+
 def toml_table(name: str, table: dict) -> str:
     lines = [f"[stages.{name}]"]
     for k, v in table.items():
-        lines.append(f"{k} = {json.dumps(v)}")
+        lines.append(f"{k} = {toml_value(v)}")
     return "\n".join(lines)
 
 
@@ -69,14 +78,27 @@ def main() -> None:
             raise SystemExit("--stages needs a stages file")
         source = Path(args[i + 1]).resolve()
         del args[i:i + 2]
+    scene_name = "scene"
+    if "--scene" in args:
+        i = args.index("--scene")
+        if i + 1 >= len(args):
+            raise SystemExit("--scene needs a stage name")
+        scene_name = args[i + 1]
+        del args[i:i + 2]
     if not args:
         raise SystemExit(__doc__)
     folder = Path(tempfile.gettempdir()) / "gpu_depth_grasps"
     maps = [_depth_map(a, folder / "maps") for a in args]
     doc = tomllib.loads(source.read_text())
-    scene = doc["stages"]["scene"]
+    if scene_name not in doc["stages"]:
+        raise SystemExit(f"{source} has no stage {scene_name!r} (name the scene stage with --scene)")
+    scene = doc["stages"][scene_name]
+    # Mesh files named relative to the source stages file, named absolute here.
+    for o in scene.get("objects", []):
+        if isinstance(o, dict) and "file" in o:
+            o["file"] = str((source.parent / o["file"]).resolve())
     outputs = (source.parent / doc["pipeline"].get("outputs", "outputs")).resolve()
-    camera = outputs / doc["pipeline"]["name"] / "scene" / "sensor" / "camera.json"
+    camera = outputs / doc["pipeline"]["name"] / scene_name / "sensor" / "camera.json"
     if not camera.is_file():
         raise SystemExit(f"{camera} is missing: run `pipeline run {source} --only scene` first")
     # One scratch folder for every call: the engine keeps an outputs' pipeline name for one
@@ -85,14 +107,15 @@ def main() -> None:
     (folder / "gpu_kinds" / "__init__.py").write_text("")
     (folder / "gpu_kinds" / "gpu_depth.py").write_text(COPY_KIND)
     names = [re.sub(r"[^a-z0-9_]", "_", m.stem.lower()) for m in maps]
-    parts = [f'[pipeline]\nname = "gpudepth"\noutputs = "{outputs}"\nseed = 0\n',
-             _scene_tables(scene)]
+    # The source's seed and the scene stage's name: a scene's layout seed comes from both.
+    parts = [f'[pipeline]\nname = "gpudepth"\noutputs = "{outputs}"\nseed = {doc["pipeline"].get("seed", 0)}\n',
+             _scene_tables(scene_name, scene)]
     for name, m in zip(names, maps):
         parts.append(f'[stages.map_{name}]\nkind = "gpu_kinds.gpu_depth"\ndepth = "{m}"\ncamera = "{camera}"\n')
         parts.append(f'[stages.grasp_{name}]\nkind = "grasp"\ninputs = ["map_{name}"]\ndepth = "depth.npy"\n'
                      f'camera = "camera.json"\n')
     grasps = ", ".join(f'"grasp_{n}"' for n in names)
-    parts.append(f'[stages.execute]\nkind = "execute"\ninputs = ["scene", {grasps}]\n')
+    parts.append(f'[stages.execute]\nkind = "execute"\ninputs = ["{scene_name}", {grasps}]\n')
     stages = folder / "stages.toml"
     stages.write_text("\n".join(parts))
     env = {**os.environ, "PYTHONPATH": f"{folder}:{REPO}"}
@@ -128,13 +151,13 @@ def _depth_map(arg: str, scratch: Path) -> Path:
     return out
 
 
-def _scene_tables(scene: dict) -> str:
+def _scene_tables(name: str, scene: dict) -> str:
     """The source stages file's scene stage, nested tables included, so its cache entry is used."""
     flat = {k: v for k, v in scene.items() if not isinstance(v, dict)}
-    out = [toml_table("scene", flat)]
+    out = [toml_table(name, flat)]
     for k, v in scene.items():
         if isinstance(v, dict):
-            out.append(toml_table(f"scene.{k}", v))
+            out.append(toml_table(f"{name}.{k}", v))
     return "\n".join(out) + "\n"
 
 

@@ -7,8 +7,9 @@ trainings in one call) and runs on the CPU too. Needs only numpy and taichi.
         --seeds 0 1 2 3 --setting base --setting near:near_gradient=0.5 --out /tmp/robust
 
 A setting is NAME or NAME:key=value,key=value with keys of TrainConfig or FieldConfig (levels,
-log2_table, max_resolution, hidden); every run starts from the train stage's CPU defaults
-(16384 samples a step, 5000 steps). Per run, one JSON line in OUT/runs.jsonl: held-out PSNR
+log2_table, max_resolution, hidden; cubic = false for hash-grid cells as flat as the
+box, FieldConfig.aspect); every run starts from the train stage's CPU defaults (16384 samples a
+step, 5000 steps, cubic cells). Per run, one JSON line in OUT/runs.jsonl: held-out PSNR
 (mean and per view), training PSNR, the table's cover of the box's floor and the footprint of
 what stands above it (pipeline/nerf/health.py), the depth camera's threshold and vanilla depth
 scored against the truth, and the seconds. The depth maps go to OUT/depths.npz (0.1 mm steps,
@@ -34,7 +35,7 @@ sys.path.insert(0, str(HERE))
 from depth_render import num  # noqa: E402
 from pack_dataset import load  # noqa: E402
 
-FIELD_KEYS = ("levels", "log2_table", "max_resolution", "hidden")
+FIELD_KEYS = ("levels", "log2_table", "max_resolution", "hidden", "cubic")
 
 
 def parse_setting(text: str) -> tuple[str, dict]:
@@ -53,13 +54,15 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     from pipeline.nerf.depth_errors import depth_errors
     from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer
     from pipeline.nerf.evaluation import psnr
-    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.field import FieldConfig, box_aspect
     from pipeline.nerf.health import floor_coverage, footprint
     from pipeline.nerf.trainer import TrainConfig, Trainer, Views
 
     sizes = {"levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32}
     sizes.update({k: v for k, v in values.items() if k in FIELD_KEYS})
-    fcfg = FieldConfig(sizes["levels"], 2, sizes["log2_table"], 16, sizes["max_resolution"], sizes["hidden"])
+    aspect = box_aspect(d["aabb"]) if values.get("cubic", True) else (1.0, 1.0, 1.0)
+    fcfg = FieldConfig(sizes["levels"], 2, sizes["log2_table"], 16, sizes["max_resolution"], sizes["hidden"],
+                       aspect)
     known = {f.name for f in fields(TrainConfig)}
     bad = [k for k in values if k not in known and k not in FIELD_KEYS]
     if bad:
@@ -67,7 +70,7 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     target = values.get("target_samples", samples or 16384)
     # The train stage's values where they differ from TrainConfig's own defaults.
     base = {"iterations": iterations, "target_samples": target, "max_rays": max(8192, target // 4),
-            "occupancy_warmup": 64, "near_plane": 0.5, "seed": seed}
+            "occupancy_warmup": 64, "near_plane": 0.5, "distortion": 0.05, "distortion_cap": 0.03, "seed": seed}
     base.update({k: v for k, v in values.items() if k in known})
     tcfg = TrainConfig(**base)
     train = Views(d["train_images"].astype(np.float32) / 255, d["train_c2w"], d["train_intrinsics"])

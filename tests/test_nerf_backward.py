@@ -53,7 +53,9 @@ def test_hash_encoding_backward(per_level):
 
     rng = np.random.default_rng(0)
     levels, size, feats, n = 3, 64, 2, 6
-    res = np.array([2, 4, 7], np.int32)  # (2+1)^3 = 27 <= 64: dense; 125 and 512 > 64: hashed
+    # Cells per side along x, y, z (fewer along a short axis, FieldConfig.aspect): 3 * 3 * 2 = 18
+    # vertices <= 64, dense; 5 * 4 * 5 = 100 and 8 * 6 * 4 = 192 > 64, hashed.
+    res = np.array([[2, 2, 1], [4, 3, 4], [7, 5, 3]], np.int32)
     table = rng.normal(size=(levels, size, feats))
     points = rng.uniform(0.01, 0.99, size=(n, 3))
     weights = rng.normal(size=(n, levels * feats))
@@ -80,7 +82,7 @@ def test_hash_encoding_backward_in_runs_matches_level_owned(run):
 
     rng = np.random.default_rng(5)
     levels, size, feats = 4, 512, 2
-    res = np.array([2, 5, 16, 40], np.int32)  # 27 and 216 vertices dense; 4913 and 68 921 hashed
+    res = np.array([[2, 2, 2], [5, 5, 3], [16, 16, 16], [40, 40, 20]], np.int32)  # 27 and 144 vertices dense; 4913 and 35 301 hashed
     starts, ends = rng.uniform(0.05, 0.3, size=(3, 3)), rng.uniform(0.7, 0.95, size=(3, 3))
     points = np.concatenate([a + (b - a) * np.linspace(0, 1, 25)[:, None] for a, b in zip(starts, ends)])
     n = len(points)  # 75: four runs of 16 and one of 11
@@ -110,9 +112,35 @@ def test_hash_encoding_interpolates_the_table():
                 table[0, x + 3 * (y + 3 * z), 0] = 1.0 * x + 10.0 * y + 100.0 * z  # a linear function
     points = np.array([[0.25, 0.5, 0.75], [0.1, 0.9, 0.3]])
     out = zeros((2, 1))
-    hashgrid.encode_forward(nd(points), nd(table), nd(np.array([2], np.int32)), out, 2)
+    hashgrid.encode_forward(nd(points), nd(table), nd(np.array([[2, 2, 2]], np.int32)), out, 2)
     expected = 2 * points @ np.array([1.0, 10.0, 100.0])
     np.testing.assert_allclose(out.to_numpy()[:, 0], expected, rtol=1e-12)
+
+
+def test_hash_encoding_with_fewer_cells_along_an_axis():
+    """A level of 4 x 2 x 1 cells (a flat box's cubic cells): vertices indexed x + 5 (y + 3 z)."""
+    from kernels.nerf import hashgrid
+
+    table = np.zeros((1, 30, 1))
+    for z in range(2):
+        for y in range(3):
+            for x in range(5):
+                table[0, x + 5 * (y + 3 * z), 0] = 1.0 * x + 10.0 * y + 100.0 * z
+    points = np.array([[0.25, 0.5, 0.75], [0.1, 0.9, 0.3], [0.99, 0.01, 0.5]])
+    out = zeros((3, 1))
+    hashgrid.encode_forward(nd(points), nd(table), nd(np.array([[4, 2, 1]], np.int32)), out, 3)
+    np.testing.assert_allclose(out.to_numpy()[:, 0], points @ np.array([4.0, 20.0, 100.0]), rtol=1e-12)
+
+
+def test_cubic_cells_follow_the_box():
+    from pipeline.nerf.field import FieldConfig, box_aspect
+
+    aspect = box_aspect([[-0.4, -0.4, -0.01], [0.4, 0.4, 0.07]])
+    assert aspect == pytest.approx((1.0, 1.0, 0.1))
+    res = FieldConfig(levels=3, base_resolution=16, max_resolution=64, aspect=aspect).resolutions()
+    np.testing.assert_array_equal(res, [[16, 16, 2], [31, 31, 3], [63, 63, 6]])  # floor(16 * 2^l), as before
+    np.testing.assert_array_equal(FieldConfig(levels=3, base_resolution=16, max_resolution=64).resolutions(),
+                                  [[16, 16, 16], [31, 31, 31], [63, 63, 63]])
 
 
 def test_a_level_too_fine_for_a_dense_table_is_hashed_even_past_int32_vertex_counts():
@@ -124,7 +152,7 @@ def test_a_level_too_fine_for_a_dense_table_is_hashed_even_past_int32_vertex_cou
     table = np.arange(size, dtype=np.float64).reshape(1, size, 1)
     corner = np.array([3, 5, 7])
     out = zeros((1, 1))
-    hashgrid.encode_forward(nd(((corner + 1e-9) / res)[None]), nd(table), nd(np.array([res], np.int32)), out, 1)
+    hashgrid.encode_forward(nd(((corner + 1e-9) / res)[None]), nd(table), nd(np.array([[res, res, res]], np.int32)), out, 1)
     h = (3 ^ ((5 * 2654435761) & 0xFFFFFFFF) ^ ((7 * 805459861) & 0xFFFFFFFF)) & (size - 1)
     assert out.to_numpy()[0, 0] == pytest.approx(float(h), abs=1e-5)
 

@@ -165,13 +165,6 @@ def test_a_negative_distortion_weight_is_refused(project):
     assert "[stages.train] distortion: expected number >= 0, got number -0.1" in err
 
 
-def test_a_distortion_cap_without_the_distortion_loss_is_refused(project):
-    project.stages(STAGES.replace("iterations = 300", "iterations = 300\ndistortion_cap = 0.03"))
-    code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 2 and "Traceback" not in err
-    assert "[stages.train] distortion_cap: caps the distortion loss, which is off" in err
-
-
 def test_the_distortion_term_streams_to_rerun_beside_the_loss(project):
     project.stages(STAGES.replace("iterations = 300", "iterations = 20\ndistortion = 0.05")
                    .replace("checkpoints = [50]", "checkpoints = []"))

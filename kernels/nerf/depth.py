@@ -24,14 +24,14 @@ stops at its first crossing instead of marching on until it is opaque. Steps lie
 t0 + i step, every one looked up in the occupancy grid: jumping over empty cells to the same
 steps (march.next_step, as training marches) made this kernel 30-45 % slower on an H200
 (benchmarks/RESULTS.md), its steps being few and its density evaluations most of the work.
-Shapes: table (L, T, F), resolution (L,), w1 (H, L*F), w2 (>=1, H), occupancy (gx, gy, gz) uint8
+Shapes: table (L, T, F), resolution (L, 3), w1 (H, L*F), w2 (>=1, H), occupancy (gx, gy, gz) uint8
 over the box; out (4, h*w): vanilla, median, threshold, opacity.
 """
 
 import taichi as ti
 
 from kernels.launch import kernel
-from kernels.nerf.hashgrid import corner_offset, corner_weight, vertex_index
+from kernels.nerf.hashgrid import corner_offset, corner_weight, level_resolution, vertex_index
 from kernels.nerf.march import box_span, occupied
 
 
@@ -42,9 +42,9 @@ def density_raw(u: ti.math.vec3, table: ti.template(), resolution: ti.template()
     levels, size = table.shape[0], table.shape[1]
     h = ti.Vector.zero(ti.f32, hidden)
     for l in range(levels):
-        res = resolution[l]
-        q = u * res
-        base = ti.math.clamp(ti.floor(q, ti.i32), 0, res - 1)
+        res = level_resolution(resolution, l)
+        q = u * ti.cast(res, ti.f32)
+        base = ti.min(ti.max(ti.floor(q, ti.i32), 0), res - 1)
         frac = q - base
         feat = ti.Vector.zero(ti.f32, features)
         for corner in ti.static(range(8)):

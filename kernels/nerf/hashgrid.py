@@ -1,9 +1,10 @@
 """Multiresolution hash encoding (Instant-NGP): forward gather and backward scatter.
 
 Shapes: points (n, 3) in [0, 1]^3 (the scene box, normalised); table (L, T, F) with T a power of
-two; resolution (L,) int32, the number of cells per side at each level; features (n, L * F),
+two; resolution (L, 3) int32, the cells per side along each axis at each level (fewer along a
+short axis of the box, so that cells are cubes: FieldConfig.aspect); features (n, L * F),
 level-major.
-A level whose (res + 1)^3 vertices fit in T is indexed densely, others through the spatial hash
+A level whose vertices fit in T is indexed densely, others through the spatial hash
 with the paper's primes (1, 2654435761, 805459861). The 8 cell corners and the F features (a
 compile-time constant, so a level's features sit in registers) are unrolled; the levels are a
 parallel loop (unrolling them multiplies compile time for no gain). The backward's scatter on a
@@ -17,12 +18,12 @@ from kernels.nerf.device import on_cpu
 
 
 @ti.func
-def vertex_index(c: ti.math.ivec3, res: ti.i32, size: ti.i32) -> ti.i32:
+def vertex_index(c: ti.math.ivec3, res: ti.math.ivec3, size: ti.i32) -> ti.i32:
     side = res + 1
     idx = 0
     # The vertex count in 64 bits: at 1291 cells a side and beyond it overflows 32.
-    if ti.i64(side) * side * side <= size:
-        idx = c[0] + side * (c[1] + side * c[2])
+    if ti.i64(side[0]) * side[1] * side[2] <= size:
+        idx = c[0] + side[0] * (c[1] + side[1] * c[2])
     else:
         h = ti.u32(c[0]) ^ (ti.u32(c[1]) * ti.u32(2654435761)) ^ (ti.u32(c[2]) * ti.u32(805459861))
         idx = ti.i32(h & ti.u32(size - 1))  # table sizes are powers of two: a mask, not a division
@@ -73,10 +74,16 @@ def encode_backward(points, grad_features, resolution, grad_table, n: int, per_l
 
 @ti.func
 def level_cell(points: ti.template(), i, res):
-    """(cell's lower corner, position within the cell) of sample i at a level of `res` cells."""
-    p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * res
-    base = ti.math.clamp(ti.floor(p, ti.i32), 0, res - 1)
+    """(cell's lower corner, position within the cell) of sample i at a level of `res` (ivec3) cells."""
+    p = ti.math.vec3(points[i, 0], points[i, 1], points[i, 2]) * ti.cast(res, ti.f32)
+    base = ti.min(ti.max(ti.floor(p, ti.i32), 0), res - 1)
     return base, p - base
+
+
+@ti.func
+def level_resolution(resolution: ti.template(), l):
+    """Cells per side along each axis at level l."""
+    return ti.math.ivec3(resolution[l, 0], resolution[l, 1], resolution[l, 2])
 
 
 @kernel
@@ -84,7 +91,7 @@ def _encode_forward(points: ti.types.ndarray(), table: ti.types.ndarray(), resol
                     features: ti.types.ndarray(), n: ti.i32, width: ti.template()):
     levels, size = table.shape[0], table.shape[1]
     for i, l in ti.ndrange(n, levels):
-        res = resolution[l]
+        res = level_resolution(resolution, l)
         base, frac = level_cell(points, i, res)
         acc = ti.Vector.zero(float, width)
         for corner in ti.static(range(8)):
@@ -129,7 +136,7 @@ def _encode_backward(points: ti.types.ndarray(), grad_features: ti.types.ndarray
     while the samples stay in one cell, added atomically when it changes and at the run's end."""
     levels, size = grad_table.shape[0], grad_table.shape[1]
     for r, l in ti.ndrange((n + run - 1) // run, levels):
-        res = resolution[l]
+        res = level_resolution(resolution, l)
         cell = ti.math.ivec3(-1, -1, -1)  # none yet
         acc = ti.Matrix.zero(float, 8, width)
         for i in range(r * run, ti.min(r * run + run, n)):
@@ -164,6 +171,6 @@ def _encode_backward_per_level(points: ti.types.ndarray(), grad_features: ti.typ
                                width: ti.template()):
     levels, size = grad_table.shape[0], grad_table.shape[1]
     for l in range(levels):  # parallel over levels; the samples of a level run in order
-        res = resolution[l]
+        res = level_resolution(resolution, l)
         for i in range(n):
             scatter_sample(points, grad_features, grad_table, i, l, res, size, width)

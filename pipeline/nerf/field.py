@@ -40,12 +40,27 @@ class FieldConfig:
     """Cells per side at the finest level."""
     hidden: int = 32
     """Width of the hidden layers."""
+    aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Each axis's share of a level's cells per side (box_aspect gives the box's extents over
+    its longest, for cubic cells). (1, 1, 1): every axis gets the full count, so a flat box's
+    cells are as flat as the box, and a tabletop's thin box spreads a level over many times the
+    cells (and hash collisions) that its contents need."""
 
     def resolutions(self) -> np.ndarray:
+        """Cells per side at each level and axis, (levels, 3) int32."""
         if self.levels == 1:
-            return np.array([self.base_resolution], np.int32)
-        growth = math.exp((math.log(self.max_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
-        return np.array([int(math.floor(self.base_resolution * growth ** l)) for l in range(self.levels)], np.int32)
+            per_level = [float(self.base_resolution)]
+        else:
+            growth = math.exp((math.log(self.max_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
+            per_level = [math.floor(self.base_resolution * growth ** l) for l in range(self.levels)]
+        aspect = np.asarray(self.aspect, np.float64)
+        return np.array([[max(1, round(r * a)) for a in aspect] for r in per_level], np.int32)
+
+
+def box_aspect(box) -> tuple[float, float, float]:
+    """FieldConfig.aspect for cubic cells in the box [[min], [max]]: each extent over the longest."""
+    extent = np.asarray(box, np.float64)[1] - np.asarray(box, np.float64)[0]
+    return tuple(float(e) for e in extent / extent.max())
 
 
 PARAM_NAMES = ("table", "density_w1", "density_w2", "color_w1", "color_w2", "color_w3")
@@ -83,11 +98,11 @@ class NerfField:
                 self.transposed[name] = self._array(shape[::-1])
         self.level_weights: ti.Ndarray | None = None
         """Per-level scale of the encoding (coarse-to-fine training, set_level_weights), or None."""
-        self.resolution = ti.ndarray(ti.i32, shape=(cfg.levels,))
+        self.resolution = ti.ndarray(ti.i32, shape=(cfg.levels, 3))
         self.resolution.from_numpy(cfg.resolutions())
-        # Entries in use per level: a level whose (res + 1)^3 vertices fit is indexed densely.
+        # Entries in use per level: a level whose vertices fit is indexed densely.
         self.table_rows = ti.ndarray(ti.i32, shape=(cfg.levels,))
-        self.table_rows.from_numpy(np.minimum((cfg.resolutions().astype(np.int64) + 1) ** 3,
+        self.table_rows.from_numpy(np.minimum(np.prod(cfg.resolutions().astype(np.int64) + 1, axis=1),
                                               2 ** cfg.log2_table).astype(np.int32))
         n = max_samples
         self.enc = self._array((n, enc))

@@ -44,10 +44,11 @@ class Params:
     log2_table: Annotated[int, Range(1, 24)] | None = None
     """log2 of the hash-table entries per level. Unset: 16."""
     base_resolution: Annotated[int, Range(1, 1 << 16)] = 16
-    """Coarsest grid resolution."""
+    """Coarsest grid resolution over the scene box's longest side."""
     max_resolution: Annotated[int, Range(1, 1 << 16)] | None = None
-    """Finest grid resolution over the scene box. Unset: 1024 (0.8 mm cells over the default
-    0.8 m table)."""
+    """Finest grid resolution over the scene box's longest side (the shorter sides get
+    proportionally fewer cells, so that cells are cubes). Unset: 1024 (0.8 mm cells over the
+    default 0.8 m table)."""
     hidden: Annotated[int, Range(1, 256)] | None = None
     """Hidden-layer width of both networks. Unset: 32."""
     occupancy_cell: PositiveFloat = 0.006
@@ -67,16 +68,16 @@ class Params:
     (0: never)."""
     test_views: NonNegativeInt = 0
     """Held-out views to evaluate at the end (0: all)."""
-    distortion: NonNegativeFloat = 0.0
-    """Weight of Mip-NeRF 360's distortion loss, which gathers each ray's weight in one place
-    (0: off, the paper's plain photometric loss)."""
-    distortion_cap: Annotated[float, Range(0, 10)] = 0.0
+    distortion: NonNegativeFloat = 0.05
+    """Weight of Mip-NeRF 360's distortion loss, which gathers each ray's weight in one place: the
+    haze a straight-ray field paints round clear objects (refraction seen as density), which
+    grasps close on, goes to the surface behind it (0: off, the paper's plain photometric loss)."""
+    distortion_cap: Annotated[float, Range(0, 10)] = 0.03
     """Metres: the longest distance the distortion loss charges a pair of a ray's samples for (0:
-    no cap). Uncapped, a glass pays for the whole distance to the table it shows, so a weight that
-    clears a small object's halo pushes a tall vessel's walls out of the field. Capped at 0.03
-    with a weight of 0.05, the tape dispenser's halo went from 28-32 % of its glass to 8 %, and
-    the default clutter kept its glass under one training seed but not another (38 %
-    see-through; benchmarks/RESULTS.md, "The near plane over five seeds")."""
+    no cap; nothing when `distortion` is 0). Uncapped, a glass pays for the whole distance to the table it shows, so a weight that
+    clears a small object's halo pushes a tall vessel's walls out of the field (58 % of the
+    default clutter's glass see-through at 0.05); capped at 3 cm it pays no more than a small
+    object's haze does (benchmarks/RESULTS.md, "Cubic cells and the capped distortion loss")."""
     opaque_floor: bool = True
     """Nothing is seen through the scene box's floor: rays that leave the box through it see
     black, not the learned environment map. Right for a tabletop capture whose box floor lies in
@@ -116,9 +117,6 @@ class Params:
         if self.base_resolution > finest:
             raise ParamError("base_resolution", f"expected at most the finest resolution (max_resolution = {finest}), "
                                               f"got {self.base_resolution}")
-        if self.distortion_cap > 0 and self.distortion == 0:
-            raise ParamError("distortion_cap", f"caps the distortion loss, which is off: set `distortion` too "
-                                              f"(got distortion_cap = {self.distortion_cap}, distortion = 0)")
 
 
 DEVICE_DEFAULTS = {
@@ -142,7 +140,7 @@ def resources(p: Params, device: str) -> dict[str, float]:
 
 
 def run(ctx, p: Params) -> None:
-    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.field import FieldConfig, box_aspect
     from pipeline.nerf.taichi_device import init_taichi
     from pipeline.nerf.trainer import TrainConfig, Trainer
 
@@ -175,8 +173,11 @@ def run(ctx, p: Params) -> None:
 
     sizes = {k: v if getattr(p, k) is None else getattr(p, k)
              for k, v in (DEVICE_DEFAULTS["cuda" if arch == "cuda" else "cpu"]).items()}
+    # Cubic hash-grid cells: a tabletop box is a fraction as tall as it is wide, and cells as flat
+    # as the box put many times the cells (and hash collisions) into each level that its contents
+    # need (benchmarks/RESULTS.md, "Cubic cells").
     fcfg = FieldConfig(sizes["levels"], 2, sizes["log2_table"], p.base_resolution, sizes["max_resolution"],
-                       sizes["hidden"])
+                       sizes["hidden"], aspect=box_aspect(box))
     tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
                        max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
