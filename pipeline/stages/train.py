@@ -74,10 +74,11 @@ class Params:
     grasps close on, goes to the surface behind it (0: off, the paper's plain photometric loss)."""
     distortion_cap: Annotated[float, Range(0, 10)] = 0.03
     """Metres: the longest distance the distortion loss charges a pair of a ray's samples for (0:
-    no cap; nothing when `distortion` is 0). Uncapped, a glass pays for the whole distance to the table it shows, so a weight that
-    clears a small object's halo pushes a tall vessel's walls out of the field (58 % of the
-    default clutter's glass see-through at 0.05); capped at 3 cm it pays no more than a small
-    object's haze does (benchmarks/RESULTS.md, "Cubic cells and the capped distortion loss")."""
+    no cap; nothing when `distortion` is 0). Uncapped, a glass pays for the whole distance to the
+    table it shows, so a weight that clears a small object's halo pushes a tall vessel's walls out
+    of the field (58 % of the default clutter's glass see-through at 0.05); capped at 3 cm it pays
+    no more than a small object's haze does (benchmarks/RESULTS.md, "Cubic cells and the capped
+    distortion loss")."""
     opaque_floor: bool = True
     """Nothing is seen through the scene box's floor: rays that leave the box through it see
     black, not the learned environment map. Right for a tabletop capture whose box floor lies in
@@ -175,7 +176,7 @@ def run(ctx, p: Params) -> None:
              for k, v in (DEVICE_DEFAULTS["cuda" if arch == "cuda" else "cpu"]).items()}
     # Cubic hash-grid cells: a tabletop box is a fraction as tall as it is wide, and cells as flat
     # as the box put many times the cells (and hash collisions) into each level that its contents
-    # need (benchmarks/RESULTS.md, "Cubic cells").
+    # need (benchmarks/RESULTS.md, "Cubic cells and the capped distortion loss").
     fcfg = FieldConfig(sizes["levels"], 2, sizes["log2_table"], p.base_resolution, sizes["max_resolution"],
                        sizes["hidden"], aspect=box_aspect(box))
     tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
