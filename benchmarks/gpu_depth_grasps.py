@@ -12,8 +12,8 @@ steps, 0 where none).
 
 Writes a stages file into a scratch folder whose outputs are those of the stages file the scene
 comes from (the default `stages.toml`, or `--stages`; its scene stage, `scene` or `--scene NAME`,
-run there before, is then cached, not rendered again), with one grasp stage per depth map and one execute stage over them
-all; prints each map's lifts.
+run there before, is then cached, not rendered again), with one grasp stage per depth map and
+one execute stage over them all; prints each map's lifts.
 """
 
 from __future__ import annotations
@@ -100,7 +100,7 @@ def main() -> None:
     outputs = (source.parent / doc["pipeline"].get("outputs", "outputs")).resolve()
     camera = outputs / doc["pipeline"]["name"] / scene_name / "sensor" / "camera.json"
     if not camera.is_file():
-        raise SystemExit(f"{camera} is missing: run `pipeline run {source} --only scene` first")
+        raise SystemExit(f"{camera} is missing: run `pipeline run {source} --only {scene_name}` first")
     # One scratch folder for every call: the engine keeps an outputs' pipeline name for one
     # stages file, and this one's name is always "gpudepth".
     (folder / "gpu_kinds").mkdir(parents=True, exist_ok=True)

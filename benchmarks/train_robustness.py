@@ -36,6 +36,9 @@ from depth_render import num  # noqa: E402
 from pack_dataset import load  # noqa: E402
 
 FIELD_KEYS = ("levels", "log2_table", "max_resolution", "hidden", "cubic")
+STAGE_KEYS = ("lr", "step_size", "occupancy_cell", "occupancy_threshold", "occupancy_warmup", "distortion",
+              "distortion_cap", "view_ramp", "near_plane", "opaque_floor")
+"""TrainConfig's keys that the train stage sets from parameters of its own."""
 
 
 def parse_setting(text: str) -> tuple[str, dict]:
@@ -57,6 +60,7 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     from pipeline.nerf.field import FieldConfig, box_aspect
     from pipeline.nerf.health import floor_coverage, footprint
     from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+    from pipeline.stages.train import Params as StageParams
 
     sizes = {"levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32}
     sizes.update({k: v for k, v in values.items() if k in FIELD_KEYS})
@@ -68,9 +72,10 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     if bad:
         raise SystemExit(f"setting {name}: unknown keys {bad}")
     target = values.get("target_samples", samples or 16384)
-    # The train stage's values where they differ from TrainConfig's own defaults.
-    base = {"iterations": iterations, "target_samples": target, "max_rays": max(8192, target // 4),
-            "occupancy_warmup": 64, "near_plane": 0.5, "distortion": 0.05, "distortion_cap": 0.03, "seed": seed}
+    # The train stage's defaults (a packed dataset is in metres), taken from its parameters.
+    stage = StageParams()
+    base = {"iterations": iterations, "target_samples": target, "max_rays": max(8192, target // 4), "seed": seed,
+            **{k: getattr(stage, k) for k in STAGE_KEYS}}
     base.update({k: v for k, v in values.items() if k in known})
     tcfg = TrainConfig(**base)
     train = Views(d["train_images"].astype(np.float32) / 255, d["train_c2w"], d["train_intrinsics"])
