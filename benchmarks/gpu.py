@@ -210,13 +210,19 @@ def field_config(args, box):
 
 
 def train_config(args):
+    """The train stage's training settings (its Params' defaults), with this run's sizes and the
+    options given on the command line in their place."""
     from pipeline.nerf.trainer import TrainConfig
+    from pipeline.stages.train import Params
+    from train_robustness import STAGE_KEYS
 
+    stage = Params()
+    settings = {k: getattr(stage, k) for k in STAGE_KEYS}
+    given = {"step_size": args.step, "occupancy_cell": args.occupancy_cell, "occupancy_warmup": args.warmup,
+             "occupancy_threshold": args.occupancy_threshold, "distortion": args.distortion}
+    settings.update({k: v for k, v in given.items() if v is not None})
     return TrainConfig(iterations=args.iterations, target_samples=args.samples, max_rays=args.max_rays,
-                       occupancy_cell=args.occupancy_cell, occupancy_warmup=args.warmup,
-                       occupancy_threshold=args.occupancy_threshold, step_size=args.step,
-                       shuffle=not args.no_shuffle, env_height=args.env[0], env_width=args.env[1],
-                       distortion=args.distortion)
+                       shuffle=not args.no_shuffle, env_height=args.env[0], env_width=args.env[1], **settings)
 
 
 def choose_mlp(trainer, args):
@@ -465,7 +471,7 @@ def scale_one(args) -> None:
     n, w, h = args.scale_one
     d = np.load(args.data)
     trainer = choose_mlp(Trainer(field_config(args, d["aabb"]), train_config(args), views(d, n, (w, h)), d["aabb"]), args)
-    for _ in range(args.warmup + 50):  # past the warm-up, the occupancy grid settled
+    for _ in range(trainer.cfg.occupancy_warmup + 50):  # past the warm-up, the occupancy grid settled
         trainer.step(want_loss=False)
     ti.sync()
     times, samples = [], 0
@@ -489,7 +495,7 @@ def device_times(args) -> None:
 
     d = np.load(args.data)
     trainer = choose_mlp(Trainer(field_config(args, d["aabb"]), train_config(args), views(d), d["aabb"]), args)
-    for _ in range(args.warmup + 50):
+    for _ in range(trainer.cfg.occupancy_warmup + 50):
         trainer.step(want_loss=False)
     ti.sync()
     ti.profiler.clear_kernel_profiler_info()
@@ -539,12 +545,12 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=20000, help="for the learning-rate schedule")
     ap.add_argument("--max-rays", type=int, default=1 << 16)
     ap.add_argument("--env", type=int, nargs=2, default=[16, 32], metavar=("H", "W"), help="environment texels")
-    ap.add_argument("--step", type=float, default=0.0015, help="marching step while training, metres")
-    ap.add_argument("--occupancy-cell", type=float, default=0.006, help="metres")
-    ap.add_argument("--warmup", type=int, default=256)
-    ap.add_argument("--occupancy-threshold", type=float, default=5.0, help="per metre")
+    ap.add_argument("--step", type=float, help="marching step while training, metres (default: the train stage's)")
+    ap.add_argument("--occupancy-cell", type=float, help="metres (default: the train stage's)")
+    ap.add_argument("--warmup", type=int, help="occupancy warm-up steps (default: the train stage's)")
+    ap.add_argument("--occupancy-threshold", type=float, help="per metre (default: the train stage's)")
     ap.add_argument("--no-shuffle", action="store_true", help="pixels drawn with replacement")
-    ap.add_argument("--distortion", type=float, default=0.0, help="weight of the distortion loss")
+    ap.add_argument("--distortion", type=float, help="weight of the distortion loss (default: the train stage's)")
     ap.add_argument("--train-views", type=int, default=3, help="training views scored at the end")
     ap.add_argument("--depth-repeats", type=int, default=20, help="timed depth renders after training (0: none)")
     ap.add_argument("--depth-at", type=float, nargs="*", default=[],

@@ -6,6 +6,7 @@ default pipeline.
     python benchmarks/gpu_depth_grasps.py DIR/depth_5s_threshold.npy [more.npy ...] [--stages FILE]
     python benchmarks/gpu_depth_grasps.py OUT/depths.npz:default/np/0/threshold [...] --stages FILE
     python benchmarks/gpu_depth_grasps.py MAP [...] --stages experiments/own_meshes.toml --scene scene_duck
+    python benchmarks/gpu_depth_grasps.py MAP [...] --stages experiments/table1.toml --scene scene@object=wineglass
 
 A map is a .npy of metres (NaN where none) or a key of train_robustness.py's depths.npz (0.1 mm
 steps, 0 where none).
@@ -90,9 +91,7 @@ def main() -> None:
     folder = Path(tempfile.gettempdir()) / "gpu_depth_grasps"
     maps = [_depth_map(a, folder / "maps") for a in args]
     doc = tomllib.loads(source.read_text())
-    if scene_name not in doc["stages"]:
-        raise SystemExit(f"{source} has no stage {scene_name!r} (name the scene stage with --scene)")
-    scene = doc["stages"][scene_name]
+    scene = _scene_stage(doc, scene_name, source)
     # Mesh files named relative to the source stages file, named absolute here.
     for o in scene.get("objects", []):
         if isinstance(o, dict) and "file" in o:
@@ -109,13 +108,13 @@ def main() -> None:
     names = [re.sub(r"[^a-z0-9_]", "_", m.stem.lower()) for m in maps]
     # The source's seed and the scene stage's name: a scene's layout seed comes from both.
     parts = [f'[pipeline]\nname = "gpudepth"\noutputs = "{outputs}"\nseed = {doc["pipeline"].get("seed", 0)}\n',
-             _scene_tables(scene_name, scene)]
+             _scene_tables(scene_name.partition("@")[0], scene)]
     for name, m in zip(names, maps):
         parts.append(f'[stages.map_{name}]\nkind = "gpu_kinds.gpu_depth"\ndepth = "{m}"\ncamera = "{camera}"\n')
         parts.append(f'[stages.grasp_{name}]\nkind = "grasp"\ninputs = ["map_{name}"]\ndepth = "depth.npy"\n'
                      f'camera = "camera.json"\n')
     grasps = ", ".join(f'"grasp_{n}"' for n in names)
-    parts.append(f'[stages.execute]\nkind = "execute"\ninputs = ["{scene_name}", {grasps}]\n')
+    parts.append(f'[stages.execute]\nkind = "execute"\ninputs = ["{scene_name.partition("@")[0]}", {grasps}]\n')
     stages = folder / "stages.toml"
     stages.write_text("\n".join(parts))
     env = {**os.environ, "PYTHONPATH": f"{folder}:{REPO}"}
@@ -149,6 +148,28 @@ def _depth_map(arg: str, scratch: Path) -> Path:
     out = scratch / (re.sub(r"[^A-Za-z0-9_]", "_", f"{Path(path).parent.name}_{key}") + ".npy")
     np.save(out, depth)
     return out
+
+
+def _scene_stage(doc: dict, name: str, source: Path) -> dict:
+    """The scene stage's table; for one instance of a matrix (`scene@object=wineglass`, as the
+    engine names it) the table with its matrix cut down to that instance's values, so that the
+    instance keeps its name (a scene's layout seed comes from it) and its cache entry."""
+    base, _, selector = name.partition("@")
+    if base not in doc["stages"]:
+        raise SystemExit(f"{source} has no stage {base!r} (name the scene stage with --scene)")
+    scene = dict(doc["stages"][base])
+    if not selector:
+        return scene
+    matrix = scene.get("matrix", {})
+    picked = {}
+    for part in selector.split(","):
+        key, _, label = part.partition("=")
+        values = [v for v in matrix.get(key, []) if str(v).lower() == label.lower()]
+        if not values:
+            raise SystemExit(f"{source}: stage {base!r} has no matrix value {key} = {label}")
+        picked[key] = values[:1]
+    scene["matrix"] = picked
+    return scene
 
 
 def _scene_tables(name: str, scene: dict) -> str:
