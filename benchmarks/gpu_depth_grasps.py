@@ -159,6 +159,9 @@ def _scene_stage(doc: dict, name: str, source: Path) -> dict:
         raise SystemExit(f"{source} has no stage {base!r} (name the scene stage with --scene)")
     scene = dict(doc["stages"][base])
     if not selector:
+        if scene.get("matrix"):
+            first = ",".join(f"{k}={v[0]}" for k, v in scene["matrix"].items())
+            raise SystemExit(f"{source}: stage {base!r} is a matrix; name one instance, e.g. --scene {base}@{first}")
         return scene
     matrix = scene.get("matrix", {})
     picked = {}
