@@ -92,6 +92,7 @@ def main() -> None:
     maps = [_depth_map(a, folder / "maps") for a in args]
     doc = tomllib.loads(source.read_text())
     scene = _scene_stage(doc, scene_name, source)
+    scene_table = scene_name.partition("@")[0]
     # Mesh files named relative to the source stages file, named absolute here.
     for o in scene.get("objects", []):
         if isinstance(o, dict) and "file" in o:
@@ -108,13 +109,13 @@ def main() -> None:
     names = [re.sub(r"[^a-z0-9_]", "_", m.stem.lower()) for m in maps]
     # The source's seed and the scene stage's name: a scene's layout seed comes from both.
     parts = [f'[pipeline]\nname = "gpudepth"\noutputs = "{outputs}"\nseed = {doc["pipeline"].get("seed", 0)}\n',
-             _scene_tables(scene_name.partition("@")[0], scene)]
+             _scene_tables(scene_table, scene)]
     for name, m in zip(names, maps):
         parts.append(f'[stages.map_{name}]\nkind = "gpu_kinds.gpu_depth"\ndepth = "{m}"\ncamera = "{camera}"\n')
         parts.append(f'[stages.grasp_{name}]\nkind = "grasp"\ninputs = ["map_{name}"]\ndepth = "depth.npy"\n'
                      f'camera = "camera.json"\n')
     grasps = ", ".join(f'"grasp_{n}"' for n in names)
-    parts.append(f'[stages.execute]\nkind = "execute"\ninputs = ["{scene_name.partition("@")[0]}", {grasps}]\n')
+    parts.append(f'[stages.execute]\nkind = "execute"\ninputs = ["{scene_table}", {grasps}]\n')
     stages = folder / "stages.toml"
     stages.write_text("\n".join(parts))
     env = {**os.environ, "PYTHONPATH": f"{folder}:{REPO}"}
@@ -154,20 +155,24 @@ def _scene_stage(doc: dict, name: str, source: Path) -> dict:
     """The scene stage's table; for one instance of a matrix (`scene@object=wineglass`, as the
     engine names it) the table with its matrix cut down to that instance's values, so that the
     instance keeps its name (a scene's layout seed comes from it) and its cache entry."""
+    from pipeline.graph import _label, _parse_selector
+
     base, _, selector = name.partition("@")
     if base not in doc["stages"]:
         raise SystemExit(f"{source} has no stage {base!r} (name the scene stage with --scene)")
     scene = dict(doc["stages"][base])
+    matrix = scene.get("matrix", {})
     if not selector:
-        if scene.get("matrix"):
-            first = ",".join(f"{k}={v[0]}" for k, v in scene["matrix"].items())
+        if matrix:
+            first = ",".join(f"{k}={_label(v[0])}" for k, v in matrix.items())
             raise SystemExit(f"{source}: stage {base!r} is a matrix; name one instance, e.g. --scene {base}@{first}")
         return scene
-    matrix = scene.get("matrix", {})
+    wanted = _parse_selector(selector)
+    if wanted is None:
+        raise SystemExit(f"--scene {name}: expected NAME@key=value[,key=value]")
     picked = {}
-    for part in selector.split(","):
-        key, _, label = part.partition("=")
-        values = [v for v in matrix.get(key, []) if str(v).lower() == label.lower()]
+    for key, label in wanted.items():
+        values = [v for v in matrix.get(key, []) if _label(v) == label]
         if not values:
             raise SystemExit(f"{source}: stage {base!r} has no matrix value {key} = {label}")
         picked[key] = values[:1]
