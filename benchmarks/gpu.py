@@ -40,7 +40,7 @@ sys.path.insert(0, str(HERE.parent))
 from depth_render import num, time_depth  # noqa: E402  (benchmarks/ is the script's own folder)
 
 FIELDS = {  # levels, log2 table, finest resolution, hidden width
-    "ngp": (16, 19, 2048, 64),  # Instant-NGP's sizes (the train stage's CUDA default until session 11)
+    "ngp": (16, 19, 2048, 64),  # Instant-NGP's sizes
     "small": (8, 16, 1024, 32),  # the train stage's default, on the CPU and CUDA
 }
 CATEGORIES = ("marching", "encoding forward", "MLPs forward", "render forward and backward", "MLPs backward",
