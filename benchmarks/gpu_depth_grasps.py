@@ -29,6 +29,7 @@ import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))  # the engine's own selector and labels (pipeline.graph), installed or not
 
 COPY_KIND = '''
 """The depth map of a GPU run and the scene's depth camera, as an artifact a grasp stage reads."""
