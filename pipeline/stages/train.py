@@ -261,9 +261,11 @@ FLOOR_WARNING = 0.95
 """Share of the box's floor plan the table must cover (pipeline/nerf/health.py) before the run
 is flagged: a failing training seed left 19 % of it out, the good ones none."""
 
-SPREAD_WARNING = 3.0
+SPREAD_WARNING = 5.0
 """Held-out PSNR of the worst view this many dB or more under the median view's: part of the
-scene is wrong from some directions (the failing seed's lowest views: 15-18 dB against 26)."""
+scene is wrong from some directions. The failing seed's lowest views score 15.7-18.0 dB against
+26.4 (10.6 dB under); the defaults' good runs on two layouts stay within 0.2-3.5 dB, a hard
+view of a tall clutter included (benchmarks/RESULTS.md, "Training over seeds")."""
 
 
 def _health(trainer, train, metrics: dict, metres_per_unit: float) -> dict:
