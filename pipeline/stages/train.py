@@ -251,7 +251,7 @@ def run(ctx, p: Params) -> None:
         metrics["early_stop"] = {"stopped_at": stopped, "iterations_asked": p.iterations, "checks": checks}
     if test is not None:
         metrics.update(_evaluate(ctx, trainer, test, test_cams, p.test_views, data))
-    metrics["health"] = _health(trainer, train, metrics, metres_per_unit)
+    metrics["health"] = _health(trainer, metrics, metres_per_unit)
     for warning in metrics["health"]["warnings"]:
         ctx.warn(warning)
     ctx.write_metrics(metrics)
@@ -268,7 +268,7 @@ scene is wrong from some directions. The failing seed's lowest views score 15.7-
 view of a tall clutter included (benchmarks/RESULTS.md, "Training over seeds")."""
 
 
-def _health(trainer, train, metrics: dict, metres_per_unit: float) -> dict:
+def _health(trainer, metrics: dict, metres_per_unit: float) -> dict:
     """Signs of a failed training that the training loss does not show: a table with holes in
     it (where the box's floor is opaque), and held-out views far worse than the rest."""
     from pipeline.nerf.health import floor_coverage, footprint
