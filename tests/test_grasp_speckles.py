@@ -20,3 +20,45 @@ def test_floaters_go_objects_and_table_stay():
     assert none == 0 and same is depth
     _, removed = remove_speckles(depth, 1000)  # the object is small enough now
     assert removed == 25 + 900
+
+
+def _block_and_post():
+    """A 30 mm block, 4 cm tall, under a camera 0.7 m above the table, and 30 mm from its centre a
+    thin post 5 cm tall, 10 x 10 pixels from above: the post stands more than 1 cm apart from
+    all round it, a speckle, though it is real (a pawn's head, a tee's branch)."""
+    from pipeline.cameras import Camera
+
+    camera = Camera.from_json({"w": 160, "h": 120, "fl_x": 552.5, "fl_y": 552.5, "cx": 80.0, "cy": 60.0,
+                               "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.7], [0, 0, 0, 1]]})
+    depth = np.full((120, 160), 0.70, np.float32)
+    depth[48:72, 68:92] = 0.66
+    depth[55:65, 99:109] = 0.65
+    return camera, depth
+
+
+def test_a_speckle_is_never_grasped_but_the_gripper_clears_it():
+    from pipeline.grasp.collision import check_grasps, depth_to_points
+    from pipeline.grasp.planner import plan_grasps
+
+    camera, depth = _block_and_post()
+    clean, removed = remove_speckles(depth, 150)
+    assert removed == 100
+    post = np.full_like(depth, np.nan)
+    post[55:65, 99:109] = depth[55:65, 99:109]
+    post_points = depth_to_points(post, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w)
+
+    def free_and_on_post(planned):
+        free = ~planned.colliding
+        hits = check_grasps(planned.centre[free], planned.closing[free], planned.approach[free],
+                            np.full(int(free.sum()), 0.05), post_points, margin=0.0)
+        return int(free.sum()), int(hits.colliding.sum())
+
+    # Without the speckle as an obstacle, grasps that bring a finger down on the post pass.
+    free, on_post = free_and_on_post(plan_grasps(clean, camera, 300, np.random.default_rng(0)))
+    assert free > 0 and on_post > 0
+    planned = plan_grasps(clean, camera, 300, np.random.default_rng(0), obstacles=depth)
+    free, on_post = free_and_on_post(planned)
+    assert free > 0 and on_post == 0
+    # No grasp closes on the post itself: every contact lies no higher than the block's top.
+    contacts = np.concatenate([planned.p1[planned.found], planned.p2[planned.found]])
+    assert len(contacts) and np.all(contacts[:, 2] < 0.0405)

@@ -132,12 +132,15 @@ def pipe_connector() -> trimesh.Trimesh:
 
 
 def turbine_housing() -> trimesh.Trimesh:
-    """A volute: a ring around a hub with a tangential outlet, and a bore through the hub."""
-    ring = trimesh.creation.torus(major_radius=0.026, minor_radius=0.009, major_sections=48, minor_sections=16)
-    ring.apply_translation((0, 0, 0.012))
-    hub = _cyl(0.017, 0.024, "z", (0, 0, 0.012))
-    outlet = _cyl(0.009, 0.035, "x", (0.0175, 0.026, 0.012))
-    return _difference(_union(ring, hub, outlet), _cyl(0.008, 0.05, "z", (0, 0, 0.012)))
+    """A volute: a ring around a hub with a tangential outlet, and a bore through the hub. 40 mm
+    across the ring and 48 mm to the outlet's end, so that the YuMi's 50 mm jaws can close on it,
+    as Dex-Net's objects were chosen for its gripper (a 70 mm ring admits no top-down grasp, even
+    on the true depth)."""
+    ring = trimesh.creation.torus(major_radius=0.0135, minor_radius=0.0065, major_sections=48, minor_sections=16)
+    ring.apply_translation((0, 0, 0.0085))
+    hub = _cyl(0.012, 0.018, "z", (0, 0, 0.009))
+    outlet = _cyl(0.0065, 0.028, "x", (0.014, 0.0135, 0.0085))
+    return _difference(_union(ring, hub, outlet), _cyl(0.005, 0.04, "z", (0, 0, 0.009)))
 
 
 def mount() -> trimesh.Trimesh:

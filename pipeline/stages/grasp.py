@@ -36,7 +36,8 @@ class Params:
     object); grasps then start on its edges only."""
     speckle_px: NonNegativeInt = 150
     """Patches of depth of at most this many pixels that stand more than 1 cm apart from all
-    around them (a NeRF's floaters) are removed before planning (0: keep them)."""
+    around them (a NeRF's floaters, or a small real part such as a pawn's head) are never
+    grasped, but the gripper must still clear them (0: treat them as any other depth)."""
     policy: Literal["cem", "rank"] = "cem"
     """cem: Dex-Net 4.0's cross-entropy method (`[cem]`), which refines sampled seeds and ranks
     its last set; rank: sample `candidates` grasps and rank them all."""
@@ -105,13 +106,14 @@ def run(ctx, p: Params) -> None:
 
     if p.speckle_px < 0:
         raise UserError(f"grasp: speckle_px = {p.speckle_px}; expected a pixel count (0: keep every patch)")
-    depth, speckles = remove_speckles(depth, p.speckle_px)
+    seen = depth
+    depth, speckles = remove_speckles(seen, p.speckle_px)
     if not np.isfinite(depth).any():
         raise UserError(f"grasp: depth {shown['depth']} holds nothing but speckles of at most {p.speckle_px} pixels")
     device = "cpu" if ctx.device in ("cpu", "auto") else ctx.device
     t = time.perf_counter()
     planned = plan_grasps(depth, camera, p.candidates, ctx.rng(), p.sampler, p.quality, p.collision, mask, device,
-                          cem=p.cem if p.policy == "cem" else None)
+                          cem=p.cem if p.policy == "cem" else None, obstacles=seen if speckles else None)
     seconds = time.perf_counter() - t
     grasps = planned.to_json()
     (ctx.out / "grasps.json").write_text(json.dumps({"camera": camera.to_json(), "depth": p.depth,
