@@ -30,32 +30,4 @@ done
 wait
 # What comes back from a call is at most 8 files of 16 MiB: the parts' runs in one runs.jsonl and
 # their depth maps (no density grids) in depths_K.npz files of at most about 14 MiB each.
-python3 - "$OUT" <<'PY'
-import io, sys
-from pathlib import Path
-import numpy as np
-out = Path(sys.argv[1])
-parts = sorted(out.glob("part*"))
-with open(out / "runs.jsonl", "a") as f:
-    for p in parts:
-        if (p / "runs.jsonl").exists():
-            f.write((p / "runs.jsonl").read_text())
-maps = {}
-for p in parts:
-    if (p / "depths.npz").exists():
-        with np.load(p / "depths.npz") as z:
-            maps.update({k: z[k] for k in z.files if not k.endswith("density_grid")})
-k, chunk, size = 0, {}, 0
-for key, a in maps.items():
-    buf = io.BytesIO(); np.savez_compressed(buf, a=a); n = buf.tell()
-    if chunk and size + n > 14 << 20:
-        np.savez_compressed(out / f"depths_{k}.npz", **chunk); k, chunk, size = k + 1, {}, 0
-    chunk[key], size = a, size + n
-if chunk:
-    np.savez_compressed(out / f"depths_{k}.npz", **chunk)
-for p in parts:
-    for f in p.iterdir():
-        f.unlink()
-    p.rmdir()
-print(f"{len(maps)} depth maps in {k + 1} files", flush=True)
-PY
+python3 benchmarks/merge_runs.py "$OUT" "$OUT"/part*
