@@ -1,4 +1,5 @@
-"""Speckle removal before grasp planning: a floater goes, an object and the table stay."""
+"""Speckle removal before grasp planning: a floater goes, an object and the table stay; what goes is
+never grasped but stays an obstacle."""
 
 import numpy as np
 
