@@ -10,7 +10,6 @@ Each X,Y (metres, world) prints sigma (per metre) every millimetre from the box'
 Needs only numpy and taichi.
 """
 
-
 import argparse
 import sys
 from pathlib import Path
@@ -32,7 +31,7 @@ def main() -> None:
 
     ti.init(arch=ti.cpu, log_level=ti.ERROR)
     from kernels.nerf.depth import density_raw
-    from pipeline.nerf.depth_renderer import DensityModel
+    from pipeline.nerf.depth_renderer import DensityModel, _nd as nd
 
     @ti.kernel
     def along(table: ti.types.ndarray(), resolution: ti.types.ndarray(), w1: ti.types.ndarray(),
@@ -41,11 +40,6 @@ def main() -> None:
         for i in range(us.shape[0]):
             out[i] = density_raw(ti.math.vec3(us[i, 0], us[i, 1], us[i, 2]), table, resolution, w1, w2, features,
                                  hidden)
-
-    def nd(a, dtype=ti.f32):
-        x = ti.ndarray(dtype, shape=a.shape)
-        x.from_numpy(a)
-        return x
 
     model = DensityModel.load(args.model)
     fc, mpu = model.field, model.metres_per_unit

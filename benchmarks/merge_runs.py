@@ -27,15 +27,15 @@ def merge(out: Path, parts: list[Path]) -> int:
         for f in sorted(p.glob("depths*.npz")):
             with np.load(f) as z:
                 maps.update({k: z[k] for k in z.files if not k.endswith("density_grid")})
-    first = len(list(out.glob("depths_*.npz")))
-    k, chunk, size = first, {}, 0
+    k, chunk, size = len(list(out.glob("depths_*.npz"))), {}, 0
     for key, a in maps.items():
         buf = io.BytesIO()
         np.savez_compressed(buf, a=a)
-        if chunk and size + buf.tell() > CHUNK:
+        n = buf.tell()
+        if chunk and size + n > CHUNK:
             np.savez_compressed(out / f"depths_{k}.npz", **chunk)
             k, chunk, size = k + 1, {}, 0
-        chunk[key], size = a, size + buf.tell()
+        chunk[key], size = a, size + n
     if chunk:
         np.savez_compressed(out / f"depths_{k}.npz", **chunk)
     for p in parts:
