@@ -37,7 +37,7 @@ from pack_dataset import load  # noqa: E402
 
 FIELD_KEYS = ("levels", "log2_table", "max_resolution", "hidden", "cubic")
 STAGE_KEYS = ("lr", "step_size", "occupancy_cell", "occupancy_threshold", "occupancy_warmup", "distortion",
-              "distortion_cap", "view_ramp", "near_plane", "opaque_floor")
+              "distortion_cap", "distortion_ramp", "view_ramp", "near_plane", "opaque_floor")
 """TrainConfig's keys that the train stage sets from parameters of its own."""
 
 

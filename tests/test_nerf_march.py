@@ -195,6 +195,29 @@ def test_a_near_plane_keeps_every_training_sample_that_far_from_its_camera():
         assert nearest - 1e-3 <= min(dist) < nearest + 0.05
 
 
+def test_a_rendered_distance_is_from_the_camera_whatever_the_near_plane():
+    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+
+    rng = np.random.default_rng(4)
+    c2w = np.eye(4, dtype=np.float32)[None].copy()
+    c2w[0, :3, 3] = [0, 0, 3]  # 2 units from the box's near face
+    intr = np.float32([[8.0, 8.0, 4.0, 3.0]])
+    box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    field = FieldConfig(levels=2, log2_table=8, max_resolution=32)
+    views = Views(rng.uniform(size=(1, 6, 8, 3)).astype(np.float32), c2w, intr)
+    rendered = []
+    for near in (0.0, 0.5):  # 1.5 units: short of the box, so both march the same space
+        trainer = Trainer(field, TrainConfig(target_samples=4096, max_rays=512, near_plane=near, step_size=0.01),
+                          views, box)
+        rendered.append(trainer.render_view(c2w[0], intr[0], 8, 6))
+    (_, far_dist, far_opacity), (_, near_dist, near_opacity) = rendered
+    assert far_opacity.min() > 0.1 and np.allclose(near_opacity, far_opacity, atol=0.02)
+    # Distance x opacity: its mean over the ray lies within the box, 2 to 4 units from the camera.
+    assert (far_dist / far_opacity).min() > 2.0 and (far_dist / far_opacity).max() < 4.0
+    assert np.allclose(near_dist, far_dist, atol=0.02 * 3)
+
+
 @pytest.mark.parametrize("ordered", [False, True])
 def test_a_ray_keeps_its_first_max_per_ray_steps(ordered):
     """The cap on a ray's samples keeps the steps nearest the camera, whatever the pieces the GPU's

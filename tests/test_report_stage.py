@@ -131,6 +131,18 @@ def test_train_grid_has_a_row_per_nerf(tmp_path):
     assert set(summary["train_grid"]) == {"lights=single", "lights=array", "lights=none"}
 
 
+def test_a_best_grasp_without_contacts_is_reported_without_its_missing_scores(tmp_path):
+    """A depth whose candidates found no contacts has a best grasp whose Ferrari-Canny and
+    gravity scores are null in the grasp stage's metrics."""
+    from pipeline.stages.report import Entry, _grasps
+
+    metrics = {"candidates": 64, "collision_free": 3, "best_quality": 0.0, "best_robust_ferrari_canny": None,
+               "best_gravity_resistance": None}
+    text = "\n".join(_grasps(None, Entry("grasp_threshold", "grasp", tmp_path, metrics, {}), {}))
+    assert ("3 of 64 candidates collision-free; the best has quality 0.00 (robust Ferrari-Canny -, gravity "
+            "resistance -)") in text
+
+
 def test_success_grid_sets_the_papers_numbers_beside_ours_with_a_verdict_each(tmp_path):
     from pipeline.stages.report import Entry, _success_grid
 

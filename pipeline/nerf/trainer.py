@@ -366,7 +366,8 @@ class Trainer:
     # -- rendering ----------------------------------------------------------------------------
 
     def render_view(self, c2w: np.ndarray, intr: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rgb (h, w, 3), expected distance along the ray (h, w), opacity (h, w)) of a camera."""
+        """(rgb (h, w, 3), expected distance along the ray from the camera, times the opacity (h, w),
+        opacity (h, w)) of a camera."""
         n = width * height
         d = pixel_directions(width, height, *intr).reshape(n, 3) @ c2w[:3, :3].T
         d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -405,8 +406,10 @@ class Trainer:
                 render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg,
                                          self.out_rgb, self.out_depth, self.out_opacity, m, self.cfg.t_stop)
                 out[first + a:first + b, :3] = self.out_rgb.to_numpy()[:m]
-                out[first + a:first + b, 3] = self.out_depth.to_numpy()[:m]
-                out[first + a:first + b, 4] = self.out_opacity.to_numpy()[:m]
+                opacity = self.out_opacity.to_numpy()[:m]
+                # The samples' distances start at the near plane: the camera is that much nearer.
+                out[first + a:first + b, 3] = self.out_depth.to_numpy()[:m] + self.near_plane * opacity
+                out[first + a:first + b, 4] = opacity
         out = out.reshape(height, width, 5)
         return out[..., :3], out[..., 3], out[..., 4]
 

@@ -143,6 +143,11 @@ def _mm(v: float | None) -> str:
     return "-" if v is None else f"{v:.1f} mm"
 
 
+def _number(v: float | None, spec: str) -> str:
+    """v formatted, or "-" where the metric is missing (a grasp with no contacts has no score)."""
+    return "-" if v is None else format(v, spec)
+
+
 # -- sections -------------------------------------------------------------------------------------
 
 def _execute(ctx, e: Entry, summary: dict) -> list[str]:
@@ -480,8 +485,9 @@ def _grasps(ctx, e: Entry, summary: dict) -> list[str]:
     if not m.get("candidates"):
         return lines + ["No grasp candidate: the depth image held no antipodal pair.", ""]
     lines += [f"{m.get('collision_free', 0)} of {m['candidates']} candidates collision-free; the best has quality "
-              f"{m.get('best_quality', 0):.2f} (robust Ferrari-Canny {m.get('best_robust_ferrari_canny', 0):.4f}, "
-              f"gravity resistance {m.get('best_gravity_resistance', 0):.2f}).", ""]
+              f"{_number(m.get('best_quality'), '.2f')} (robust Ferrari-Canny "
+              f"{_number(m.get('best_robust_ferrari_canny'), '.4f')}, gravity resistance "
+              f"{_number(m.get('best_gravity_resistance'), '.2f')}).", ""]
     name = _copy(ctx, e.path / "grasps.png", f"grasps_{e.name.split('@')[0]}{_suffix(e)}.png")
     if name:
         lines += [f"![grasps on {e.name}]({name})", ""]

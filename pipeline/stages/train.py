@@ -79,6 +79,12 @@ class Params:
     of the field (58 % of the default clutter's glass see-through at 0.05); capped at 3 cm it pays
     no more than a small object's haze does (benchmarks/RESULTS.md, "Cubic cells and the capped
     distortion loss")."""
+    distortion_ramp: Fraction = 0.5
+    """Fraction of the training over which the distortion weight rises linearly from 0 to
+    `distortion` (0: the full weight from the first step). Ramped in over the first half, ten runs
+    (five seeds on two layouts) each lifted 9-10/10, where with the full weight from the start one
+    of them lifted 8/10, and the tape dispenser's top and the safety glasses' lenses read
+    see-through less often (benchmarks/RESULTS.md, "The train stage's defaults over seeds")."""
     opaque_floor: bool = True
     """Nothing is seen through the scene box's floor: rays that leave the box through it see
     black, not the learned environment map. Right for a tabletop capture whose box floor lies in
@@ -183,7 +189,8 @@ def run(ctx, p: Params) -> None:
                        max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
                        occupancy_warmup=p.occupancy_warmup, distortion=p.distortion,
-                       distortion_cap=p.distortion_cap / metres_per_unit, view_ramp=p.view_ramp,
+                       distortion_cap=p.distortion_cap / metres_per_unit, distortion_ramp=p.distortion_ramp,
+                       view_ramp=p.view_ramp,
                        near_plane=p.near_plane, opaque_floor=p.opaque_floor,
                        seed=seed)
     started = time.perf_counter()
