@@ -49,9 +49,11 @@ def test_cross_entropy_moves_towards_what_scores_best():
         return -np.linalg.norm(g.centre - target, axis=1)
 
     seeds = grasps(128, rng)
-    final, values = cross_entropy(seeds, score, cam, 0.05, CemConfig(), rng)
-    assert len(final) == 64
-    assert np.median(-values) < 0.5 * np.median(-score(seeds))
+    cfg = CemConfig()
+    final, values = cross_entropy(seeds, score, cam, 0.05, cfg, rng)
+    assert len(final) == 128 + cfg.iterations * cfg.gmm_samples
+    last = values[-cfg.gmm_samples:]  # the last refit's draws
+    assert np.median(-last) < 0.5 * np.median(-score(seeds))
 
 
 def test_grasps_that_do_not_score_never_become_elites():
@@ -66,5 +68,28 @@ def test_grasps_that_do_not_score_never_become_elites():
 
     seeds = grasps(128, rng)
     assert 0 < (score(seeds) > -1).sum() <= 4
-    final, values = cross_entropy(seeds, score, cam, 0.05, CemConfig(), rng)
-    assert (values > -1).mean() > 0.5  # the refits stay on the few grasps that work
+    cfg = CemConfig()
+    final, values = cross_entropy(seeds, score, cam, 0.05, cfg, rng)
+    assert (values[-cfg.gmm_samples:] > -1).mean() > 0.5  # the refits stay on the few grasps that work
+
+
+def test_no_grasp_scored_on_the_way_is_lost():
+    # A refit can drift off a narrow spot that only a few seeds hit (on a small glass pawn the
+    # last set held 0 or 64 collision-free grasps by the draw of the generator): every grasp
+    # scored, seeds included, comes back with its score.
+    cam = camera()
+    good = np.array([250.0, 200.0])
+
+    def score(g):
+        d = np.linalg.norm(g.centre - good, axis=1)
+        return np.where(d < 3, 1 - d / 3, -1.0)
+
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        seeds = grasps(512, rng)
+        cfg = CemConfig()
+        final, values = cross_entropy(seeds, score, cam, 0.05, cfg, rng)
+        assert len(final) == len(values) == 512 + cfg.iterations * cfg.gmm_samples
+        np.testing.assert_array_equal(final.centre[:512], seeds.centre)
+        np.testing.assert_allclose(values, score(final))
+        assert values.max() >= score(seeds).max()

@@ -63,3 +63,25 @@ def test_a_speckle_is_never_grasped_but_the_gripper_clears_it():
     # No grasp closes on the post itself: every contact lies no higher than the block's top.
     contacts = np.concatenate([planned.p1[planned.found], planned.p2[planned.found]])
     assert len(contacts) and np.all(contacts[:, 2] < 0.0405)
+
+
+def test_grasps_go_down_from_a_speckle_on_top_not_from_the_hole_it_leaves():
+    # A pawn: a 37 mm base 15 mm tall, and on it a head 10 x 10 pixels standing 35 mm above the
+    # base (a speckle). Its hole is inpainted at the base's height; grasp depths measured from
+    # there (15-50 mm below the base's top) all put the fingertips into the table.
+    from pipeline.cameras import Camera
+    from pipeline.grasp.planner import plan_grasps
+
+    camera = Camera.from_json({"w": 160, "h": 120, "fl_x": 552.5, "fl_y": 552.5, "cx": 80.0, "cy": 60.0,
+                               "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.7], [0, 0, 0, 1]]})
+    depth = np.full((120, 160), 0.70, np.float32)
+    depth[45:75, 65:95] = 0.685
+    depth[55:65, 75:85] = 0.65
+    clean, removed = remove_speckles(depth, 150)
+    assert removed == 100
+    planned = plan_grasps(clean, camera, 300, np.random.default_rng(0), obstacles=depth)
+    free = ~planned.colliding & planned.found
+    assert free.sum() >= 10
+    # Every free grasp holds the base, below the head, with its fingertips above the table.
+    z = planned.image.depth[free]
+    assert (z > 0.665 - 1e-9).all() and (z < 0.70).all()

@@ -73,7 +73,7 @@ def test_cross_entropy_policy_plans_on_the_same_depth(project):
     assert code == 0, err
     out = project.root / "outputs" / "t"
     grasps = json.loads((out / "grasp" / "grasps.json").read_text())["grasps"]
-    assert 0 < len(grasps) <= 64 and grasps[0]["collision_free"] and grasps[0]["quality"] > 0.9
+    assert 0 < len(grasps) <= 512 + 3 * 64 and grasps[0]["collision_free"] and grasps[0]["quality"] > 0.9
     points, _ = trimesh.sample.sample_surface(_mesh_in_world(out / "scene"), 300_000, seed=0)
     dist, _ = cKDTree(points).query(np.array(grasps[0]["contacts"]))
     assert (dist < 0.003).all(), dist

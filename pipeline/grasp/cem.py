@@ -114,9 +114,16 @@ def sample_gmm(weights: np.ndarray, means: np.ndarray, covs: np.ndarray, count: 
 def cross_entropy(seeds: ImageGrasps, score: Callable[[ImageGrasps], np.ndarray], camera: Camera,
                   gripper_width: float, cfg: CemConfig, rng: np.random.Generator,
                   mask: np.ndarray | None = None) -> tuple[ImageGrasps, np.ndarray]:
-    """Refine seed grasps by the cross-entropy method; returns the last iteration's grasps and
-    their scores (the caller ranks them). `score` maps image grasps to (n,) values, higher better."""
+    """Refine seed grasps by the cross-entropy method; returns every grasp it scored, the seeds
+    first and then each iteration's draws, with their scores (the caller ranks them). `score`
+    maps image grasps to (n,) values, higher better.
+
+    Each refit is to the best of the latest set only, as Dex-Net's is; what comes back is all of
+    them, because a refit can drift off a spot that only a few grasps fit, and its set then holds
+    none of them (on a small glass pawn's true depth the last set held 0 or 64 collision-free
+    grasps, by the draw of the generator)."""
     grasps, values = seeds, score(seeds)
+    scored, scores = [grasps], [values]
     for _ in range(cfg.iterations):
         if len(grasps) == 0:
             break
@@ -142,7 +149,9 @@ def cross_entropy(seeds: ImageGrasps, score: Callable[[ImageGrasps], np.ndarray]
             break
         grasps = from_features(np.asarray(kept[:cfg.gmm_samples]))
         values = score(grasps)
-    return grasps, values
+        scored.append(grasps)
+        scores.append(values)
+    return ImageGrasps.joined(scored), np.concatenate(scores)
 
 
 def _inside(x: np.ndarray, camera: Camera, mask: np.ndarray | None) -> np.ndarray:

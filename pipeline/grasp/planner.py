@@ -144,7 +144,7 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
                 device: str = "cpu", timings: dict[str, float] | None = None,
                 cem: CemConfig | None = None, obstacles: np.ndarray | None = None) -> PlannedGrasps:
     """Plan grasps on an (h, w) z-depth image (metres, NaN holes) seen by `camera`: n sampled
-    candidates ranked, or with `cem`, the cross-entropy method's last set. `obstacles`, if given,
+    candidates ranked, or with `cem`, every grasp the cross-entropy method scored. `obstacles`, if given,
     is a depth image of the same camera whose pixels that `depth` lacks (NaN there) the gripper
     must clear but never grasps: the speckles taken out of `depth`, which may be floaters or a
     small real part (a pawn's head). `timings`, if given, receives the seconds each part took."""
@@ -155,6 +155,7 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
     filled = inpaint_depth(depth)
     points = depth_to_points(filled, camera.fx, camera.fy, camera.cx, camera.cy, camera.c2w,
                              stride=collision.point_stride)
+    only = None
     if obstacles is not None:
         if obstacles.shape != depth.shape:
             raise ValueError(f"obstacles {obstacles.shape} and depth {depth.shape} differ in shape")
@@ -163,7 +164,7 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
                                                          camera.c2w, stride=collision.point_stride)])
     clock("inpaint")
     evaluate = _Evaluator(filled, camera, points, sampler, quality, collision, rng, device, clock)
-    image = sample_antipodal(filled, camera, sampler, cem.seed_samples if cem else n, rng, mask)
+    image = sample_antipodal(filled, camera, sampler, cem.seed_samples if cem else n, rng, mask, only)
     clock("sample")
     if cem is not None:
         image, _ = cross_entropy(image, lambda g: evaluate(g).score, camera, sampler.gripper_width, cem, rng, mask)

@@ -73,6 +73,12 @@ class ImageGrasps:
         """The grasps at indices idx, in that order."""
         return ImageGrasps(self.centre[idx], self.angle[idx], self.depth[idx], self.p1[idx], self.p2[idx])
 
+    @staticmethod
+    def joined(parts: "list[ImageGrasps]") -> "ImageGrasps":
+        """The grasps of every part, in order."""
+        return ImageGrasps(*(np.concatenate([getattr(g, k) for g in parts])
+                             for k in ("centre", "angle", "depth", "p1", "p2")))
+
 
 def smoothed(depth: np.ndarray, sigma: float) -> np.ndarray:
     return ndimage.gaussian_filter(depth.astype(np.float64), sigma) if sigma > 0 else depth.astype(np.float64)
@@ -137,8 +143,13 @@ def image_directions_to_world(camera: Camera, d: np.ndarray) -> np.ndarray:
 
 
 def sample_antipodal(depth: np.ndarray, camera: Camera, cfg: SamplerConfig, n: int, rng: np.random.Generator,
-                     mask: np.ndarray | None = None) -> ImageGrasps:
-    """Up to n image grasps from antipodal edge pairs of an inpainted depth image (h, w)."""
+                     mask: np.ndarray | None = None, obstacles: np.ndarray | None = None) -> ImageGrasps:
+    """Up to n image grasps from antipodal edge pairs of an inpainted depth image (h, w).
+    `obstacles`, if given, is a depth image of the same camera (NaN where empty) of surfaces that
+    are never grasped but stand in the way: the grasp depth is measured from the shallowest of
+    them and `depth` at the centre, as the gripper comes down on both (a pawn's head, taken out
+    of `depth` as a speckle, would otherwise leave an inpainted hole there, and every grasp
+    depth below the table)."""
     h, w = depth.shape
     ds = smoothed(depth, cfg.depth_grad_sigma)
     px = edge_pixels(ds, cfg, mask)
@@ -166,8 +177,10 @@ def sample_antipodal(depth: np.ndarray, camera: Camera, cfg: SamplerConfig, n: i
         ends = deproject(camera, uv, np.array([depth[a[0], a[1]], depth[b[0], b[1]]]))
         if np.linalg.norm(ends[1] - ends[0]) > cfg.gripper_width:
             continue
-        window = depth[max(centre[0] - 1, 0):centre[0] + 1, max(centre[1] - 1, 0):centre[1] + 1]
-        top = float(np.min(window))
+        rows, cols = slice(max(centre[0] - 1, 0), centre[0] + 1), slice(max(centre[1] - 1, 0), centre[1] + 1)
+        top = float(np.min(depth[rows, cols]))
+        if obstacles is not None:
+            top = float(np.fmin(top, np.nanmin(obstacles[rows, cols], initial=np.inf)))
         if not np.isfinite(top) or top <= 0:
             continue
         for z in rng.uniform(top + cfg.min_depth_offset, top + cfg.max_depth_offset, cfg.depth_samples_per_grasp):
