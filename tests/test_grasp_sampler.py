@@ -96,3 +96,27 @@ def test_inpainting_fills_holes_from_their_surroundings():
     np.testing.assert_array_equal(out[np.isfinite(holes) & (holes > 0)], holes[np.isfinite(holes) & (holes > 0)])
     with pytest.raises(ValueError, match="no valid pixel"):
         inpaint_depth(np.full((4, 4), np.nan))
+
+
+@pytest.mark.parametrize("height", [0.012, 0.018, 0.03, 0.06])
+def test_grasp_depths_stop_at_the_floor(height):
+    # Dex-Net's depths, 15-50 mm past the top, put the fingertips of every grasp on a box under
+    # 2 cm into the table. With a floor they stop 5 mm over it, and a box that leaves room keeps
+    # Dex-Net's range.
+    cam, cfg = top_camera(), SamplerConfig()
+    depth = box_depth(cam, (0.015, 0.02), height)
+    floor = 0.005
+    free = sample_antipodal(depth, cam, cfg, 300, np.random.default_rng(0))
+    if height < 0.02:
+        assert (TABLE - free.depth < floor).all()  # fingertip heights over the table
+    g = sample_antipodal(depth, cam, cfg, 300, np.random.default_rng(0), floor=floor)
+    tips = TABLE - g.depth
+    assert len(g) > 0 and (tips >= floor - 1e-9).all()
+    below_top = height - tips
+    on_box = np.abs(deproject(cam, g.centre, g.depth)[:, :2]).max(1) < 0.01  # centred on the box
+    if height - floor >= cfg.max_depth_offset:
+        assert (below_top[on_box] >= cfg.min_depth_offset - 1e-9).all()
+    else:
+        assert (below_top[on_box] >= (height - floor) / 2 - 1e-6).all()
+    c = jaw_contacts(depth, cam, g, cfg.gripper_width)
+    assert c.found[on_box].mean() > 0.5

@@ -164,7 +164,8 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
                                                          camera.c2w, stride=collision.point_stride)])
     clock("inpaint")
     evaluate = _Evaluator(filled, camera, points, sampler, quality, collision, rng, device, clock)
-    image = sample_antipodal(filled, camera, sampler, cem.seed_samples if cem else n, rng, mask, only)
+    image = sample_antipodal(filled, camera, sampler, cem.seed_samples if cem else n, rng, mask, only,
+                             floor=collision.table_offset)
     clock("sample")
     if cem is not None:
         image, _ = cross_entropy(image, lambda g: evaluate(g).score, camera, sampler.gripper_width, cem, rng, mask)

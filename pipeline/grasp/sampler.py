@@ -131,6 +131,15 @@ def antipodal_pairs(px: np.ndarray, normals: np.ndarray, friction: float, max_wi
     return np.stack([i, j], 1)
 
 
+def _depth_to_floor(camera: Camera, pixel: np.ndarray, floor: float) -> float:
+    """The z-depth at which the ray of pixel (row, col) comes down to world height `floor`
+    (infinite if it never does)."""
+    uv = np.array([[pixel[1] + 0.5, pixel[0] + 0.5]])
+    origin = camera.c2w[2, 3]
+    fall = origin - deproject(camera, uv, np.ones(1))[0, 2]  # height lost per metre of z-depth
+    return (origin - floor) / fall if fall > 0 else math.inf
+
+
 def deproject(camera: Camera, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
     """(n, 3) world points of pixels uv (n, 2) (continuous, pixel centres at +0.5) at z-depths z (n,)."""
     cam = np.stack([(uv[:, 0] - camera.cx) / camera.fx * z, -(uv[:, 1] - camera.cy) / camera.fy * z, -z], 1)
@@ -143,8 +152,13 @@ def image_directions_to_world(camera: Camera, d: np.ndarray) -> np.ndarray:
 
 
 def sample_antipodal(depth: np.ndarray, camera: Camera, cfg: SamplerConfig, n: int, rng: np.random.Generator,
-                     mask: np.ndarray | None = None, obstacles: np.ndarray | None = None) -> ImageGrasps:
+                     mask: np.ndarray | None = None, obstacles: np.ndarray | None = None,
+                     floor: float | None = None) -> ImageGrasps:
     """Up to n image grasps from antipodal edge pairs of an inpainted depth image (h, w).
+    `floor`, if given, is the world height the fingertips must stay above (the table's, plus the
+    collision check's clearance). Dex-Net draws the fingertips' depth 15-50 mm past the top at
+    the centre, which on an object under about 2 cm puts every draw into the table; with a floor
+    the draws stop there, and on a short object they start half-way from its top to the floor.
     `obstacles`, if given, is a depth image of the same camera (NaN where empty) of surfaces that
     are never grasped but stand in the way: the grasp depth is measured from the shallowest of
     them and `depth` at the centre, as the gripper comes down on both (a pawn's head, taken out
@@ -183,7 +197,13 @@ def sample_antipodal(depth: np.ndarray, camera: Camera, cfg: SamplerConfig, n: i
             top = float(np.fmin(top, np.nanmin(obstacles[rows, cols], initial=np.inf)))
         if not np.isfinite(top) or top <= 0:
             continue
-        for z in rng.uniform(top + cfg.min_depth_offset, top + cfg.max_depth_offset, cfg.depth_samples_per_grasp):
+        lo, hi = cfg.min_depth_offset, cfg.max_depth_offset
+        if floor is not None:
+            room = _depth_to_floor(camera, centre, floor) - top  # how far past the top the tips may go
+            if room <= 0:
+                continue
+            lo, hi = min(lo, room / 2), min(hi, room)
+        for z in rng.uniform(top + lo, top + hi, cfg.depth_samples_per_grasp):
             out["centre"].append((centre[1] + 0.5, centre[0] + 0.5))
             out["angle"].append(angle)
             out["depth"].append(z)
