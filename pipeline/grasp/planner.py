@@ -164,6 +164,8 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
                                                          camera.c2w, stride=collision.point_stride)])
     clock("inpaint")
     evaluate = _Evaluator(filled, camera, points, sampler, quality, collision, rng, device, clock)
+    # The table is the world's z = 0 plane, as check_grasps takes it: the fingertips stop its
+    # clearance over it.
     image = sample_antipodal(filled, camera, sampler, cem.seed_samples if cem else n, rng, mask, only,
                              floor=collision.table_offset)
     clock("sample")
