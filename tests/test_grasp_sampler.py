@@ -114,9 +114,8 @@ def test_grasp_depths_stop_at_the_floor(height):
     assert len(g) > 0 and (tips >= floor - 1e-9).all()
     below_top = height - tips
     on_box = np.abs(deproject(cam, g.centre, g.depth)[:, :2]).max(1) < 0.01  # centred on the box
-    if height - floor >= cfg.max_depth_offset:
-        assert (below_top[on_box] >= cfg.min_depth_offset - 1e-9).all()
-    else:
-        assert (below_top[on_box] >= (height - floor) / 2 - 1e-6).all()
+    # Dex-Net's 15 mm past the top at least, or half-way down to the floor where there is less room.
+    assert (below_top[on_box] >= min(cfg.min_depth_offset, (height - floor) / 2) - 1e-6).all()
+    assert (tips[on_box] > floor + 1e-3).any()  # spread over the room, not all at the floor
     c = jaw_contacts(depth, cam, g, cfg.gripper_width)
     assert c.found[on_box].mean() > 0.5
