@@ -37,10 +37,10 @@ def world(tmp_path_factory):
     ik.close()
 
 
-def _trial(world, centre, closing=(0.0, 1.0, 0.0), approach=DOWN, seed=0, objects=None):
+def _trial(world, centre, closing=(0.0, 1.0, 0.0), approach=DOWN, seed=0, objects=None, opening=None):
     objs, table_friction, urdf, sim, ik = world
     objs = objects or objs
-    grasp = Grasp(np.asarray(centre, float), np.asarray(closing, float), np.asarray(approach, float))
+    grasp = Grasp(np.asarray(centre, float), np.asarray(closing, float), np.asarray(approach, float), opening)
     contacts = grasp.centre + np.outer([-1, 1], grasp.closing) * 0.018
     return run_trial(objs, table_friction, urdf, sim, ik, grasp, nearest_object(objs, contacts), seed)
 
@@ -54,6 +54,15 @@ def test_grasp_through_the_centre_lifts_the_cylinder_nine_times_in_ten(world):
         assert r.target == r.held == "cylinder" and r.lift_height >= 0.08
         assert r.finger_contacts["r"] > 0 and r.finger_contacts["l"] > 0
         assert 0.03 < r.opening_after_close < 0.04  # closed on 36 mm of glass
+
+
+def test_the_jaws_open_to_the_grasps_opening(world):
+    # 36 mm of glass: jaws opened to 46 mm pass beside it and lift it; opened to 30 mm the fingers
+    # come down on its rim and nothing is lifted.
+    centre = [*CYLINDER, 0.05]
+    assert _trial(world, centre, opening=0.046).outcome == "lifted"
+    narrow = _trial(world, centre, opening=0.03)
+    assert narrow.outcome != "lifted" and narrow.opening_after_close is not None, (narrow.outcome, narrow.detail)
 
 
 def test_grasp_beside_the_object_misses(world):

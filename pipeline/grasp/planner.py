@@ -59,6 +59,13 @@ class CollisionConfig:
     """Every box of the gripper is grown by this much for the point test, metres: room for the
     robot's execution error (the execute stage's default is 1 mm per axis; with no margin and
     2 mm, 2 of the 10 best grasps on a singulated tape dispenser brought the palm down on it)."""
+    opening_margins: list[Annotated[float, Range(0, 0.1)]] = field(default_factory=lambda: [0.02, 0.015, 0.01])
+    """Narrower openings of the jaws for the approach, as metres each side of the grasp's contact
+    width, tried widest first where the fully open gripper collides; the widest that is
+    collision-free is the grasp's opening, which the execute stage opens to. Fully open, the YuMi's
+    50 mm put a finger that goes inside a 41 mm beaker a few millimetres from the far wall, so
+    that only exactly radial pinches of its rim were collision-free ([]: always fully open, as
+    Dex-Net checks)."""
     point_stride: Annotated[int, Range(1, 64)] = 2
     """Every n-th pixel of the depth image (each way) goes into the collision point cloud."""
     geometry: GripperGeometry = field(default_factory=GripperGeometry)
@@ -68,7 +75,8 @@ class CollisionConfig:
 @dataclass
 class PlannedGrasps:
     """n candidates in rank order. World: centre (n, 3), closing (n, 3), approach (n, 3),
-    width (n,) (contact distance), contacts p1, p2 (n, 3); image: the sampled ImageGrasps; scores:
+    width (n,) (contact distance), opening (n,) (the jaws' opening on the approach), contacts p1,
+    p2 (n, 3); image: the sampled ImageGrasps; scores:
     robust force closure (n,), Ferrari-Canny and gravity resistance (n,) (NaN outside the top k),
     collision flags; com (n, 3), the object's estimated centre of mass (NaN outside the top k)."""
 
@@ -79,6 +87,7 @@ class PlannedGrasps:
     closing: np.ndarray
     approach: np.ndarray
     width: np.ndarray
+    opening: np.ndarray
     p1: np.ndarray
     p2: np.ndarray
     com: np.ndarray
@@ -101,6 +110,7 @@ class PlannedGrasps:
                 "rank": k, "quality": float(self.robust_force_closure[k]), "collision_free": not bool(self.colliding[k]),
                 "centre": self.centre[k].tolist(), "closing_axis": self.closing[k].tolist(),
                 "approach": self.approach[k].tolist(), "width": float(self.width[k]),
+                "opening": float(self.opening[k]),
                 "contacts": [self.p1[k].tolist(), self.p2[k].tolist()], "centre_of_mass": None if np.isnan(self.com[k]).any() else self.com[k].tolist(),
                 "metrics": {"robust_force_closure": float(self.robust_force_closure[k]),
                             "robust_ferrari_canny": None if np.isnan(fc) else float(fc),
@@ -174,7 +184,7 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
         clock("cross_entropy")
     e = evaluate(image)
     c, rfc, coll = e.contacts, e.rfc, e.collision
-    centre, closing, approach, width = e.centre, e.closing, e.approach, e.width
+    centre, closing, approach, width, opening = e.centre, e.closing, e.approach, e.width, e.opening
     m = len(image)
     # Rank: collision-free first, then robust force closure.
     order = np.lexsort((-rfc, coll.colliding))
@@ -204,9 +214,19 @@ def plan_grasps(depth: np.ndarray, camera: Camera, n: int, rng: np.random.Genera
     clock("top_k_metrics")
     sel = (lambda a: a[order])
     return PlannedGrasps(image.take(order), points,
-                         sel(centre), sel(closing), sel(approach), sel(width), sel(c.p1), sel(c.p2), com,
+                         sel(centre), sel(closing), sel(approach), sel(width), sel(opening), sel(c.p1), sel(c.p2), com,
                          sel(c.found), sel(rfc), fc, gr, sel(coll.colliding), sel(coll.table_hit),
                          sel(coll.point_hits))
+
+
+def jaw_openings(width: np.ndarray, found: np.ndarray, gripper_width: float, margins) -> list[np.ndarray]:
+    """The openings to try for each grasp, widest first: fully open, then its contact width plus
+    each margin on both sides (at most fully open; fully open where no contacts were found)."""
+    full = np.full(len(width), gripper_width)
+    tries = [full]
+    for margin in sorted(margins, reverse=True):
+        tries.append(np.where(found, np.minimum(np.asarray(width) + 2.0 * margin, gripper_width), full))
+    return tries
 
 
 def rank_head(colliding: np.ndarray, gravity: np.ndarray, rfc: np.ndarray, fc: np.ndarray) -> np.ndarray:
@@ -237,6 +257,7 @@ class _Scored:
     closing: np.ndarray
     approach: np.ndarray
     width: np.ndarray
+    opening: np.ndarray
     rfc: np.ndarray
     collision: CollisionResult
 
@@ -276,10 +297,23 @@ class _Evaluator:
                                          sigma_rot=q.sigma_rotation, sigma_friction=q.sigma_friction)
             rfc = np.where(c.found, rfc, 0.0)
         self.clock("robust_force_closure")
-        # The jaws open fully on the way in: check the sweep at the gripper's largest opening.
-        coll = check_grasps(centre, closing, approach, np.full(m, self.sampler.gripper_width), self.points,
-                            self.collision.geometry, approach_distance=self.collision.approach_distance,
-                            table_offset=self.collision.table_offset, margin=self.collision.margin, max_hits=1,
-                            device=self.device)
+        coll, opening = None, None
+        for tried in jaw_openings(width, c.found, self.sampler.gripper_width, self.collision.opening_margins):
+            # Only the grasps still colliding are checked at the next, narrower opening.
+            todo = np.arange(m) if coll is None else np.flatnonzero(coll.colliding & (tried < opening))
+            if coll is not None and not len(todo):
+                break
+            r = check_grasps(centre[todo], closing[todo], approach[todo], tried[todo], self.points,
+                             self.collision.geometry, approach_distance=self.collision.approach_distance,
+                             table_offset=self.collision.table_offset, margin=self.collision.margin, max_hits=1,
+                             device=self.device)
+            if coll is None:
+                coll, opening = r, tried.copy()
+                continue
+            ok = todo[~r.colliding]
+            opening[ok] = tried[ok]
+            coll.colliding[ok] = False
+            coll.point_hits[ok] = 0
+            coll.table_hit[ok] = False
         self.clock("collision")
-        return _Scored(c, centre, closing, approach, width, rfc, coll)
+        return _Scored(c, centre, closing, approach, width, opening, rfc, coll)

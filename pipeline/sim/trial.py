@@ -3,7 +3,7 @@ measured against the scene's true geometry.
 
 The sequence: choose the arm (and which way round the jaws go) whose inverse kinematics reach
 the pre-grasp, the grasp and the lift pose; put that arm at the pre-grasp, 10 cm back along the
-approach, fingers open; approach in a straight line; close with 20 N per finger; lift 10 cm
+approach, fingers open to the grasp's opening; approach in a straight line; close with 20 N per finger; lift 10 cm
 straight up; hold 2 s. Outcomes:
 
   unreachable  no arm reaches every pose of the path within the IK tolerance;
@@ -87,6 +87,8 @@ class Grasp:
     """(3,) unit, the jaws close along it."""
     approach: np.ndarray
     """(3,) unit, the gripper moves along it."""
+    opening: float | None = None
+    """Distance between the finger pads on the approach, metres (None: fully open)."""
 
     def tool_pose(self) -> np.ndarray:
         """(4, 4): x the closing axis, z the approach, origin at the centre."""
@@ -133,7 +135,8 @@ def perturb(grasp: Grasp, rng: np.random.Generator, config: TrialConfig) -> Gras
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     rot = Rotation.from_rotvec(axis * np.radians(config.angle_noise_deg) * rng.normal()).as_matrix()
-    return Grasp(grasp.centre + rng.normal(0.0, config.position_noise, 3), rot @ grasp.closing, rot @ grasp.approach)
+    return Grasp(grasp.centre + rng.normal(0.0, config.position_noise, 3), rot @ grasp.closing, rot @ grasp.approach,
+                 grasp.opening)
 
 
 def _line(start: np.ndarray, end: np.ndarray, spacing: float) -> list[np.ndarray]:
@@ -257,6 +260,8 @@ def run_trial(objects: list[SceneObject], table_friction: float, urdf, sim: SimC
         _wait(world, robot, config.settle_seconds, recorder, log_every)
         start_height = [world.com_height(k) for k in range(len(objects))]
         robot.set_arm(arm, path.approach[0])
+        if executed.opening is not None:
+            robot.set_fingers(arm, float(np.clip(executed.opening / 2, 0.0, T.FINGER_TRAVEL)))
         world.pb.performCollisionDetection(physicsClientId=world.cid)
         allowed = robot.finger_links
         link_names = {v: k for k, v in world.link.items()}

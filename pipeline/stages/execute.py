@@ -116,8 +116,9 @@ def _trial(ctx, p: Params, objects, table_friction, urdf, ik, method: str, g: di
            viewer) -> dict:
     from pipeline.sim.trial import Grasp, nearest_object, run_trial
 
+    opening = g.get("opening")
     grasp = Grasp(np.asarray(g["centre"], np.float64), np.asarray(g["closing_axis"], np.float64),
-                  np.asarray(g["approach"], np.float64))
+                  np.asarray(g["approach"], np.float64), None if opening is None else float(opening))
     contacts = np.asarray(g.get("contacts") or [g["centre"]], np.float64)
     target = nearest_object(objects, contacts)
     seed = zlib.crc32(f"{ctx.seed}/{method}/{g.get('rank', 0)}/{repeat}".encode())
