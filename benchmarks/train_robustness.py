@@ -75,7 +75,8 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     # The train stage's defaults (a packed dataset is in metres), taken from its parameters.
     stage = StageParams()
     base = {"iterations": iterations, "target_samples": target, "max_rays": max(8192, target // 4), "seed": seed,
-            **{k: getattr(stage, k) for k in STAGE_KEYS}}
+            **{k: getattr(stage, k) for k in STAGE_KEYS},
+            "occupancy_rewarm": round(stage.occupancy_rewarm * iterations)}
     base.update({k: v for k, v in values.items() if k in known})
     tcfg = TrainConfig(**base)
     train = Views(d["train_images"].astype(np.float32) / 255, d["train_c2w"], d["train_intrinsics"])

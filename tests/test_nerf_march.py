@@ -297,3 +297,36 @@ def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
     for name in states[0]:
         assert np.array_equal(states[0][name], states[1][name]), name
 
+
+
+def test_a_rewarm_marches_every_cell_again_and_then_culls_anew():
+    """With occupancy_rewarm, every cell is occupied again for occupancy_warmup steps every
+    occupancy_rewarm steps (a culled cell gets no gradient, so a thin wall culled once could not
+    come back); between rewarms the grid culls as before."""
+    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+
+    rng = np.random.default_rng(2)
+    n = 3
+    c2w = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
+    c2w[:, :3, 3] = rng.uniform(-0.2, 0.2, (n, 3))
+    c2w[:, 2, 3] += 3.0
+    intr = np.tile(np.float32([16.0, 16.0, 8.0, 6.0]), (n, 1))
+    images = rng.uniform(size=(n, 12, 16, 3)).astype(np.float32)
+    box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
+    occupied = {}
+    for rewarm in (0, 10):
+        cfg = TrainConfig(iterations=22, target_samples=4096, max_rays=256, step_size=0.02, occupancy_cell=0.1,
+                          occupancy_every=2, occupancy_warmup=4, occupancy_rewarm=rewarm)
+        t = Trainer(field, cfg, Views(images, c2w, intr), box)
+        occupied[rewarm] = []
+        for _ in range(22):
+            t.step(want_loss=False)
+            occupied[rewarm].append(float(t.occupancy.to_numpy().mean()))
+    never, again = np.array(occupied[0]), np.array(occupied[10])
+    assert (never[:3] == 1).all() and (never[4:] < 1).all()  # culled from step 4 on, for good
+    assert (again[:3] == 1).all() and (again[4:9] < 1).all()
+    assert (again[9:13] == 1).all()  # steps 10-13: every cell marched again
+    assert (again[13:] < 1).all()  # and culled anew from step 14; none starts at 20, 2 x 4 steps
+    # before the end, so that the last bitfield is a culled one (the depth renderer marches it)

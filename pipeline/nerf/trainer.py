@@ -48,6 +48,11 @@ class TrainConfig:
     """Chance of each empty cell being sampled in a refresh after warm-up (every occupied cell is)."""
     occupancy_threshold: float = 5.0
     """A cell is occupied when its density exceeds this (per world unit); keep it below m."""
+    occupancy_rewarm: int = 0
+    """Every this many steps, every cell is marched again for `occupancy_warmup` steps, as at the
+    start, so that a thin wall whose density once fell under the threshold (a culled cell gets no
+    gradient) can grow back where the images want it (0: culled for good). No rewarm starts
+    closer to the end than twice occupancy_warmup."""
     env_height: int = 16
     env_width: int = 32
     t_stop: float = 1e-4
@@ -151,6 +156,7 @@ class Trainer:
         self.occupancy.fill(1)
         self.cell_list = ti.ndarray(ti.i32, shape=(self.capacity,))
         self._occupancy_updates = 0
+        self._rewarming = False
         self.occupied_fraction = 1.0
         self.max_per_ray = int(math.ceil(np.linalg.norm(self.box[1] - self.box[0]) / cfg.step_size)) + 1
         self.n_rays = min(cfg.max_rays, 1024)
@@ -294,7 +300,11 @@ class Trainer:
                 adam.adam_step(self.params[name], self.grads[name], m, v, lr, 0.9, 0.99, 1e-15, it, 0.0,
                                name == "table", self.field.table_rows if name == "table" else None)
         if it % cfg.occupancy_every == 0:
-            self.update_occupancy(warm=it < cfg.occupancy_warmup)
+            warm = it < cfg.occupancy_warmup or self._in_rewarm(it)
+            if warm and it >= cfg.occupancy_warmup and not self._rewarming:
+                self.occupancy.fill(1)
+            self._rewarming = warm and it >= cfg.occupancy_warmup
+            self.update_occupancy(warm=warm)
         # Keep about target_samples samples per step.
         if n_samples > 0:
             scale = cfg.target_samples / n_samples
@@ -334,6 +344,21 @@ class Trainer:
                                    self.cfg.step_size, self.jitter, self.sample_total, self.starts, self.counts,
                                    self.segment_offsets, self.points, self.sdirs, self.delta, self.ts, n_rays,
                                    self.max_per_ray, self.capacity)
+
+    @property
+    def rewarming(self) -> bool:
+        """Whether the occupancy grid is being rewarmed (every cell marched, none culled)."""
+        return self._rewarming
+
+    def _in_rewarm(self, it: int) -> bool:
+        """Whether step `it` lies in a rewarm: the occupancy_warmup steps from each multiple of
+        occupancy_rewarm, unless the grid would not have as many steps again to cull before the
+        end (the depth renderer marches every cell the last bitfield holds)."""
+        cfg = self.cfg
+        if cfg.occupancy_rewarm <= 0:
+            return False
+        start = it - it % cfg.occupancy_rewarm
+        return start > 0 and it - start < cfg.occupancy_warmup and start + 2 * cfg.occupancy_warmup <= cfg.iterations
 
     def update_occupancy(self, warm: bool = False) -> None:
         """Refresh the density estimates from the field and the bitfield: while `warm`, every

@@ -59,6 +59,13 @@ class Params:
     threshold m (15 per metre), or glass is skipped as empty."""
     occupancy_warmup: Annotated[int, Range(0, 10_000_000)] = 64
     """Steps before empty space is skipped."""
+    occupancy_rewarm: Fraction = 0.5
+    """Every this fraction of the training, every cell of the occupancy grid is marched again for
+    `occupancy_warmup` steps, as at the start (0: a culled cell stays culled). A culled cell gets
+    no gradient, and the distortion loss, ramped in over the first half, thins a clear wall below
+    the occupancy threshold on its way: a singulated beaker's and tumbler's walls read see-through
+    on 38-39 % of their glass and no grasp held. Rewarmed once, at the end of the ramp, under 1 %
+    (benchmarks/RESULTS.md, "Walls culled for good")."""
     checkpoints: list[Steps] = field(default_factory=list)
     """Iterations at which to save checkpoints/model_NNNNN.npz as well."""
     preview_every: NonNegativeInt = 100
@@ -188,7 +195,8 @@ def run(ctx, p: Params) -> None:
     tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
                        max_rays=max(8192, sizes["target_samples"] // 4), lr=p.lr, step_size=p.step_size,
                        occupancy_cell=p.occupancy_cell, occupancy_threshold=p.occupancy_threshold,
-                       occupancy_warmup=p.occupancy_warmup, distortion=p.distortion,
+                       occupancy_warmup=p.occupancy_warmup,
+                       occupancy_rewarm=round(p.occupancy_rewarm * p.iterations), distortion=p.distortion,
                        distortion_cap=p.distortion_cap / metres_per_unit, distortion_ramp=p.distortion_ramp,
                        view_ramp=p.view_ramp,
                        near_plane=p.near_plane, opaque_floor=p.opaque_floor,
@@ -233,7 +241,9 @@ def run(ctx, p: Params) -> None:
                 ctx.log.points("occupancy", trainer.occupied_cells(), colors=[90, 160, 255],
                                radii=0.4 * tcfg.occupancy_cell)
             bar.advance()
-            if convergence is not None and it % p.early_stop_every == 0 and it < p.iterations:
+            # Not while the occupancy grid is rewarmed: its bitfield holds every cell then.
+            if convergence is not None and it % p.early_stop_every == 0 and it < p.iterations and \
+                    not trainer.rewarming:
                 change = convergence.check(_model(trainer, fcfg, tcfg, it, metres_per_unit))
                 if change is not None:
                     checks.append([it, change])
