@@ -271,26 +271,32 @@ def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch, whole):
     assert np.allclose(gpu[:, 0], cpu[:, 0], rtol=1e-3)
 
 
-def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
-    """Two trainings of one seed give the same field bit for bit: on a CPU the steps that add
-    many rays into one place (the environment's gradient, the grid's mean density) go in order."""
-    from pipeline.nerf.field import FieldConfig
-    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+def _three_random_views(rng, w, h):
+    """Three cameras 3 units back looking down -z at the box [-1, 1]^3, with noise images."""
+    from pipeline.nerf.trainer import Views
 
-    rng = np.random.default_rng(6)
     n = 3
     c2w = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
     c2w[:, :3, 3] = rng.uniform(-0.2, 0.2, (n, 3))
     c2w[:, 2, 3] += 3.0
-    intr = np.tile(np.float32([16.0, 16.0, 16.0, 12.0]), (n, 1))
-    images = rng.uniform(size=(n, 24, 32, 3)).astype(np.float32)
-    box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    intr = np.tile(np.float32([16.0, 16.0, w / 2, h / 2]), (n, 1))
+    images = rng.uniform(size=(n, h, w, 3)).astype(np.float32)
+    return Views(images, c2w, intr), np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+
+
+def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
+    """Two trainings of one seed give the same field bit for bit: on a CPU the steps that add
+    many rays into one place (the environment's gradient, the grid's mean density) go in order."""
+    from pipeline.nerf.field import FieldConfig
+    from pipeline.nerf.trainer import TrainConfig, Trainer
+
+    views, box = _three_random_views(np.random.default_rng(6), 32, 24)
     cfg = TrainConfig(target_samples=8192, max_rays=2048, step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
                       occupancy_warmup=4)
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
     states = []
     for _ in range(2):
-        t = Trainer(field, cfg, Views(images, c2w, intr), box)
+        t = Trainer(field, cfg, views, box)
         for _ in range(12):
             t.step(want_loss=False)
         states.append({**t.field.state(), "env": t.params["env"].to_numpy(), "grid": t.density_grid.to_numpy()})
@@ -298,28 +304,20 @@ def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
         assert np.array_equal(states[0][name], states[1][name]), name
 
 
-
 def test_a_rewarm_marches_every_cell_again_and_then_culls_anew():
     """With occupancy_rewarm, every cell is occupied again for occupancy_warmup steps every
     occupancy_rewarm steps (a culled cell gets no gradient, so a thin wall culled once could not
     come back); between rewarms the grid culls as before."""
     from pipeline.nerf.field import FieldConfig
-    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+    from pipeline.nerf.trainer import TrainConfig, Trainer
 
-    rng = np.random.default_rng(2)
-    n = 3
-    c2w = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
-    c2w[:, :3, 3] = rng.uniform(-0.2, 0.2, (n, 3))
-    c2w[:, 2, 3] += 3.0
-    intr = np.tile(np.float32([16.0, 16.0, 8.0, 6.0]), (n, 1))
-    images = rng.uniform(size=(n, 12, 16, 3)).astype(np.float32)
-    box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    views, box = _three_random_views(np.random.default_rng(2), 16, 12)
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
     occupied = {}
     for rewarm in (0, 10):
         cfg = TrainConfig(iterations=22, target_samples=4096, max_rays=256, step_size=0.02, occupancy_cell=0.1,
                           occupancy_every=2, occupancy_warmup=4, occupancy_rewarm=rewarm)
-        t = Trainer(field, cfg, Views(images, c2w, intr), box)
+        t = Trainer(field, cfg, views, box)
         occupied[rewarm] = []
         for _ in range(22):
             t.step(want_loss=False)
