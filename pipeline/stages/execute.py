@@ -201,8 +201,8 @@ class _Viewer:
         log = self.log
         log.set_time("trial", n)
         log.set_time("sim_time", self.offset)
-        boxes, halves = gripper_boxes(grasp.centre[None], grasp.closing[None], grasp.approach[None],
-                                      2 * T.FINGER_TRAVEL)  # open fully, as on the approach
+        opening = 2 * T.FINGER_TRAVEL if grasp.opening is None else grasp.opening  # as on the approach
+        boxes, halves = gripper_boxes(grasp.centre[None], grasp.closing[None], grasp.approach[None], opening)
         rot = matrix_to_quat(grasp.tool_pose()[:3, :3])
         log.boxes("world/planned_grasp", boxes.reshape(-1, 3), halves, np.tile(rot, (3, 1)),
                   np.tile([[90, 220, 90, 110]], (3, 1)))
