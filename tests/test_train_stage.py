@@ -190,10 +190,23 @@ def test_the_train_stage_itself_refuses_images_that_do_not_match_their_cameras(t
         _load_views(tmp_path / "transforms_train.json")
 
 
+def test_early_stop_makes_no_check_while_the_occupancy_grid_is_rewarmed(project):
+    # 300 steps, rewarms of 32 steps from 60, 120, 180 and 240 (the default fifth): the check at
+    # 80 falls in one (its bitfield holds every cell) and is not made.
+    project.stages(STAGES.replace("checkpoints = [50]", "checkpoints = [50]\nearly_stop_every = 40\nearly_stop_change = 1.0"))
+    code, _, err = project.cli("run")
+    assert code == 0, err
+    metrics = json.loads((project.root / "outputs" / "t" / "train" / "metrics.json").read_text())
+    assert [c[0] for c in metrics["early_stop"]["checks"]] == [120, 160]
+    assert metrics["early_stop"]["stopped_at"] == 160
+
+
 def test_early_stop_ends_training_once_the_overhead_depth_has_settled(project):
     # A change share of 1 counts every check as settled: the first check has nothing to compare
-    # with, the next two settle, so training stops at the third check.
-    project.stages(STAGES.replace("checkpoints = [50]", "checkpoints = [50]\nearly_stop_every = 40\nearly_stop_change = 1.0"))
+    # with, the next two settle, so training stops at the third check. No rewarm of the occupancy
+    # grid (no check is made during one, and at 300 steps they would cover half the training).
+    project.stages(STAGES.replace("checkpoints = [50]", "checkpoints = [50]\nearly_stop_every = 40\nearly_stop_change = 1.0"
+                                  "\noccupancy_rewarm = 0"))
     code, _, err = project.cli("run")
     assert code == 0, err
     art = project.root / "outputs" / "t" / "train"

@@ -59,13 +59,14 @@ class Params:
     threshold m (15 per metre), or glass is skipped as empty."""
     occupancy_warmup: Annotated[int, Range(0, 10_000_000)] = 64
     """Steps before empty space is skipped."""
-    occupancy_rewarm: Fraction = 0.5
+    occupancy_rewarm: Fraction = 0.2
     """Every this fraction of the training, every cell of the occupancy grid is marched again for
     `occupancy_warmup` steps, as at the start (0: a culled cell stays culled). A culled cell gets
-    no gradient, and the distortion loss, ramped in over the first half, thins a clear wall below
-    the occupancy threshold on its way: a singulated beaker's and tumbler's walls read see-through
-    on 38-39 % of their glass and no grasp held. Rewarmed once, at the end of the ramp, under 1 %
-    (benchmarks/RESULTS.md, "Walls culled for good")."""
+    no gradient, and the distortion loss thins a clear wall below the occupancy threshold on its
+    way: a singulated beaker's and tumbler's walls read see-through on 38-39 % of their glass and
+    no grasp held. Rewarmed every fifth of the training, under 1 %, and the beaker lifts 10/10;
+    once, half-way, the beaker's wall stayed out (benchmarks/RESULTS.md, "Walls culled for
+    good")."""
     checkpoints: list[Steps] = field(default_factory=list)
     """Iterations at which to save checkpoints/model_NNNNN.npz as well."""
     preview_every: NonNegativeInt = 100
