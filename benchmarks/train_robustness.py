@@ -36,8 +36,8 @@ from depth_render import num  # noqa: E402
 from pack_dataset import load  # noqa: E402
 
 FIELD_KEYS = ("levels", "log2_table", "max_resolution", "hidden", "cubic")
-STAGE_KEYS = ("lr", "step_size", "occupancy_cell", "occupancy_threshold", "occupancy_warmup", "distortion",
-              "distortion_cap", "distortion_ramp", "view_ramp", "near_plane", "opaque_floor")
+STAGE_KEYS = ("lr", "step_size", "occupancy_cell", "occupancy_threshold", "occupancy_warmup", "occupancy_rewarm",
+              "distortion", "distortion_cap", "distortion_ramp", "view_ramp", "near_plane", "opaque_floor")
 """TrainConfig's keys that the train stage sets from parameters of its own."""
 
 
@@ -75,8 +75,7 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     # The train stage's defaults (a packed dataset is in metres), taken from its parameters.
     stage = StageParams()
     base = {"iterations": iterations, "target_samples": target, "max_rays": max(8192, target // 4), "seed": seed,
-            **{k: getattr(stage, k) for k in STAGE_KEYS},
-            "occupancy_rewarm": round(stage.occupancy_rewarm * iterations)}
+            **{k: getattr(stage, k) for k in STAGE_KEYS}}
     base.update({k: v for k, v in values.items() if k in known})
     tcfg = TrainConfig(**base)
     train = Views(d["train_images"].astype(np.float32) / 255, d["train_c2w"], d["train_intrinsics"])

@@ -305,9 +305,9 @@ def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
 
 
 def test_a_rewarm_marches_every_cell_again_and_then_culls_anew():
-    """With occupancy_rewarm, every cell is occupied again for occupancy_warmup steps every
-    occupancy_rewarm steps (a culled cell gets no gradient, so a thin wall culled once could not
-    come back); between rewarms the grid culls as before."""
+    """With occupancy_rewarm, every cell is occupied again for occupancy_warmup steps every that
+    fraction of the training (a culled cell gets no gradient, so a thin wall culled once could
+    not come back); between rewarms the grid culls as before."""
     from pipeline.nerf.field import FieldConfig
     from pipeline.nerf.trainer import TrainConfig, Trainer
 
@@ -316,7 +316,7 @@ def test_a_rewarm_marches_every_cell_again_and_then_culls_anew():
     occupied = {}
     for rewarm in (0, 10):
         cfg = TrainConfig(iterations=22, target_samples=4096, max_rays=256, step_size=0.02, occupancy_cell=0.1,
-                          occupancy_every=2, occupancy_warmup=4, occupancy_rewarm=rewarm)
+                          occupancy_every=2, occupancy_warmup=4, occupancy_rewarm=rewarm / 22)  # every 10 steps
         t = Trainer(field, cfg, views, box)
         occupied[rewarm] = []
         for _ in range(22):

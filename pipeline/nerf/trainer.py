@@ -48,11 +48,11 @@ class TrainConfig:
     """Chance of each empty cell being sampled in a refresh after warm-up (every occupied cell is)."""
     occupancy_threshold: float = 5.0
     """A cell is occupied when its density exceeds this (per world unit); keep it below m."""
-    occupancy_rewarm: int = 0
-    """Every this many steps, every cell is marched again for `occupancy_warmup` steps, as at the
-    start, so that a thin wall whose density once fell under the threshold (a culled cell gets no
-    gradient) can grow back where the images want it (0: culled for good). No rewarm starts
-    closer to the end than twice occupancy_warmup."""
+    occupancy_rewarm: float = 0.0
+    """Every this fraction of the training, every cell is marched again for `occupancy_warmup`
+    steps, as at the start, so that a thin wall whose density once fell under the threshold (a
+    culled cell gets no gradient) can grow back where the images want it (0: culled for good).
+    No rewarm starts closer to the end than twice occupancy_warmup."""
     env_height: int = 16
     env_width: int = 32
     t_stop: float = 1e-4
@@ -157,6 +157,8 @@ class Trainer:
         self.cell_list = ti.ndarray(ti.i32, shape=(self.capacity,))
         self._occupancy_updates = 0
         self._rewarming = False
+        self._rewarm_every = round(cfg.occupancy_rewarm * cfg.iterations)
+        """Steps between rewarms of the occupancy grid (0: none)."""
         self.occupied_fraction = 1.0
         self.max_per_ray = int(math.ceil(np.linalg.norm(self.box[1] - self.box[0]) / cfg.step_size)) + 1
         self.n_rays = min(cfg.max_rays, 1024)
@@ -352,12 +354,12 @@ class Trainer:
 
     def _in_rewarm(self, it: int) -> bool:
         """Whether step `it` lies in a rewarm: the occupancy_warmup steps from each multiple of
-        occupancy_rewarm, unless the grid would not have as many steps again to cull before the
+        the rewarm interval, unless the grid would not have as many steps again to cull before the
         end (the depth renderer marches every cell the last bitfield holds)."""
         cfg = self.cfg
-        if cfg.occupancy_rewarm <= 0:
+        if self._rewarm_every <= 0:
             return False
-        start = it - it % cfg.occupancy_rewarm
+        start = it - it % self._rewarm_every
         return start > 0 and it - start < cfg.occupancy_warmup and start + 2 * cfg.occupancy_warmup <= cfg.iterations
 
     def update_occupancy(self, warm: bool = False) -> None:
