@@ -1,26 +1,37 @@
 """Camera refinement in training against known pose errors: every training view of a packed
 dataset (benchmarks/pack_dataset.py) turned about its centre by up to DEG degrees and moved by up
-to CM centimetres (uniform, random axes), then trained with the train stage's defaults, with or
-without `refine_poses`. Prints the pose errors every 500 steps (as trained, and after the rigid
-motion that best maps the cameras onto the truth) and the held-out PSNR on the true test poses.
-Needs numpy, scipy and taichi.
+to CM centimetres (uniform, random axes), its focal lengths guessed FOCAL off (a fraction), then
+trained with the train stage's defaults, with or without `refine_poses`. Prints the pose errors
+every 500 steps (as trained, and after the rigid motion that best maps the cameras onto the
+truth), then the held-out PSNR on the true test poses and after test-time alignment (BARF's
+protocol: each test pose fitted to its image with the field frozen), and a last line of JSON.
+Needs numpy and taichi only, so that it runs on the GPU machine too.
 
-    python benchmarks/pose_refinement.py .gpudata/default.npz.xz --deg 1 --cm 1 [--refine 0]
+    python benchmarks/pose_refinement.py .gpudata/default.npz.xz --deg 1 --cm 1 [--refine 0] [--arch cuda]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pack_dataset import load  # noqa: E402
+
+
+def rotation(axis_angle: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotation matrices of (n, 3) axis-angle vectors (Rodrigues)."""
+    theta = np.linalg.norm(axis_angle, axis=1)[:, None, None]
+    k = np.zeros((len(axis_angle), 3, 3))
+    x, y, z = (axis_angle / np.maximum(theta[:, :, 0], 1e-12)).T
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 0], k[:, 1, 2], k[:, 2, 0], k[:, 2, 1] = -z, y, z, -x, -y, x
+    return np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * (k @ k)
 
 
 def perturbed(true: np.ndarray, deg: float, cm: float, seed: int) -> np.ndarray:
@@ -32,7 +43,7 @@ def perturbed(true: np.ndarray, deg: float, cm: float, seed: int) -> np.ndarray:
     shift = rng.normal(size=(n, 3))
     shift *= rng.uniform(0, cm / 100, (n, 1)) / np.linalg.norm(shift, axis=1, keepdims=True)
     out = true.copy()
-    out[:, :3, :3] = Rotation.from_rotvec(axes * np.radians(rng.uniform(0, deg, (n, 1)))).as_matrix() @ true[:, :3, :3]
+    out[:, :3, :3] = rotation(axes * np.radians(rng.uniform(0, deg, (n, 1)))) @ true[:, :3, :3]
     out[:, :3, 3] += shift
     return out
 
@@ -48,11 +59,22 @@ def aligned(c2w: np.ndarray, true: np.ndarray) -> np.ndarray:
     return out
 
 
-def errors(c2w: np.ndarray, true: np.ndarray) -> str:
-    rot = np.degrees(Rotation.from_matrix(c2w[:, :3, :3] @ np.transpose(true[:, :3, :3], (0, 2, 1))).magnitude())
-    mm = 1000 * np.linalg.norm(c2w[:, :3, 3] - true[:, :3, 3], axis=1)
-    return (f"rotation median {np.median(rot):.3f}, max {rot.max():.3f} deg; "
-            f"translation median {np.median(mm):.2f}, max {mm.max():.2f} mm")
+def pose_errors(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per view: degrees between the rotations, millimetres between the centres."""
+    rel = c2w[:, :3, :3] @ np.transpose(true[:, :3, :3], (0, 2, 1))
+    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)
+    return np.degrees(np.arccos(cos)), 1000 * np.linalg.norm(c2w[:, :3, 3] - true[:, :3, 3], axis=1)
+
+
+def summary(c2w: np.ndarray, true: np.ndarray) -> dict:
+    rot, mm = pose_errors(c2w, true)
+    return {"rot_median": float(np.median(rot)), "rot_max": float(rot.max()), "mm_median": float(np.median(mm)),
+            "mm_max": float(mm.max())}
+
+
+def shown(s: dict) -> str:
+    return (f"rotation median {s['rot_median']:.3f}, max {s['rot_max']:.3f} deg; "
+            f"translation median {s['mm_median']:.2f}, max {s['mm_max']:.2f} mm")
 
 
 def main() -> None:
@@ -60,14 +82,20 @@ def main() -> None:
     ap.add_argument("pack")
     ap.add_argument("--deg", type=float, default=1.0)
     ap.add_argument("--cm", type=float, default=1.0)
+    ap.add_argument("--focal", type=float, default=0.0, help="focal-length guess off by this fraction")
     ap.add_argument("--iterations", type=int, default=5000)
     ap.add_argument("--refine", type=int, default=1)
-    ap.add_argument("--pose-lr", type=float, help="default: the train stage's pose_lr")
+    ap.add_argument("--pose-lr", type=float, help="default: the train stage's")
+    ap.add_argument("--pivot", type=float, help="default: the train stage's pose_pivot")
+    ap.add_argument("--level-ramp", type=float, default=0.0)
+    ap.add_argument("--pose-delay", type=float, help="default: the train stage's pose_delay")
+    ap.add_argument("--align-steps", type=int, help="default: the train stage's align_test_steps")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--arch", default="cpu")
     args = ap.parse_args()
     import taichi as ti
 
-    ti.init(arch=ti.cpu, offline_cache=True, log_level=ti.ERROR, random_seed=0)
+    ti.init(arch=getattr(ti, args.arch), offline_cache=True, log_level=ti.ERROR, random_seed=0)
     from pipeline.nerf.evaluation import psnr
     from pipeline.nerf.field import FieldConfig, box_aspect
     from pipeline.nerf.trainer import TrainConfig, Trainer, Views
@@ -76,27 +104,60 @@ def main() -> None:
     d = load(args.pack)
     true = d["train_c2w"].astype(np.float64)
     start = perturbed(true, args.deg, args.cm, args.seed)
-    print("perturbed:", errors(start, true), flush=True)
+    print("perturbed:", shown(summary(start, true)), flush=True)
     st = Params()
     field = FieldConfig(8, 2, 16, 16, 1024, 32, box_aspect(d["aabb"]))
     cfg = TrainConfig(iterations=args.iterations, target_samples=16384, max_rays=8192, seed=args.seed,
                       occupancy_warmup=st.occupancy_warmup, occupancy_rewarm=st.occupancy_rewarm,
                       distortion=st.distortion, distortion_cap=st.distortion_cap, distortion_ramp=st.distortion_ramp,
                       near_plane=st.near_plane, opaque_floor=st.opaque_floor, refine_poses=bool(args.refine),
-                      pose_lr=args.pose_lr or st.pose_lr)
-    views = Views(d["train_images"].astype(np.float32) / 255, start.astype(np.float32), d["train_intrinsics"])
+                      pose_lr=args.pose_lr or st.pose_lr, level_ramp=args.level_ramp,
+                      pose_pivot=st.pose_pivot if args.pivot is None else args.pivot,
+                      pose_delay=st.pose_delay if args.pose_delay is None else args.pose_delay,
+                      refine_focal=bool(args.refine) and args.focal != 0)
+    intrinsics = d["train_intrinsics"].astype(np.float64).copy()
+    intrinsics[:, :2] *= 1 + args.focal
+    views = Views(d["train_images"].astype(np.float32) / 255, start.astype(np.float32), intrinsics.astype(np.float32))
     trainer = Trainer(field, cfg, views, d["aabb"])
     t0 = time.perf_counter()
     for it in range(1, args.iterations + 1):
         trainer.step(want_loss=False)
         if args.refine and it % 500 == 0:
             c2w = trainer.refined_c2w()
-            print(f"{it}: {errors(c2w, true)} | aligned: {errors(aligned(c2w, true), true)}; "
+            focal = f"; focal {100 * (trainer.poses.focal_scale() * (1 + args.focal) - 1):+.2f} %" if args.focal else ""
+            print(f"{it}: {shown(summary(c2w, true))} | aligned: {shown(summary(aligned(c2w, true), true))}{focal}; "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
+    seconds = time.perf_counter() - t0
     test = d["test_images"].astype(np.float32) / 255
-    scores = [psnr(trainer.render_view(d["test_c2w"][k], d["test_intrinsics"][k], test.shape[2], test.shape[1])[0],
-                   test[k]) for k in range(len(test))]
-    print(f"held-out PSNR on the true test poses: {np.mean(scores):.2f} dB", [round(float(s), 2) for s in scores])
+    test_c2w = d["test_c2w"].astype(np.float64)
+    test_intr = d["test_intrinsics"].astype(np.float64)
+
+    def scores(c2w, intr):
+        return [psnr(trainer.render_view(c2w[k], intr[k], test.shape[2], test.shape[1])[0], test[k])
+                for k in range(len(test))]
+
+    given = scores(test_c2w, test_intr)
+    result = {"pack": args.pack, "seed": args.seed, "deg": args.deg, "cm": args.cm, "focal": args.focal,
+              "refine": args.refine, "pose_lr": cfg.pose_lr, "pivot": cfg.pose_pivot, "pose_delay": cfg.pose_delay,
+              "level_ramp": args.level_ramp,
+              "iterations": args.iterations, "train_seconds": seconds, "start": summary(start, true),
+              "psnr_true_test_poses": float(np.mean(given))}
+    print(f"held-out PSNR on the true test poses: {np.mean(given):.2f} dB", flush=True)
+    if args.refine:
+        c2w = trainer.refined_c2w()
+        result.update(refined=summary(c2w, true), refined_aligned=summary(aligned(c2w, true), true))
+        if args.focal:
+            result["focal_error_percent"] = 100 * (trainer.poses.focal_scale() * (1 + args.focal) - 1)
+        steps = st.align_test_steps if args.align_steps is None else args.align_steps
+        guessed = test_intr.copy()
+        guessed[:, :2] *= 1 + args.focal  # the test views' focal lengths guessed as the training views'
+        fitted, fitted_intr = trainer.align_views(Views(test, test_c2w.astype(np.float32), guessed.astype(np.float32)),
+                                                  steps)
+        after = scores(fitted, fitted_intr)
+        result.update(psnr_aligned_test_poses=float(np.mean(after)), test_alignment=summary(fitted, test_c2w))
+        print(f"held-out PSNR after test-time alignment ({steps} steps): {np.mean(after):.2f} dB; "
+              f"aligned test poses against the truth: {shown(summary(fitted, test_c2w))}", flush=True)
+    print(json.dumps(result))
 
 
 if __name__ == "__main__":

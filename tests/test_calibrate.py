@@ -113,8 +113,9 @@ def test_bad_views_are_excluded_and_listed(project, scene):
     (photos / "0006.png").write_bytes(b"not a png")
     cv2.imwrite(str(photos / "0007.png"), np.full((480, 640, 3), 128, np.uint8))  # no markers
     cv2.imwrite(str(photos / "0008.png"), cv2.resize(cv2.imread(str(scene / "images" / "0001.png")), (320, 240)))
-    code, err, art = _calibrate(project, scene, images=str(photos), fx=scene_fx(scene))
+    code, err, art = _calibrate(project, scene, images=str(photos), fx=scene_fx(scene), min_views=4)
     assert code == 0, err
+    assert "views not registered, the rest go on" in err and "0006.png (unreadable image)" in err
     report = {os.path.basename(v["file"]): v for v in json.loads((art / "report.json").read_text())["views"]}
     assert report["0006.png"]["reason"] == "unreadable image"
     assert "0 board marker(s) found, min_markers = 2" in report["0007.png"]["reason"]

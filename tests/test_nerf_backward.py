@@ -584,47 +584,67 @@ def test_rays_leaving_through_the_box_floor_see_black():
     np.testing.assert_array_equal(values.to_numpy()[:, 0], [0, 0, 1, 1, 1, 1])
 
 
-def test_camera_twist_backward():
-    """The gradient with respect to each view's rigid correction, from the gradients at its rays'
-    samples and view directions, against finite differences of the correction itself."""
+def test_camera_twist_and_focal_backward():
+    """The gradient with respect to each view's rigid correction and to the focal correction
+    all views share, from the gradients at the rays' samples and view directions, against finite
+    differences of the corrections themselves."""
     from scipy.spatial.transform import Rotation
 
     from kernels.nerf import pose_gradient
 
     rng = np.random.default_rng(11)
     n_rays, views = 5, 2
-    origins = rng.normal(size=(n_rays, 3))
-    dirs = rng.normal(size=(n_rays, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    c2w = np.tile(np.eye(4), (views, 1, 1))
+    c2w[:, :3, :3] = Rotation.random(views, random_state=3).as_matrix()
+    c2w[:, :3, 3] = rng.normal(size=(views, 3))
+    ray_view = np.array([0, 1, 1, 0, 1], np.int32)
+    plane = rng.uniform(-0.6, 0.6, (n_rays, 2))  # (u - cx) / f and -(v - cy) / f of each ray's pixel
     counts = np.array([3, 0, 4, 2, 3], np.int32)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
     n = int(counts.sum())
     ray_of = np.repeat(np.arange(n_rays), counts)
     ts = rng.uniform(0.1, 1.0, n)
-    ray_view = np.array([0, 1, 1, 0, 1], np.int32)
     box_min, extent = np.array([-0.5, -0.4, -0.1]), np.array([1.0, 0.8, 0.3])
     a, b = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
-
     near = 0.3
-    centres = origins - near * dirs  # the origins lie `near` along each ray from its camera
+    pivot = np.array([0.0, 0.7])  # one camera turning about its centre, one about a point in front
 
-    def loss(xi):
-        xi = xi.reshape(views, 6)
-        rot = Rotation.from_rotvec(xi[:, :3]).as_matrix()[ray_view[ray_of]]
-        d = np.einsum("nij,nj->ni", rot, dirs[ray_of])
-        o = centres[ray_of] + xi[ray_view[ray_of], 3:] + near * d
+    def directions(rho):
+        w = np.concatenate([plane * np.exp(-rho), -np.ones((n_rays, 1))], axis=1)
+        d = np.einsum("nij,nj->ni", c2w[ray_view, :3, :3], w)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def loss(x):
+        xi, rho = x[:-1].reshape(views, 6), x[-1]
+        turn = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+        z = c2w[:, :3, 2]
+        centres = c2w[:, :3, 3] + pivot[:, None] * (np.einsum("vij,vj->vi", turn, z) - z) + xi[:, 3:]
+        d = np.einsum("nij,nj->ni", turn[ray_view[ray_of]], directions(rho)[ray_of])
+        o = centres[ray_view[ray_of]] + near * d
         unit = (o + ts[:, None] * d - box_min) / extent
         return float((a * unit).sum() + (b * d).sum())
 
-    grad = zeros((views, 6))
-    pose_gradient.twist_backward(nd(dirs), nd(ts), nd(starts), nd(counts), nd(a), nd(b),
-                                 ti.math.vec3(*(1.0 / extent)), near, nd(ray_view), grad, n_rays)
-    assert rel_error(grad.to_numpy().ravel(), finite_difference(loss, np.zeros(views * 6))) < TOL
+    grad, grad_focal = zeros((views, 6)), zeros((1,))
+    pose_gradient.twist_backward(nd(directions(0.0)), nd(ts), nd(starts), nd(counts), nd(a), nd(b),
+                                 ti.math.vec3(*(1.0 / extent)), near, nd(ray_view), nd(c2w), nd(pivot), grad, grad_focal,
+                                 n_rays)
+    want = finite_difference(loss, np.zeros(views * 6 + 1))
+    assert rel_error(grad.to_numpy().ravel(), want[:-1]) < TOL
+    assert rel_error(grad_focal.to_numpy(), want[-1:]) < TOL
+
+
+def test_focal_correction_scales_the_focal_lengths():
+    from kernels.nerf import pose_gradient
+
+    intr = np.array([[300.0, 310.0, 160.0, 120.0], [200.0, 200.0, 32.0, 24.0]])
+    out = zeros((2, 4))
+    pose_gradient.apply_focal(nd(intr), nd(np.array([0.1])), out)
+    np.testing.assert_allclose(out.to_numpy(), intr * [np.exp(0.1), np.exp(0.1), 1, 1], rtol=1e-12)
 
 
 def test_a_twist_moves_the_pose_as_its_gradient_assumes():
-    """apply_twists turns each camera about its centre and moves the centre (exp(omega) R,
-    c + v): the correction twist_backward differentiates."""
+    """apply_twists turns each camera about its pivot and moves it (exp(omega) R,
+    c + pivot (exp(omega) - I) z + v): the correction twist_backward differentiates."""
     from scipy.spatial.transform import Rotation
 
     from kernels.nerf import pose_gradient
@@ -635,10 +655,12 @@ def test_a_twist_moves_the_pose_as_its_gradient_assumes():
     c2w0[:, :3, 3] = rng.normal(size=(3, 3))
     twist = rng.normal(scale=0.3, size=(3, 6))
     twist[1, :3] = 1e-6  # the series branch
+    pivot = np.array([0.0, 0.5, 2.0])
     out = zeros((3, 4, 4))
-    pose_gradient.apply_twists(nd(c2w0), nd(twist), out)
+    pose_gradient.apply_twists(nd(c2w0), nd(twist), nd(pivot), out)
     rot = Rotation.from_rotvec(twist[:, :3]).as_matrix()
     want = c2w0.copy()
     want[:, :3, :3] = rot @ c2w0[:, :3, :3]
-    want[:, :3, 3] = c2w0[:, :3, 3] + twist[:, 3:]
+    centre = c2w0[:, :3, 3] - pivot[:, None] * c2w0[:, :3, 2]  # the point each camera turns about
+    want[:, :3, 3] = centre + np.einsum("vij,vj->vi", rot, c2w0[:, :3, 3] - centre) + twist[:, 3:]
     assert np.abs(out.to_numpy() - want).max() < 1e-9

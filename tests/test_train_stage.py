@@ -228,17 +228,14 @@ def test_metrics_carry_the_failure_signals(project):
     assert isinstance(health["warnings"], list) and "psnr_test_spread_db" not in health  # 2 held-out views: too few
 
 
-def test_pose_refinement_walks_perturbed_cameras_back(project):
-    """A field trained on the true poses, then trained on with every view's camera turned by 2
-    degrees about its centre and moved by 2 cm: the refinement brings the cameras back, as the
-    scene's points project through them (a turn and a sideways move look alike on a shallow
-    scene, so the pixels, not the angles, are what it recovers first)."""
+def _field_on_true_poses(project, **settings):
+    """The tiny scene's training views, its box, and a small field trained 600 steps on the true
+    poses (with TrainConfig `settings`): (views, box, field config, train config, trainer)."""
     import taichi as ti
-    from scipy.spatial.transform import Rotation
 
     from pipeline.formats.transforms import usable_box
     from pipeline.nerf.field import FieldConfig, box_aspect
-    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+    from pipeline.nerf.trainer import TrainConfig, Trainer
     from pipeline.stages.train import _load_views
 
     project.stages(STAGES.replace("iterations = 300", "iterations = 10").replace("checkpoints = [50]", ""))
@@ -249,40 +246,101 @@ def test_pose_refinement_walks_perturbed_cameras_back(project):
     box = usable_box(doc)
     field = FieldConfig(4, 2, 12, 16, 128, 16, aspect=box_aspect(box))
     cfg = TrainConfig(iterations=600, target_samples=8192, max_rays=8192, occupancy_cell=0.02, occupancy_warmup=32)
-    truth = Trainer(field, cfg, views, box)
+    truth = Trainer(field, replace(cfg, **settings), views, box)
     for _ in range(600):
         truth.step(want_loss=False)
+    return views, box, field, cfg, truth
 
-    rng = np.random.default_rng(0)
-    n = len(views.c2w)
-    axes = rng.normal(size=(n, 3))
+
+def _turned(c2w: np.ndarray, degrees: float, metres: float, seed: int = 0) -> np.ndarray:
+    """Every camera turned about its centre by `degrees` and moved by `metres` (random axes)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(len(c2w), 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    moved = np.array(views.c2w, np.float64)
-    moved[:, :3, :3] = Rotation.from_rotvec(np.radians(2.0) * axes).as_matrix() @ moved[:, :3, :3]
-    moved[:, :3, 3] += 0.02 * np.roll(axes, 1, axis=1)
+    moved = np.array(c2w, np.float64)
+    moved[:, :3, :3] = Rotation.from_rotvec(np.radians(degrees) * axes).as_matrix() @ moved[:, :3, :3]
+    moved[:, :3, 3] += metres * np.roll(axes, 1, axis=1)
+    return moved
+
+
+def _pixel_error(c2w, true_c2w, intrinsics, box) -> float:
+    """Median over views of the median distance, pixels, between the images of points in the
+    box through the cameras `c2w` and through the true ones."""
     points = np.random.default_rng(1).uniform(box[0], box[1], (300, 3))
+    per_view = []
+    for k in range(len(c2w)):
+        seen = []
+        for pose, intr in ((c2w[k], intrinsics[k]), (true_c2w[k], intrinsics[k])):
+            w2c = np.linalg.inv(pose)
+            cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+            seen.append(intr[:2] * cam[:, :2] / -cam[:, 2:])
+        per_view.append(np.median(np.linalg.norm(seen[0] - seen[1], axis=1)))
+    return float(np.median(per_view))
 
-    def pixel_error(c2w) -> float:
-        """Median over views of the median distance, pixels, between the points' images."""
-        per_view = []
-        for k in range(n):
-            seen = []
-            for pose in (c2w[k], views.c2w[k]):
-                w2c = np.linalg.inv(pose)
-                cam = points @ w2c[:3, :3].T + w2c[:3, 3]
-                seen.append(views.intrinsics[k, :2] * cam[:, :2] / -cam[:, 2:])
-            per_view.append(np.median(np.linalg.norm(seen[0] - seen[1], axis=1)))
-        return float(np.median(per_view))
 
-    refined = Trainer(field, replace(cfg, refine_poses=True, pose_lr=2e-4),
-                      Views(views.images, moved.astype(np.float32), views.intrinsics), box)
-    refined.field.load_state(truth.field.state())
-    refined.env.from_numpy(truth.env.to_numpy())
+def _trained_on(views, box, field, cfg, truth, c2w, intrinsics=None):
+    """A trainer of `cfg` on the views with poses `c2w` (and `intrinsics`), starting from the
+    field `truth` trained on the true ones."""
+    from pipeline.nerf.trainer import Trainer, Views
+
+    trainer = Trainer(field, cfg, Views(views.images, c2w.astype(np.float32),
+                                        views.intrinsics if intrinsics is None else intrinsics), box)
+    trainer.field.load_state(truth.field.state())
+    trainer.env.from_numpy(truth.env.to_numpy())
+    return trainer
+
+
+def test_pose_refinement_walks_perturbed_cameras_back(project):
+    """A field trained on the true poses, then trained on with every view's camera turned by 2
+    degrees about its centre and moved by 2 cm: the refinement brings the cameras back, as the
+    scene's points project through them (a turn and a sideways move look alike on a shallow
+    scene, so the pixels, not the angles, are what it recovers first)."""
+    views, box, field, cfg, truth = _field_on_true_poses(project)
+    moved = _turned(views.c2w, 2.0, 0.02)
+    refined = _trained_on(views, box, field, replace(cfg, refine_poses=True, pose_lr=2e-4, pose_delay=0.0), truth,
+                          moved)
     for _ in range(400):
         refined.step(want_loss=False)
-    before, after = pixel_error(moved), pixel_error(refined.refined_c2w())
+    before = _pixel_error(moved, views.c2w, views.intrinsics, box)
+    after = _pixel_error(refined.refined_c2w(), views.c2w, views.intrinsics, box)
     assert before > 3.0
     assert after < 0.75 * before, (before, after)
+
+
+def test_focal_refinement_corrects_a_wrong_focal_length(project):
+    """Focal lengths guessed 6 % long on every view, poses true: the shared focal correction
+    takes at least half the error away in 400 steps (a move along the optical axis looks much
+    like a zoom, so the poses take some of it at first)."""
+    views, box, field, cfg, truth = _field_on_true_poses(project)
+    guessed = np.array(views.intrinsics, np.float64)
+    guessed[:, :2] *= 1.06
+    settings = replace(cfg, refine_poses=True, refine_focal=True, pose_lr=5e-4, pose_delay=0.0)
+    trainer = _trained_on(views, box, field, settings, truth, np.asarray(views.c2w), guessed.astype(np.float32))
+    for _ in range(400):
+        trainer.step(want_loss=False)
+    error = trainer.refined_intrinsics()[:, 0] / views.intrinsics[:, 0] - 1
+    assert np.allclose(error, error[0]) and abs(error[0]) < 0.03, error[0]
+
+
+def test_test_time_alignment_fits_held_out_poses_to_the_field(project):
+    """align_views moves held-out cameras, turned 1.5 degrees and moved 1.5 cm, towards the
+    poses the field was trained in, with the field left as it was."""
+    from pipeline.nerf.trainer import Views
+
+    views, box, field, cfg, trainer = _field_on_true_poses(project, refine_poses=True, pose_lr=1e-7)
+    before_state = trainer.field.state()
+    held = slice(0, 4)
+    moved = _turned(views.c2w[held], 1.5, 0.015, seed=3)
+    c2w, intr = trainer.align_views(Views(views.images[held], moved.astype(np.float32), views.intrinsics[held]),
+                                    steps=200)
+    for name, values in trainer.field.state().items():
+        np.testing.assert_array_equal(values, before_state[name])
+    np.testing.assert_allclose(intr, views.intrinsics[held], rtol=1e-5)
+    before = _pixel_error(moved, views.c2w[held], views.intrinsics[held], box)
+    after = _pixel_error(c2w, views.c2w[held], views.intrinsics[held], box)
+    assert after < 0.5 * before, (before, after)
 
 
 def test_refined_poses_are_written_and_scored(project):

@@ -18,6 +18,7 @@ from kernels.nerf import (adam, capped_distortion, envmap, gradient_scaling, has
 from kernels.nerf.device import on_cpu
 from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import GEO_FEATURES, FieldConfig, NerfField
+from pipeline.nerf.pose_corrections import PoseCorrections
 
 
 MAX_PIXELS = 2 ** 31 - 1
@@ -100,6 +101,18 @@ class TrainConfig:
     pose_lr: float = 1e-4
     """Adam's learning rate for the pose corrections (radians and world units), decayed as the
     field's (the train stage's default; at 1e-3 they wandered off)."""
+    pose_delay: float = 0.1
+    """Fraction of the training for which the pose corrections are held still, while the field
+    takes form; their learning rate then rises linearly over as many steps again (0: they learn
+    from the first step). A field of a few hundred steps is a fog, and poses that learn from it
+    wander off and are built into the field."""
+    pose_pivot: float = 0.0
+    """Where a view's correction turns its camera: about the point on its optical axis this
+    fraction of its distance to the box's centre in front of it (0: about its own centre; 1: at
+    the scene's depth, where a turn orbits the scene and a move shifts the image)."""
+    refine_focal: bool = False
+    """Refine one focal-length scale all training views share, with the poses (at pose_lr, in
+    log scale): for a camera whose focal length is only guessed."""
     l2: float = 1e-6
     seed: int = 0
 
@@ -155,17 +168,15 @@ class Trainer:
         # background. Photographs (no alpha) learn the environment map instead.
         self.alpha = _nd(train.alpha) if train.alpha is not None else None
         self.c2w = _nd(train.c2w)
-        """The training views' camera-to-world poses the rays come from (refined each step from
-        c2w0 where the poses are refined)."""
         self.intrinsics = _nd(train.intrinsics)
-        if cfg.refine_poses:
+        self.poses: PoseCorrections | None = None
+        """The training views' learned camera corrections (refine_poses), whose c2w and
+        intrinsics the rays then come from."""
+        if cfg.refine_poses or cfg.refine_focal:
             if cfg.view_ramp > 0:
                 raise ValueError("refine_poses with view_ramp: the view directions' gradient assumes unscaled directions")
-            n_views = train.c2w.shape[0]
-            self.c2w0 = _nd(train.c2w)
-            self.twist = _nd(np.zeros((n_views, 6), np.float32))
-            self.twist_grad = _nd(np.zeros((n_views, 6), np.float32))
-            self.twist_moments = (_nd(np.zeros((n_views, 6), np.float32)), _nd(np.zeros((n_views, 6), np.float32)))
+            distance = np.linalg.norm(np.asarray(train.c2w)[:, :3, 3] - self.box.mean(axis=0), axis=1)
+            self.poses = PoseCorrections(train.c2w, train.intrinsics, cfg.refine_focal, cfg.pose_pivot * distance)
             self.inv_extent = ti.math.vec3(*(1.0 / (self.box[1] - self.box[0])))
         self.n_pixels = train.images.shape[1] * train.images.shape[2]
         dims = tuple(int(np.clip(math.ceil(e / cfg.occupancy_cell), 1, 512)) for e in self.box[1] - self.box[0])
@@ -189,7 +200,7 @@ class Trainer:
         self.ts = _nd(np.zeros(s, np.float32))
         self.g_sigma = _nd(np.zeros(s, np.float32))
         self.g_rgb = _nd(np.zeros((s, 3), np.float32))
-        if cfg.refine_poses:
+        if self.poses is not None:
             self.g_unit = _nd(np.zeros((s, 3), np.float32))
             self.g_dirs = _nd(np.zeros((s, 3), np.float32))
             self.ray_view = ti.ndarray(ti.i32, shape=(cfg.max_rays,))
@@ -267,9 +278,11 @@ class Trainer:
         if cfg.level_ramp > 0:
             self._ramp_levels(it)
         first = self._next_pixels(n_rays)
-        if cfg.refine_poses:
-            pose_gradient.apply_twists(self.c2w0, self.twist, self.c2w)
-        rays.pixel_rays(self.images, self.image_scale, self.c2w, self.intrinsics, self.order, first, self.origins,
+        c2w, intrinsics = self.c2w, self.intrinsics
+        if self.poses is not None:
+            self.poses.apply()
+            c2w, intrinsics = self.poses.c2w, self.poses.intrinsics
+        rays.pixel_rays(self.images, self.image_scale, c2w, intrinsics, self.order, first, self.origins,
                         self.dirs, self.target, self.jitter, cfg.seed, it, n_rays, self.near_plane)
         n_samples = self._march(n_rays)
         view_scale = self._progress(it, cfg.view_ramp)
@@ -317,8 +330,11 @@ class Trainer:
                 envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.g_bg, n_rays)
             envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
-        if cfg.refine_poses:
-            self._refine_poses(first, n_rays, n_samples, it, lr / cfg.lr)
+        if self.poses is not None:
+            ramp = self._progress(it, 2 * cfg.pose_delay)
+            if ramp > 0.5:
+                self._pose_gradients(self.poses, self.order, first, n_rays, n_samples)
+                self.poses.step(cfg.pose_lr * lr / cfg.lr * min(1.0, 2.0 * ramp - 1.0))
         # The networks' weights in one launch; the table skips entries no sample touched; the
         # environment has no decay.
         adam.adam_matrices(*self._weight_arrays, lr, 0.9, 0.99, 1e-15, it, cfg.l2)
@@ -339,28 +355,84 @@ class Trainer:
             self.n_rays = int(np.clip(n_rays * min(max(scale, 0.5), 2.0), 256, cfg.max_rays))
         return loss, n_samples
 
-    def _refine_poses(self, first: int, n_rays: int, n_samples: int, it: int, decay: float) -> None:
-        """One Adam step of the views' pose corrections from this step's gradients at the samples
-        (the field's backward has left them at its encodings' inputs)."""
+    def _pose_gradients(self, poses: PoseCorrections, order, first: int, n_rays: int, n_samples: int) -> None:
+        """Add this step's gradients to the camera corrections `poses` of the views whose pixels
+        order[first:first + n_rays] are (the field's backward has left the gradients at its
+        encodings' inputs)."""
         f = self.field
         if f.fused:
             raise ValueError("refine_poses needs the layer-by-layer networks (the fused ones keep no input gradients)")
         hashgrid.encode_input_backward(self.points, f.params["table"], f.resolution, f.g_enc, self.g_unit, n_samples,
                                        f.cfg.features)
         sh.sh_input_backward(self.sdirs, f.g_color_in, GEO_FEATURES, self.g_dirs, n_samples)
-        pose_gradient.ray_views(self.order, first, self.n_pixels, self.ray_view, n_rays)
-        pose_gradient.twist_backward(self.dirs, self.ts, self.starts, self.counts, self.g_unit,
-                                     self.g_dirs, self.inv_extent, self.near_plane, self.ray_view, self.twist_grad,
-                                     n_rays)
-        m, v = self.twist_moments
-        adam.adam_step(self.twist, self.twist_grad, m, v, self.cfg.pose_lr * decay, 0.9, 0.99, 1e-15, it, 0.0, False)
+        pose_gradient.ray_views(order, first, self.n_pixels, self.ray_view, n_rays)
+        poses.backward(self.dirs, self.ts, self.starts, self.counts, self.g_unit, self.g_dirs, self.inv_extent,
+                       self.near_plane, self.ray_view, n_rays)
 
     def refined_c2w(self) -> np.ndarray:
         """(n, 4, 4) the training views' camera-to-world poses as refined (as given where the
         poses are not refined)."""
-        if self.cfg.refine_poses:
-            pose_gradient.apply_twists(self.c2w0, self.twist, self.c2w)
+        if self.poses is not None:
+            return self.poses.poses()
         return self.c2w.to_numpy().astype(np.float64)
+
+    def refined_intrinsics(self) -> np.ndarray:
+        """(n, 4) the training views' intrinsics as refined (as given where the focal length is
+        not refined)."""
+        if self.poses is not None:
+            return self.poses.corrected_intrinsics()
+        return self.intrinsics.to_numpy().astype(np.float64)
+
+    def align_views(self, views: Views, steps: int = 300, lr: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+        """Held-out views' poses fitted to their images with the field frozen, as BARF scores a
+        field trained with refined poses (the field's frame is the refined cameras', not quite
+        the given one). The given poses are first moved by the similarity that maps the given
+        training cameras' centres onto the refined ones, and their focal lengths scaled as the
+        training views' were; then `steps` Adam steps (lr decaying tenfold) on a rigid
+        correction per view. Returns (c2w (n, 4, 4), intrinsics (n, 4))."""
+        from pipeline.calibration.rigid import similarity
+
+        if self.poses is None:
+            raise ValueError("align_views: the training views' poses were not refined")
+        c2w = np.asarray(views.c2w, np.float64).copy()
+        given = np.asarray(self.train.c2w, np.float64)
+        refined = self.refined_c2w()
+        if len(given) >= 3:
+            scale, rot, shift = similarity(given[:, :3, 3], refined[:, :3, 3])
+            c2w[:, :3, :3] = rot @ c2w[:, :3, :3]
+            c2w[:, :3, 3] = scale * c2w[:, :3, 3] @ rot.T + shift
+        intrinsics = np.asarray(views.intrinsics, np.float64).copy()
+        intrinsics[:, :2] *= self.poses.focal_scale()
+        distance = np.linalg.norm(c2w[:, :3, 3] - self.box.mean(axis=0), axis=1)
+        aligned = PoseCorrections(c2w, intrinsics, pivot=self.cfg.pose_pivot * distance)
+        images = np.asarray(views.images, np.float32)
+        if views.alpha is not None:
+            images = images * views.alpha[..., None] + (1.0 - views.alpha[..., None])
+        images = _nd(np.round(np.clip(images, 0, 1) * 255.0), ti.u8)
+        n_views, h, w = views.images.shape[:3]
+        n_rays = min(self.n_rays, self.cfg.max_rays)
+        order = ti.ndarray(ti.i32, shape=(n_rays,))
+        rng = np.random.default_rng(self.cfg.seed + 7)
+        for k in range(steps):
+            order.from_numpy(rng.integers(0, n_views * h * w, n_rays).astype(np.int32))
+            aligned.apply()
+            rays.pixel_rays(images, 1.0 / 255.0, aligned.c2w, aligned.intrinsics, order, 0, self.origins, self.dirs,
+                            self.target, self.jitter, self.cfg.seed + 1, k + 1, n_rays, self.near_plane)
+            n_samples = self._march(n_rays)
+            sigma, rgb = self.field.forward(self.points, self.sdirs, n_samples)
+            if self.alpha is None:
+                envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
+                if self.cfg.opaque_floor:
+                    envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.bg, n_rays)
+            else:
+                self.bg.fill(1.0)  # cut-outs are scored on white, as render_view renders them
+            render.composite_train(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.target,
+                                   self.g_sigma, self.g_rgb, self.g_bg, self.ray_loss, n_rays, self.cfg.t_stop)
+            self.field.backward(self.points, self.g_sigma, self.g_rgb, n_samples, self.cfg.density_clamp)
+            self.field.zero_grad()  # the field stays as trained
+            self._pose_gradients(aligned, order, 0, n_rays, n_samples)
+            aligned.step(lr * 0.1 ** (k / max(steps - 1, 1)))
+        return aligned.poses(), aligned.corrected_intrinsics()
 
     def _next_pixels(self, n: int) -> int:
         """Where this step's n pixels start in the device's pixel order (flat indices image *

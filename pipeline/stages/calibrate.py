@@ -55,8 +55,9 @@ class Params:
     """aruco: also estimate radial distortion k1, k2, and write undistorted images."""
     min_markers: PositiveInt = 2
     """A view needs at least this many board markers to be used."""
-    min_views: PositiveInt = 3
-    """Fail when fewer usable views than this remain."""
+    min_views: PositiveInt = 8
+    """Fail when fewer usable views than this remain (a NeRF of fewer views has too little to
+    agree on)."""
     max_view_rms: PositiveFloat = 2.0
     """Reject a view whose reprojection RMS after adjustment exceeds this, pixels."""
     outlier_px: PositiveFloat = 1.0
@@ -114,6 +115,11 @@ def run(ctx, p: Params) -> None:
 
         raise UserError(f"calibrate: {len(usable)} usable view(s), fewer than min_views = {p.min_views}"
                         + (f": {rejected_files(result.report['views'])}" if result.report["views"] else ""))
+    if len(usable) < len(result.views):
+        from pipeline.calibration.solve import rejected_files
+
+        ctx.warn(f"{len(result.views) - len(usable)} of {len(result.views)} views not registered, "
+                 f"the rest go on: {rejected_files(result.report['views'], limit=8)}")
     # The box comes first from where the views came from (a dataset file or folder, or the input
     # stage), scaled as their poses are (method transforms' `scale`).
     own = p.dataset if p.method in ("transforms", "known") and p.dataset is not None else (

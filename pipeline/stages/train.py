@@ -117,11 +117,33 @@ class Params:
     """Refine the training views' poses with the field (a rigid correction per view, learned from
     the photometric loss's gradient at each ray's samples; kernels/nerf/pose_gradient.py), and
     write them as transforms.json. The default scene's poses, each perturbed by up to 1 degree
-    and 1 cm, came back from medians of 0.52 degrees and 5.4 mm to 0.13 degrees and 3.6 mm in 5000
-    steps (benchmarks/RESULTS.md, "Camera refinement in training"). Not with view_ramp."""
+    and 1 cm, came back from medians of 0.52 degrees and 5.4 mm to 0.11 degrees and 1.5 mm in 5000
+    steps, and the held-out PSNR after test-time alignment (align_test_steps) to 0.35 dB under
+    training on the true poses (benchmarks/RESULTS.md, "Camera refinement in training"). Not
+    with view_ramp."""
     pose_lr: PositiveFloat = 1e-4
     """Adam's learning rate for the pose corrections (radians and world units a step), decayed as
     `lr`. At 1e-3 they wandered off (2.6 degrees and 49 mm after 500 steps on the default scene)."""
+    pose_delay: Fraction = 0.1
+    """With refine_poses: fraction of the training for which the pose corrections are held while
+    the field takes form; their learning rate then rises over as many steps again. From the first
+    step, the default scene's true poses wandered to 0.12 degrees and 2.4 mm (medians) within 500
+    steps, and were built into the field; held for the first tenth, they stayed within 0.04
+    degrees and 0.8 mm, and poses perturbed by up to 1 degree and 1 cm came back to 0.11 degrees
+    and 1.5 mm instead of 0.13 degrees and 3.6 mm (benchmarks/RESULTS.md, "Camera refinement in
+    training")."""
+    pose_pivot: Annotated[float, Range(0, 2)] = 0.0
+    """Where a view's correction turns its camera: about the point on its optical axis this
+    fraction of its distance to the scene box's centre in front of it (0: about its own centre;
+    1: at the scene's depth, where a turn orbits the scene and a move shifts the image)."""
+    refine_focal: bool = False
+    """With refine_poses: refine one scale of the focal lengths all views share as well, for a
+    camera whose focal length is only guessed (transforms.json then holds the refined ones)."""
+    align_test_steps: NonNegativeInt = 300
+    """With refine_poses: the field trains in the frame of its refined cameras, so each held-out
+    view's pose is first fitted to its image with the field frozen (BARF's test-time alignment:
+    this many steps) and then scored. The PSNR on the given held-out poses is reported beside it
+    (0: no alignment)."""
     early_stop_every: NonNegativeInt = 0
     """Every this many steps, render the threshold depth (m = 15 per metre) of a view straight
     down on the scene box and stop once it has settled: at two checks in a row, at most
@@ -136,6 +158,8 @@ class Params:
     pipeline seed. A matrix over it trains one dataset under several seeds."""
 
     def check_params(self) -> None:
+        if self.refine_focal and not self.refine_poses:
+            raise ParamError("refine_focal", "needs refine_poses = true")
         if self.refine_poses and self.view_ramp > 0:
             raise ParamError("refine_poses", "not with view_ramp: the pose corrections' gradient takes the view "
                                              "directions unscaled (set view_ramp = 0)")
@@ -167,6 +191,7 @@ def resources(p: Params, device: str) -> dict[str, float]:
 
 
 def run(ctx, p: Params) -> None:
+    from pipeline.cameras import Camera
     from pipeline.nerf.field import FieldConfig, box_aspect
     from pipeline.nerf.taichi_device import init_taichi
     from pipeline.nerf.trainer import TrainConfig, Trainer
@@ -213,7 +238,9 @@ def run(ctx, p: Params) -> None:
                        distortion_cap=p.distortion_cap / metres_per_unit, distortion_ramp=p.distortion_ramp,
                        view_ramp=p.view_ramp,
                        near_plane=p.near_plane, opaque_floor=p.opaque_floor,
-                       refine_poses=p.refine_poses, pose_lr=p.pose_lr,
+                       refine_poses=p.refine_poses, pose_lr=p.pose_lr, pose_pivot=p.pose_pivot,
+                       pose_delay=p.pose_delay,
+                       refine_focal=p.refine_focal,
                        seed=seed)
     started = time.perf_counter()
     try:
@@ -282,8 +309,21 @@ def run(ctx, p: Params) -> None:
         metrics["pose_refinement"] = _write_refined_poses(ctx, trainer, train, doc, data, metres_per_unit)
     if convergence is not None:
         metrics["early_stop"] = {"stopped_at": stopped, "iterations_asked": p.iterations, "checks": checks}
-    if test is not None:
-        metrics.update(_evaluate(ctx, trainer, test, test_cams, p.test_views, data))
+    if test is not None and test_cams:
+        chosen = len(test_cams) if not p.test_views else min(p.test_views, len(test_cams))
+        test_cams = test_cams[:chosen]
+        if p.refine_poses and p.align_test_steps:
+            # Scored on the given poses too, quickly (no images written), then on the aligned ones.
+            given = _evaluate(ctx, trainer, test, test_cams, data, write=False)
+            with ctx.progress(1, "aligning the held-out views") as bar:
+                c2w, intr = trainer.align_views(_subset(test, chosen), p.align_test_steps)
+                bar.advance()
+            aligned = [Camera(c.width, c.height, *map(float, k), pose) for c, k, pose in zip(test_cams, intr, c2w)]
+            metrics["pose_refinement"]["test_alignment"] = _test_alignment(test_cams, aligned, data,
+                                                                           metres_per_unit)
+            metrics["psnr_test_given_poses"] = given["psnr_test"]
+            test_cams = aligned
+        metrics.update(_evaluate(ctx, trainer, test, test_cams, data))
     metrics["health"] = _health(trainer, metrics, metres_per_unit)
     for warning in metrics["health"]["warnings"]:
         ctx.warn(warning)
@@ -301,7 +341,7 @@ def _write_refined_poses(ctx, trainer, train, doc: dict, data: Path, metres_per_
     refined = trainer.refined_c2w()
     given = np.asarray(train.c2w, np.float64)
     h, w = train.images.shape[1:3]
-    cams = [Camera(w, h, *map(float, intr), c2w) for intr, c2w in zip(train.intrinsics, refined)]
+    cams = [Camera(w, h, *map(float, intr), c2w) for intr, c2w in zip(trainer.refined_intrinsics(), refined)]
     extra = {k: v for k, v in doc.items() if k in ("aabb", "metres_per_unit", "world")}
     write_transforms(ctx.out / "transforms.json", cams, [f["file_path"] for f in doc["frames"]],
                      dict(extra, poses="refined in training"))
@@ -315,6 +355,8 @@ def _write_refined_poses(ctx, trainer, train, doc: dict, data: Path, metres_per_
                 "translation_mm_median": float(np.median(mm)), "translation_mm_max": float(np.max(mm))}
 
     out = {"moved": moved(refined, given)}
+    if trainer.cfg.refine_focal:
+        out["focal_scale"] = trainer.poses.focal_scale()
     truth_file = data / "gt" / "transforms.json"
     if truth_file.is_file():
         truth = cameras_by_image(truth_file)
@@ -442,19 +484,54 @@ def _preview(ctx, trainer, test, cams, it: int) -> None:
     ctx.log.image("preview", (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
 
 
-def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
-    """PSNR and SSIM on held-out views, and expected-depth error on opaque surfaces when the views are a
-    synthetic scene's (gt/ beside the images, found through the images' hard links)."""
+def _subset(views, n: int):
+    from pipeline.nerf.trainer import Views
+
+    return Views(views.images[:n], views.c2w[:n], views.intrinsics[:n],
+                 None if views.alpha is None else views.alpha[:n])
+
+
+def _test_alignment(given_cams, aligned_cams, data: Path, metres_per_unit: float) -> dict:
+    """How far test-time alignment moved the held-out views, and their errors against the scene's
+    truth before and after where it is known."""
+    from pipeline.calibration.rigid import pose_errors
+    from pipeline.formats.transforms import cameras_by_image, read_transforms
+
+    def summary(a, b):
+        rot, dist = pose_errors(a, b)
+        mm = 1000 * metres_per_unit * dist
+        return {"rotation_deg_median": float(np.median(rot)), "translation_mm_median": float(np.median(mm))}
+
+    given = [c.c2w for c in given_cams]
+    aligned = [c.c2w for c in aligned_cams]
+    out = {"moved": summary(aligned, given)}
+    truth_file = data / "gt" / "transforms.json"
+    if truth_file.is_file():
+        truth = cameras_by_image(truth_file)
+        _, paths, _ = read_transforms(data / "transforms_test.json")
+        idx = [k for k in range(len(given)) if paths[k].resolve() in truth]
+        if idx:
+            true = [truth[paths[k].resolve()].c2w for k in idx]
+            out["error_before"] = summary([given[k] for k in idx], true)
+            out["error_after"] = summary([aligned[k] for k in idx], true)
+    return out
+
+
+def _evaluate(ctx, trainer, test, cams, data: Path, write: bool = True) -> dict:
+    """PSNR and SSIM on held-out views (the cameras `cams`, the first of `test`'s views), and
+    expected-depth error on opaque surfaces when the views are a synthetic scene's (gt/ beside
+    the images, found through the images' hard links); the renders go to test/ unless not
+    `write`."""
     import cv2
 
     from pipeline.nerf.evaluation import expected_z_depth, opaque_depth_errors, psnr, ssim
 
     out = ctx.out / "test"
-    out.mkdir()
+    if write:
+        out.mkdir()
     psnrs, ssims, depth_errors = [], [], []
-    gt = _ground_truth_index(data)
-    chosen = range(len(cams)) if not limit else range(min(limit, len(cams)))
-    for k in chosen:
+    gt = _ground_truth_index(data) if write else {}
+    for k in range(len(cams)):
         cam = cams[k]
         intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy])
         rgb, dist, opacity = trainer.render_view(cam.c2w, intr, cam.width, cam.height)
@@ -462,6 +539,8 @@ def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
         if test.alpha is not None:  # cut-outs are scored on white, where the trainer renders them
             reference = reference * test.alpha[k][..., None] + (1.0 - test.alpha[k][..., None])
         psnrs.append(psnr(rgb, reference))
+        if not write:
+            continue
         ssims.append(ssim(rgb, reference))
         rgb8 = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
         cv2.imwrite(str(out / f"{k:03d}.png"), rgb8[..., ::-1])
@@ -472,8 +551,10 @@ def _evaluate(ctx, trainer, test, cams, limit: int, data: Path) -> dict:
             first, opaque = truth
             z = expected_z_depth(dist, opacity, intr, cam.width, cam.height)
             depth_errors.append(opaque_depth_errors(z, opacity, first, opaque))
-    metrics = {"test_views": len(psnrs), "psnr_test": float(np.mean(psnrs)), "psnr_test_per_view": psnrs,
-               "ssim_test": float(np.mean(ssims)), "ssim_test_per_view": ssims}
+    metrics = {"test_views": len(psnrs), "psnr_test": float(np.mean(psnrs)), "psnr_test_per_view": psnrs}
+    if not write:
+        return metrics
+    metrics.update({"ssim_test": float(np.mean(ssims)), "ssim_test_per_view": ssims})
     e = np.concatenate(depth_errors) if depth_errors else np.zeros(0)
     if e.size:
         metrics["expected_depth_error_opaque_median_mm"] = float(1000 * np.median(e))

@@ -1,0 +1,77 @@
+"""Learned corrections of a set of cameras on the device: a rigid correction per view (a turn
+about a point on its optical axis and a move) and, optionally, one focal-length scale all views
+share, each with its Adam state (kernels/nerf/pose_gradient.py differentiates them). The
+trainer refines its training views' cameras with one; held-out views are aligned to a frozen
+field with another (Trainer.align_views)."""
+
+from __future__ import annotations
+
+import numpy as np
+import taichi as ti
+
+from kernels.nerf import adam, pose_gradient
+
+
+def _nd(values: np.ndarray) -> ti.Ndarray:
+    a = ti.ndarray(ti.f32, shape=values.shape)
+    a.from_numpy(np.asarray(values, np.float32))
+    return a
+
+
+class PoseCorrections:
+    def __init__(self, c2w: np.ndarray, intrinsics: np.ndarray, refine_focal: bool = False,
+                 pivot: np.ndarray | None = None):
+        """`pivot` (n,): how far in front of each camera, on its optical axis, lies the point its
+        correction turns it about (world units; None: its own centre)."""
+        n = len(c2w)
+        self.refine_focal = refine_focal
+        self.pivot = _nd(np.zeros(n) if pivot is None else pivot)
+        self.c2w0 = _nd(c2w)
+        self.intrinsics0 = _nd(intrinsics)
+        self.c2w = _nd(c2w)
+        """The corrected camera-to-world poses (n, 4, 4), as `apply` last made them."""
+        self.intrinsics = _nd(intrinsics)
+        """The corrected intrinsics (n, 4: fx, fy, cx, cy), as `apply` last made them."""
+        self.twist = _nd(np.zeros((n, 6)))
+        self.log_focal = _nd(np.zeros(1))
+        self.grad_twist = _nd(np.zeros((n, 6)))
+        self.grad_focal = _nd(np.zeros(1))
+        self._moments = [_nd(np.zeros((n, 6))), _nd(np.zeros((n, 6))), _nd(np.zeros(1)), _nd(np.zeros(1))]
+        self._steps = 0
+
+    def apply(self) -> None:
+        """c2w and intrinsics from the given ones and the current corrections."""
+        pose_gradient.apply_twists(self.c2w0, self.twist, self.pivot, self.c2w)
+        if self.refine_focal:
+            pose_gradient.apply_focal(self.intrinsics0, self.log_focal, self.intrinsics)
+
+    def backward(self, dirs, ts, starts, counts, grad_unit, grad_dirs, inv_extent, near: float, ray_view,
+                 n_rays: int) -> None:
+        """Add this step's rays' share to the corrections' gradients (pose_gradient.twist_backward)."""
+        pose_gradient.twist_backward(dirs, ts, starts, counts, grad_unit, grad_dirs, inv_extent, near, ray_view,
+                                     self.c2w, self.pivot, self.grad_twist, self.grad_focal, n_rays)
+
+    def step(self, lr: float) -> None:
+        """One Adam step of the corrections at learning rate lr (radians, world units and log
+        focal scale a step); zeroes the gradients."""
+        self._steps += 1
+        m, v, mf, vf = self._moments
+        adam.adam_step(self.twist, self.grad_twist, m, v, lr, 0.9, 0.99, 1e-15, self._steps, 0.0, False)
+        if self.refine_focal:
+            adam.adam_step(self.log_focal, self.grad_focal, mf, vf, lr, 0.9, 0.99, 1e-15, self._steps, 0.0, False)
+        else:
+            self.grad_focal.fill(0)
+
+    def poses(self) -> np.ndarray:
+        """(n, 4, 4) the corrected camera-to-world poses, float64."""
+        self.apply()
+        return self.c2w.to_numpy().astype(np.float64)
+
+    def corrected_intrinsics(self) -> np.ndarray:
+        """(n, 4) the corrected intrinsics, float64."""
+        self.apply()
+        return self.intrinsics.to_numpy().astype(np.float64)
+
+    def focal_scale(self) -> float:
+        """The shared focal lengths' factor (1 unless refine_focal)."""
+        return float(np.exp(self.log_focal.to_numpy()[0]))
