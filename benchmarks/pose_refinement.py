@@ -88,6 +88,7 @@ def main() -> None:
     ap.add_argument("--pose-lr", type=float, help="default: the train stage's")
     ap.add_argument("--pivot", type=float, help="default: the train stage's pose_pivot")
     ap.add_argument("--level-ramp", type=float, default=0.0)
+    ap.add_argument("--focal-lr", type=float, default=1e-3)
     ap.add_argument("--pose-delay", type=float, help="default: the train stage's pose_delay")
     ap.add_argument("--align-steps", type=int, help="default: the train stage's align_test_steps")
     ap.add_argument("--seed", type=int, default=0)
@@ -114,7 +115,7 @@ def main() -> None:
                       pose_lr=args.pose_lr or st.pose_lr, level_ramp=args.level_ramp,
                       pose_pivot=st.pose_pivot if args.pivot is None else args.pivot,
                       pose_delay=st.pose_delay if args.pose_delay is None else args.pose_delay,
-                      refine_focal=bool(args.refine) and args.focal != 0)
+                      refine_focal=bool(args.refine) and args.focal != 0, focal_lr=args.focal_lr)
     intrinsics = d["train_intrinsics"].astype(np.float64).copy()
     intrinsics[:, :2] *= 1 + args.focal
     views = Views(d["train_images"].astype(np.float32) / 255, start.astype(np.float32), intrinsics.astype(np.float32))

@@ -131,6 +131,25 @@ def test_train_grid_has_a_row_per_nerf(tmp_path):
     assert set(summary["train_grid"]) == {"lights=single", "lights=array", "lights=none"}
 
 
+def test_the_nerf_section_shows_the_pose_errors_before_and_after_refinement(tmp_path):
+    from pipeline.stages.report import Entry, _train
+
+    def errors(rot, mm):
+        return {"rotation_deg_median": rot, "rotation_deg_max": 2 * rot, "translation_mm_median": mm,
+                "translation_mm_max": 2 * mm}
+
+    metrics = {"psnr_test": 26.8, "psnr_test_given_poses": 25.28, "psnr_train": 28.0,
+               "pose_refinement": {"moved": errors(0.097, 1.32), "error_before": errors(0.145, 1.85),
+                                   "error_after": errors(0.103, 1.33), "focal_scale": 0.9905}}
+    summary = {}
+    text = "\n".join(_train(None, Entry("train", "train", tmp_path, metrics, {}), summary))
+    assert "| training pose error against the truth, as given | 0.145 degrees, 1.85 mm (max 0.290, 3.70) |" in text
+    assert "| training pose error against the truth, refined | 0.103 degrees, 1.33 mm (max 0.206, 2.66) |" in text
+    assert "| focal lengths refined by | -0.95 % |" in text
+    assert "25.28 dB" in text
+    assert summary["pose_refinement"]["error_after"]["translation_mm_median"] == 1.33
+
+
 def test_a_best_grasp_without_contacts_is_reported_without_its_missing_scores(tmp_path):
     """A depth whose candidates found no contacts has a best grasp whose Ferrari-Canny and
     gravity scores are null in the grasp stage's metrics."""

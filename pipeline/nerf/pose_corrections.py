@@ -51,14 +51,15 @@ class PoseCorrections:
         pose_gradient.twist_backward(dirs, ts, starts, counts, grad_unit, grad_dirs, inv_extent, near, ray_view,
                                      self.c2w, self.pivot, self.grad_twist, self.grad_focal, n_rays)
 
-    def step(self, lr: float) -> None:
-        """One Adam step of the corrections at learning rate lr (radians, world units and log
-        focal scale a step); zeroes the gradients."""
+    def step(self, lr: float, focal_lr: float | None = None) -> None:
+        """One Adam step of the corrections at learning rate lr (radians and world units a step)
+        and focal_lr (log focal scale a step; None: lr); zeroes the gradients."""
         self._steps += 1
         m, v, mf, vf = self._moments
         adam.adam_step(self.twist, self.grad_twist, m, v, lr, 0.9, 0.99, 1e-15, self._steps, 0.0, False)
         if self.refine_focal:
-            adam.adam_step(self.log_focal, self.grad_focal, mf, vf, lr, 0.9, 0.99, 1e-15, self._steps, 0.0, False)
+            adam.adam_step(self.log_focal, self.grad_focal, mf, vf, lr if focal_lr is None else focal_lr, 0.9, 0.99,
+                           1e-15, self._steps, 0.0, False)
         else:
             self.grad_focal.fill(0)
 

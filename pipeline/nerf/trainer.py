@@ -113,6 +113,8 @@ class TrainConfig:
     refine_focal: bool = False
     """Refine one focal-length scale all training views share, with the poses (at pose_lr, in
     log scale): for a camera whose focal length is only guessed."""
+    focal_lr: float = 1e-3
+    """Adam's learning rate for the focal correction (log scale a step), decayed as pose_lr."""
     l2: float = 1e-6
     seed: int = 0
 
@@ -334,7 +336,8 @@ class Trainer:
             ramp = self._progress(it, 2 * cfg.pose_delay)
             if ramp > 0.5:
                 self._pose_gradients(self.poses, self.order, first, n_rays, n_samples)
-                self.poses.step(cfg.pose_lr * lr / cfg.lr * min(1.0, 2.0 * ramp - 1.0))
+                scale = lr / cfg.lr * min(1.0, 2.0 * ramp - 1.0)
+                self.poses.step(cfg.pose_lr * scale, cfg.focal_lr * scale)
         # The networks' weights in one launch; the table skips entries no sample touched; the
         # environment has no decay.
         adam.adam_matrices(*self._weight_arrays, lr, 0.9, 0.99, 1e-15, it, cfg.l2)

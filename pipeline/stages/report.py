@@ -461,6 +461,10 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
         rows.append(["the box's floor covered by the table", _pct(health["floor_coverage"])])
     if "psnr_test_spread_db" in health:
         rows.append(["held-out PSNR, median view less the worst", f"{health['psnr_test_spread_db']:.2f} dB"])
+    poses = m.get("pose_refinement")
+    if poses:
+        rows += _pose_rows(poses, m)
+        summary["pose_refinement"] = {k: poses[k] for k in ("error_before", "error_after", "focal_scale") if k in poses}
     stop = m.get("early_stop")
     if stop:
         rows.append(["early stop", f"at step {stop['stopped_at']} of {stop['iterations_asked']}" if stop["stopped_at"]
@@ -477,6 +481,26 @@ def _train(ctx, e: Entry, summary: dict) -> list[str]:
     summary["ssim_test"] = m.get("ssim_test")
     summary["train_warnings"] = health.get("warnings", [])
     return lines
+
+
+def _pose_rows(poses: dict, m: dict) -> list[list]:
+    """The rows of the train table for camera refinement in training: how far the training poses
+    moved, their errors against the truth before and after, and the held-out views' alignment."""
+
+    def errors(e: dict) -> str:
+        return (f"{e['rotation_deg_median']:.3f} degrees, {e['translation_mm_median']:.2f} mm "
+                f"(max {e['rotation_deg_max']:.3f}, {e['translation_mm_max']:.2f})")
+
+    rows = [["training poses moved by refinement, median", errors(poses["moved"])]]
+    if "error_before" in poses:
+        rows += [["training pose error against the truth, as given", errors(poses["error_before"])],
+                 ["training pose error against the truth, refined", errors(poses["error_after"])]]
+    if "focal_scale" in poses:
+        rows.append(["focal lengths refined by", f"{100 * (poses['focal_scale'] - 1):+.2f} %"])
+    if "psnr_test_given_poses" in m:
+        rows.append(["held-out PSNR on the given poses (the one above: after aligning them to the field)",
+                     f"{m['psnr_test_given_poses']:.2f} dB"])
+    return rows
 
 
 def _grasps(ctx, e: Entry, summary: dict) -> list[str]:

@@ -336,7 +336,7 @@ def _write_refined_poses(ctx, trainer, train, doc: dict, data: Path, metres_per_
     with the scene's ground truth beside the images, their errors before and after."""
     from pipeline.calibration.rigid import pose_errors
     from pipeline.cameras import Camera
-    from pipeline.formats.transforms import cameras_by_image, read_transforms, write_transforms
+    from pipeline.formats.transforms import write_transforms
 
     refined = trainer.refined_c2w()
     given = np.asarray(train.c2w, np.float64)
@@ -357,15 +357,12 @@ def _write_refined_poses(ctx, trainer, train, doc: dict, data: Path, metres_per_
     out = {"moved": moved(refined, given)}
     if trainer.cfg.refine_focal:
         out["focal_scale"] = trainer.poses.focal_scale()
-    truth_file = data / "gt" / "transforms.json"
-    if truth_file.is_file():
-        truth = cameras_by_image(truth_file)
-        _, paths, _ = read_transforms(data / "transforms_train.json")
-        idx = [k for k, q in enumerate(paths) if q.resolve() in truth]
-        if idx:
-            true = [truth[paths[k].resolve()].c2w for k in idx]
-            out["error_before"] = moved([given[k] for k in idx], true)
-            out["error_after"] = moved([refined[k] for k in idx], true)
+    truth = _true_cameras(data, "transforms_train.json")
+    idx = [k for k, t in enumerate(truth) if t is not None]
+    if idx:
+        true = [truth[k].c2w for k in idx]
+        out["error_before"] = moved([given[k] for k in idx], true)
+        out["error_after"] = moved([refined[k] for k in idx], true)
     return out
 
 
@@ -484,6 +481,28 @@ def _preview(ctx, trainer, test, cams, it: int) -> None:
     ctx.log.image("preview", (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
 
 
+def _true_cameras(data: Path, transforms: str) -> list:
+    """The true camera of each view of data/`transforms` where the views are a synthetic scene's
+    (its gt/transforms.json: in `data` itself, or in the scene a calibrate stage linked the
+    images from, as its report.json says), else None for that view."""
+    from pipeline.formats.transforms import cameras_by_image, read_transforms
+
+    _, paths, _ = read_transforms(data / transforms)
+    report = data / "report.json"
+    written = ({w["image"]: w["source"] for w in json.loads(report.read_text()).get("written", [])}
+               if report.exists() else {})
+    truths: dict[Path, dict] = {}
+    out = []
+    for f in paths:
+        rel = f.relative_to(data).as_posix() if f.is_relative_to(data) else None
+        src = Path(written[rel]).resolve() if rel in written else f.resolve()
+        truth_file = src.parent.parent / "gt" / "transforms.json"
+        if truth_file not in truths:
+            truths[truth_file] = cameras_by_image(truth_file) if truth_file.is_file() else {}
+        out.append(truths[truth_file].get(src))
+    return out
+
+
 def _subset(views, n: int):
     from pipeline.nerf.trainer import Views
 
@@ -495,7 +514,6 @@ def _test_alignment(given_cams, aligned_cams, data: Path, metres_per_unit: float
     """How far test-time alignment moved the held-out views, and their errors against the scene's
     truth before and after where it is known."""
     from pipeline.calibration.rigid import pose_errors
-    from pipeline.formats.transforms import cameras_by_image, read_transforms
 
     def summary(a, b):
         rot, dist = pose_errors(a, b)
@@ -505,15 +523,12 @@ def _test_alignment(given_cams, aligned_cams, data: Path, metres_per_unit: float
     given = [c.c2w for c in given_cams]
     aligned = [c.c2w for c in aligned_cams]
     out = {"moved": summary(aligned, given)}
-    truth_file = data / "gt" / "transforms.json"
-    if truth_file.is_file():
-        truth = cameras_by_image(truth_file)
-        _, paths, _ = read_transforms(data / "transforms_test.json")
-        idx = [k for k in range(len(given)) if paths[k].resolve() in truth]
-        if idx:
-            true = [truth[paths[k].resolve()].c2w for k in idx]
-            out["error_before"] = summary([given[k] for k in idx], true)
-            out["error_after"] = summary([aligned[k] for k in idx], true)
+    truth = _true_cameras(data, "transforms_test.json")
+    idx = [k for k in range(len(given)) if truth[k] is not None]
+    if idx:
+        true = [truth[k].c2w for k in idx]
+        out["error_before"] = summary([given[k] for k in idx], true)
+        out["error_after"] = summary([aligned[k] for k in idx], true)
     return out
 
 
