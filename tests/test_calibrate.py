@@ -175,7 +175,7 @@ def test_transforms_import_with_camera_angle_only_and_no_extensions(project, sce
         frames.append({"file_path": f"./train/r_{k}", "transform_matrix": c.c2w.tolist()})
     fov = 2 * np.arctan(640 / (2 * cams[0].fx))
     (src / "transforms_train.json").write_text(json.dumps({"camera_angle_x": fov, "frames": frames, "w": 640, "h": 480}))
-    code, err, art = _calibrate(project, scene, method="transforms", dataset=str(src), scale=2.0)
+    code, err, art = _calibrate(project, scene, method="transforms", dataset=str(src), scale=2.0, min_views=4)
     assert code == 0, err
     got, _, _ = read_transforms(art / "transforms.json")
     assert len(got) == 4 and abs(got[0].fx - cams[0].fx) < 1e-6

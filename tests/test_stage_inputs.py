@@ -94,6 +94,12 @@ def _bad_camera(kind: str, cam: Camera) -> Camera:
         c2w[3] = [0.0, 0.0, 0.5, 1.0]
     elif kind == "far":
         c2w[:3, 3] = [1e4, 0.0, 0.0]  # 10 km from a 0.5 m box: another unit
+    elif kind == "flipped":  # turned half round its x axis: looking up, away from the table
+        c2w[:3, 1:3] *= -1
+    elif kind == "thousand":  # the position in millimetres, the box in metres
+        c2w[:3, 3] *= 1000
+    elif kind == "hundreds":  # not far enough to be 1000 box sizes away, but the box a speck
+        c2w[:3, 3] *= 300
     elif kind == "focal":
         fx = -60.0
     elif kind == "size":
@@ -107,6 +113,9 @@ def _bad_camera(kind: str, cam: Camera) -> Camera:
     ("reflection", "rotation is a reflection (determinant -1)"),
     ("last_row", "last row is [0.0, 0.0, 0.5, 1.0]; expected [0, 0, 0, 1]"),
     ("far", "from the scene box (aabb), more than 1000 x its size"),
+    ("flipped", "the scene box (aabb) lies wholly behind the camera: a flipped pose"),
+    ("thousand", "more than 1000 x its size 0.603: wrong units?"),
+    ("hundreds", "px of the camera's 64 x 48 image: poses in other units than the box?"),
     ("focal", "fl_x = -60.0; expected a positive focal length"),
     ("size", "image size w = 0, h = 48"),
 ])

@@ -127,6 +127,34 @@ def camera_problem(cam: Camera, box: np.ndarray | None = None, tol: float = ROTA
         if away > FAR_FACTOR * size:
             return (f"camera position {np.round(t, 3).tolist()} lies {away:.3g} from the scene box (aabb), more "
                     f"than {FAR_FACTOR:g} x its size {size:.3g}: wrong units?")
+        return _view_problem(cam, m, box)
+    return None
+
+
+MIN_BOX_IMAGE = 0.02
+"""Least share of the image's larger side the scene box's image must span: less (a 0.5 m box seen
+from 500 m) means poses and box in different units, such as millimetres and metres."""
+
+
+def _view_problem(cam: Camera, m: np.ndarray, box: np.ndarray) -> str | None:
+    """A camera that cannot see the scene box: the whole box behind it (a flipped pose, such as
+    OpenCV's axes read as OpenGL's), or in front of it but wholly outside its image. A camera
+    with the box on both sides of it (inside or beside it) passes."""
+    corners = np.array([[box[i][0], box[j][1], box[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    cam_pts = (corners - m[:3, 3]) @ m[:3, :3]  # camera axes, OpenGL: the view along -z
+    ahead = -cam_pts[:, 2]
+    if np.all(ahead <= 0):
+        return "the scene box (aabb) lies wholly behind the camera: a flipped pose (OpenCV axes read as OpenGL's?)"
+    if np.any(ahead <= 0):
+        return None
+    u = cam.cx + cam.fx * cam_pts[:, 0] / ahead
+    v = cam.cy - cam.fy * cam_pts[:, 1] / ahead
+    if u.max() < 0 or u.min() > cam.width or v.max() < 0 or v.min() > cam.height:
+        return "the scene box (aabb) lies wholly outside the camera's image: a pose turned away from the scene"
+    extent = max(u.max() - u.min(), v.max() - v.min())
+    if extent < MIN_BOX_IMAGE * max(cam.width, cam.height):
+        return (f"the scene box (aabb) spans only {extent:.2g} px of the camera's {cam.width} x {cam.height} image: "
+                "poses in other units than the box?")
     return None
 
 
