@@ -491,14 +491,14 @@ def _pose_rows(poses: dict, m: dict) -> list[list]:
         return (f"{e['rotation_deg_median']:.3f} degrees, {e['translation_mm_median']:.2f} mm "
                 f"(max {e['rotation_deg_max']:.3f}, {e['translation_mm_max']:.2f})")
 
-    rows = [["training poses moved by refinement, median", errors(poses["moved"])]]
+    rows = [["training poses moved by refinement, median (max)", errors(poses["moved"])]]
     if "error_before" in poses:
         rows += [["training pose error against the truth, as given", errors(poses["error_before"])],
                  ["training pose error against the truth, refined", errors(poses["error_after"])]]
     if "focal_scale" in poses:
         rows.append(["focal lengths refined by", f"{100 * (poses['focal_scale'] - 1):+.2f} %"])
     if "psnr_test_given_poses" in m:
-        rows.append(["held-out PSNR on the given poses (the one above: after aligning them to the field)",
+        rows.append(["held-out PSNR on the given poses (the held-out PSNR above: after aligning them to the field)",
                      f"{m['psnr_test_given_poses']:.2f} dB"])
     return rows
 
