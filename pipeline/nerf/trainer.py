@@ -423,12 +423,7 @@ class Trainer:
                             self.target, self.jitter, self.cfg.seed + 1, k + 1, n_rays, self.near_plane)
             n_samples = self._march(n_rays)
             sigma, rgb = self.field.forward(self.points, self.sdirs, n_samples)
-            if self.alpha is None:
-                envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
-                if self.cfg.opaque_floor:
-                    envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.bg, n_rays)
-            else:
-                self.bg.fill(1.0)  # cut-outs are scored on white, as render_view renders them
+            self._scored_background(n_rays)
             render.composite_train(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.target,
                                    self.g_sigma, self.g_rgb, self.g_bg, self.ray_loss, n_rays, self.cfg.t_stop)
             self.field.backward(self.points, self.g_sigma, self.g_rgb, n_samples, self.cfg.density_clamp)
@@ -548,12 +543,7 @@ class Trainer:
                 self.dirs.from_numpy(np.pad(d[first + a:first + b], ((0, r - m), (0, 0))).astype(np.float32))
                 ns = self._march(m)
                 sigma, rgb = self.field.forward(self.points, self.sdirs, ns)
-                if self.alpha is None:
-                    envmap.env_forward(self.dirs, self.env, self.bg, m)
-                    if self.cfg.opaque_floor:
-                        envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.bg, m)
-                else:
-                    self.bg.fill(1.0)  # cut-outs render onto white, as their references are scored
+                self._scored_background(m)
                 render.composite_forward(sigma, rgb, self.delta, self.ts, self.starts, self.counts, self.bg,
                                          self.out_rgb, self.out_depth, self.out_opacity, m, self.cfg.t_stop)
                 out[first + a:first + b, :3] = self.out_rgb.to_numpy()[:m]
@@ -563,6 +553,17 @@ class Trainer:
                 out[first + a:first + b, 4] = opacity
         out = out.reshape(height, width, 5)
         return out[..., :3], out[..., 3], out[..., 4]
+
+    def _scored_background(self, n_rays: int) -> None:
+        """self.bg of the first n_rays rays as a view is scored against: the environment map
+        (black through the box's floor with opaque_floor), or white for cut-out images, which
+        are scored on white."""
+        if self.alpha is None:
+            envmap.env_forward(self.dirs, self.env, self.bg, n_rays)
+            if self.cfg.opaque_floor:
+                envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.bg, n_rays)
+        else:
+            self.bg.fill(1.0)
 
     def state(self) -> dict[str, np.ndarray]:
         s = {f"field/{k}": v for k, v in self.field.state().items()}
