@@ -9,12 +9,8 @@ set -u
 OUT=${OUT:-/tmp/pose_out}
 JOBS=${JOBS:-6}
 mkdir -p "$OUT"
-(
-  flock 9
-  PYTHONPATH=/tmp/site python3 -c "import taichi" 2>/dev/null ||
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl 2>&1 | tail -1
-) 9>/tmp/site.lock
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+# shellcheck source=benchmarks/device_site.sh
+. benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$OUT/log.txt"
 limit=$1
 runs=$2

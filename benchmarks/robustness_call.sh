@@ -12,14 +12,8 @@ set -u
 OUT=${OUT:-/tmp/robust_out}
 JOBS=${JOBS:-1}
 mkdir -p "$OUT"
-# Installed once a machine, under a lock: a warm machine's later calls, and several of these
-# scripts started side by side (each with its own OUT), share it.
-(
-  flock 9
-  PYTHONPATH=/tmp/site python3 -c "import taichi" 2>/dev/null ||
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl 2>&1 | tail -1
-) 9>/tmp/site.lock
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+# shellcheck source=benchmarks/device_site.sh
+. benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$OUT/log.txt"
 limit=$1; shift
 for ((j = 0; j < JOBS; j++)); do
