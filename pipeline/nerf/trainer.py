@@ -96,7 +96,7 @@ class TrainConfig:
     their full length (kernels/nerf/view_ramp.py): view-independent colour first (0: off)."""
     refine_poses: bool = False
     """Refine every training view's pose with the field: a rigid correction per view (a turn
-    about its centre and a move of the centre), learned by Adam from the gradients at its rays'
+    about a point on its optical axis, `pose_pivot`, and a move), learned by Adam from the gradients at its rays'
     samples and view directions (kernels/nerf/pose_gradient.py; `refined_c2w` gives the poses)."""
     pose_lr: float = 1e-4
     """Adam's learning rate for the pose corrections (radians and world units), decayed as the
@@ -111,8 +111,8 @@ class TrainConfig:
     fraction of its distance to the box's centre in front of it (0: about its own centre; 1: at
     the scene's depth, where a turn orbits the scene and a move shifts the image)."""
     refine_focal: bool = False
-    """Refine one focal-length scale all training views share, with the poses (at pose_lr, in
-    log scale): for a camera whose focal length is only guessed."""
+    """With refine_poses, refine one focal-length scale all training views share as well (at
+    focal_lr, in log scale): for a camera whose focal length is only guessed."""
     focal_lr: float = 1e-3
     """Adam's learning rate for the focal correction (log scale a step), decayed as pose_lr."""
     l2: float = 1e-6
@@ -174,7 +174,9 @@ class Trainer:
         self.poses: PoseCorrections | None = None
         """The training views' learned camera corrections (refine_poses), whose c2w and
         intrinsics the rays then come from."""
-        if cfg.refine_poses or cfg.refine_focal:
+        if cfg.refine_focal and not cfg.refine_poses:
+            raise ValueError("refine_focal needs refine_poses: the focal correction learns with the poses")
+        if cfg.refine_poses:
             if cfg.view_ramp > 0:
                 raise ValueError("refine_poses with view_ramp: the view directions' gradient assumes unscaled directions")
             distance = np.linalg.norm(np.asarray(train.c2w)[:, :3, 3] - self.box.mean(axis=0), axis=1)

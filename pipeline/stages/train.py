@@ -123,7 +123,8 @@ class Params:
     with view_ramp."""
     pose_lr: PositiveFloat = 1e-4
     """Adam's learning rate for the pose corrections (radians and world units a step), decayed as
-    `lr`. At 1e-3 they wandered off (2.6 degrees and 49 mm after 500 steps on the default scene)."""
+    `lr`. At 1e-3 a correction that turned each camera about the world's origin wandered off
+    (2.6 degrees and 49 mm after 500 steps on the default scene)."""
     pose_delay: Fraction = 0.1
     """With refine_poses: fraction of the training for which the pose corrections are held while
     the field takes form; their learning rate then rises over as many steps again. From the first
@@ -334,7 +335,6 @@ def _write_refined_poses(ctx, trainer, train, doc: dict, data: Path, metres_per_
     """transforms.json of the training views with their refined poses (file paths as the input's
     transforms_train.json gives them, relative to that stage's folder), and how far they moved;
     with the scene's ground truth beside the images, their errors before and after."""
-    from pipeline.calibration.rigid import pose_errors
     from pipeline.cameras import Camera
     from pipeline.formats.transforms import write_transforms
 
@@ -348,21 +348,10 @@ def _write_refined_poses(ctx, trainer, train, doc: dict, data: Path, metres_per_
     for k, cam in enumerate(cams):
         ctx.log.camera(f"world/refined_cameras/{k:04d}", cam, static=True)
 
-    def moved(a, b):
-        rot, dist = pose_errors(a, b)
-        mm = 1000 * metres_per_unit * dist
-        return {"rotation_deg_median": float(np.median(rot)), "rotation_deg_max": float(np.max(rot)),
-                "translation_mm_median": float(np.median(mm)), "translation_mm_max": float(np.max(mm))}
-
-    out = {"moved": moved(refined, given)}
+    out = {"moved": _pose_differences(refined, given, metres_per_unit)}
     if trainer.cfg.refine_focal:
         out["focal_scale"] = trainer.poses.focal_scale()
-    truth = _true_cameras(data, "transforms_train.json")
-    idx = [k for k, t in enumerate(truth) if t is not None]
-    if idx:
-        true = [truth[k].c2w for k in idx]
-        out["error_before"] = moved([given[k] for k in idx], true)
-        out["error_after"] = moved([refined[k] for k in idx], true)
+    out.update(_errors_against_truth(data, "transforms_train.json", given, refined, metres_per_unit))
     return out
 
 
@@ -481,6 +470,29 @@ def _preview(ctx, trainer, test, cams, it: int) -> None:
     ctx.log.image("preview", (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
 
 
+def _pose_differences(a, b, metres_per_unit: float) -> dict:
+    """Median and largest rotation (degrees) and move (mm) between paired camera-to-world poses."""
+    from pipeline.calibration.rigid import pose_errors
+
+    rot, dist = pose_errors(a, b)
+    mm = 1000 * metres_per_unit * dist
+    return {"rotation_deg_median": float(np.median(rot)), "rotation_deg_max": float(np.max(rot)),
+            "translation_mm_median": float(np.median(mm)), "translation_mm_max": float(np.max(mm))}
+
+
+def _errors_against_truth(data: Path, transforms: str, before, after, metres_per_unit: float) -> dict:
+    """error_before and error_after: the poses `before` and `after` of the first views of
+    data/`transforms` against their true cameras, where the views are a synthetic scene's (none
+    otherwise)."""
+    truth = _true_cameras(data, transforms)[:len(before)]
+    idx = [k for k, t in enumerate(truth) if t is not None]
+    if not idx:
+        return {}
+    true = [truth[k].c2w for k in idx]
+    return {"error_before": _pose_differences([before[k] for k in idx], true, metres_per_unit),
+            "error_after": _pose_differences([after[k] for k in idx], true, metres_per_unit)}
+
+
 def _true_cameras(data: Path, transforms: str) -> list:
     """The true camera of each view of data/`transforms` where the views are a synthetic scene's
     (its gt/transforms.json: in `data` itself, or in the scene a calibrate stage linked the
@@ -513,22 +525,10 @@ def _subset(views, n: int):
 def _test_alignment(given_cams, aligned_cams, data: Path, metres_per_unit: float) -> dict:
     """How far test-time alignment moved the held-out views, and their errors against the scene's
     truth before and after where it is known."""
-    from pipeline.calibration.rigid import pose_errors
-
-    def summary(a, b):
-        rot, dist = pose_errors(a, b)
-        mm = 1000 * metres_per_unit * dist
-        return {"rotation_deg_median": float(np.median(rot)), "translation_mm_median": float(np.median(mm))}
-
     given = [c.c2w for c in given_cams]
     aligned = [c.c2w for c in aligned_cams]
-    out = {"moved": summary(aligned, given)}
-    truth = _true_cameras(data, "transforms_test.json")
-    idx = [k for k in range(len(given)) if truth[k] is not None]
-    if idx:
-        true = [truth[k].c2w for k in idx]
-        out["error_before"] = summary([given[k] for k in idx], true)
-        out["error_after"] = summary([aligned[k] for k in idx], true)
+    out = {"moved": _pose_differences(aligned, given, metres_per_unit)}
+    out.update(_errors_against_truth(data, "transforms_test.json", given, aligned, metres_per_unit))
     return out
 
 
