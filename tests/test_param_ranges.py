@@ -47,6 +47,11 @@ OUT_OF_RANGE = [
     ("train", {"lr": -0.01}, "lr"),
     ("train", {"checkpoints": [100, 0]}, "checkpoints[1]"),
     ("train", {"preview_every": -1}, "preview_every"),
+    ("train", {"pose_delay": 1.5}, "pose_delay"),
+    ("train", {"pose_pivot": -0.5}, "pose_pivot"),
+    ("train", {"pose_lr": 0.0}, "pose_lr"),
+    ("train", {"align_test_steps": -1}, "align_test_steps"),
+    ("train", {"refine_focal": True}, "refine_focal"),  # without refine_poses
     # depth
     ("depth", {"step": 0.003}, "step"),
     ("depth", {"step": 0.0}, "step"),
@@ -114,6 +119,7 @@ OUT_OF_RANGE = [
     # calibrate
     ("calibrate", {"fov": 0.0}, "fov"),
     ("calibrate", {"min_markers": 0}, "min_markers"),
+    ("calibrate", {"min_views": 0}, "min_views"),
     ("calibrate", {"scale": -1.0}, "scale"),
     ("calibrate", {"test_every": -2}, "test_every"),
     ("calibrate", {"method": "colmap"}, "dataset"),

@@ -160,7 +160,8 @@ class Params:
 
     def check_params(self) -> None:
         if self.refine_focal and not self.refine_poses:
-            raise ParamError("refine_focal", "needs refine_poses = true")
+            raise ParamError("refine_focal", "expected refine_poses = true with it (the focal correction learns "
+                                             "with the poses)")
         if self.refine_poses and self.view_ramp > 0:
             raise ParamError("refine_poses", "not with view_ramp: the pose corrections' gradient takes the view "
                                              "directions unscaled (set view_ramp = 0)")
