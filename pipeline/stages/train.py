@@ -139,7 +139,9 @@ class Params:
     1: at the scene's depth, where a turn orbits the scene and a move shifts the image)."""
     refine_focal: bool = False
     """With refine_poses: refine one scale of the focal lengths all views share as well, for a
-    camera whose focal length is only guessed (transforms.json then holds the refined ones)."""
+    camera whose focal length is only guessed (transforms.json then holds the refined ones). A
+    first guess 10 % long on the default scene stayed 9.5-9.7 % long after 2000 steps, the poses
+    taking the error (benchmarks/RESULTS.md, "Camera refinement in training")."""
     align_test_steps: NonNegativeInt = 300
     """With refine_poses: the field trains in the frame of its refined cameras, so each held-out
     view's pose is first fitted to its image with the field frozen (BARF's test-time alignment:
