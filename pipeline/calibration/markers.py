@@ -91,6 +91,27 @@ def detect(gray: np.ndarray, board: BoardSpec, detector: cv2.aruco.ArucoDetector
     return refine_edges(srgb_to_linear(gray), det) if refine else det
 
 
+EDGE_LEVEL_PX = 1.0
+"""How far either side of an edge crossing its dark and bright levels are read, pixels: past
+most of a pixel's blur, and short of what lies farther out (the marker's inner bits inside, the
+end of its white margin and the board's darker checker outside), which would move the halfway
+level and the corners with it."""
+
+
+def _crossing(row: np.ndarray, offsets: np.ndarray, lo: float, hi: float) -> float | None:
+    """Where the profile `row` (sampled at `offsets`, dark first) first rises through halfway
+    between `lo` and `hi`; None where there is no clear edge."""
+    if hi - lo < 0.05:
+        return None
+    level = (lo + hi) / 2
+    above = np.nonzero(row >= level)[0]
+    if len(above) == 0 or above[0] == 0:
+        return None
+    j = above[0]
+    frac = (level - row[j - 1]) / max(row[j] - row[j - 1], 1e-12)
+    return float(offsets[j - 1] + frac * (offsets[j] - offsets[j - 1]))
+
+
 def srgb_to_linear(gray8: np.ndarray) -> np.ndarray:
     """8-bit sRGB intensities -> linear light in [0, 1] (edges are symmetric only in linear light)."""
     x = gray8.astype(np.float64) / 255.0
@@ -99,7 +120,8 @@ def srgb_to_linear(gray8: np.ndarray) -> np.ndarray:
 
 def refine_edges(linear: np.ndarray, det: Detection) -> Detection:
     """Corners as intersections of the four marker edges, each edge fitted to the points where
-    the intensity profile across it crosses halfway between black and white.
+    the intensity profile across it crosses halfway between the dark and bright levels read just
+    either side of the edge (EDGE_LEVEL_PX).
 
     OpenCV's corner refinement sits a few tenths of a pixel inside a marker's outer corners (a
     corner of a dark square is not the saddle point cornerSubPix looks for), which biases every
@@ -129,16 +151,20 @@ def refine_edges(linear: np.ndarray, det: Detection) -> Detection:
             edge = []
             q = max(1, len(offsets) // 5)
             for row, p0 in zip(prof, base):
-                lo, hi = row[:q].mean(), row[-q:].mean()
-                if hi - lo < 0.05:
+                x = _crossing(row, offsets, row[:q].mean(), row[-q:].mean())
+                if x is None:
                     continue
-                level = (lo + hi) / 2
-                above = np.nonzero(row >= level)[0]
-                if len(above) == 0 or above[0] == 0:
-                    continue
-                j = above[0]
-                frac = (level - row[j - 1]) / max(row[j] - row[j - 1], 1e-12)
-                edge.append(p0 + (offsets[j - 1] + frac * (offsets[j] - offsets[j - 1])) * n)
+                # The levels again, read EDGE_LEVEL_PX either side of the crossing: the ends of
+                # the profile may lie on the board's darker checker, which pulls the halfway
+                # level, and every corner, inwards (the markers look smaller, the cameras farther).
+                for _ in range(2):
+                    lo = np.interp(x - EDGE_LEVEL_PX, offsets, row)
+                    hi = np.interp(x + EDGE_LEVEL_PX, offsets, row)
+                    x = _crossing(row, offsets, lo, hi)
+                    if x is None:
+                        break
+                if x is not None:
+                    edge.append(p0 + x * n)
             if len(edge) < 3:
                 lines = None
                 break
