@@ -215,3 +215,53 @@ def test_colmap_model_round_trips_to_the_same_poses(project, scene):
     errors = [np.linalg.norm(a.position - b.position) for a, b in zip(got, cams)]
     assert np.median(errors) < 0.003
     assert abs(json.loads((art / "report.json").read_text())["scale"] - 10.0) < 0.05
+
+
+def _board_view(scene):
+    """(gray image, decoded markers, true world-to-camera, intrinsics) of the scene's view that
+    decodes the most markers."""
+    from pipeline.calibration.bundle import Intrinsics
+    from pipeline.calibration.markers import BoardSpec, detect, make_detector
+
+    board = BoardSpec.load(scene / "gt" / "board.json")
+    detector = make_detector(board.dictionary)
+    cams, paths, _ = read_transforms(scene / "gt" / "transforms.json")
+    views = []
+    for cam, path in zip(cams, paths):
+        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        views.append((detect(gray, board, detector).n_markers, gray, cam))
+    n, gray, cam = max(views, key=lambda v: v[0])
+    k, w2c = cam.to_opencv()
+    assert n >= 3
+    return board, gray, detect(gray, board, detector), w2c, Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2])
+
+
+def test_board_search_finds_the_markers_one_decoded_marker_leads_to(scene):
+    from pipeline.calibration.board_search import pose_from_board
+    from pipeline.calibration.markers import Detection
+    from pipeline.calibration.rigid import rotation_error_deg
+
+    board, gray, decoded, w2c, intr = _board_view(scene)
+    one = Detection(decoded.image_points[:4], decoded.world_points[:4], decoded.marker_ids[:4])
+    hit = pose_from_board(gray, one, board, intr, min_markers=2)
+    assert hit is not None
+    pose, found = hit
+    assert found.n_markers >= decoded.n_markers - 1
+    assert rotation_error_deg(pose[:3, :3], w2c[:3, :3]) < 0.5
+    centre = lambda m: -m[:3, :3].T @ m[:3, 3]  # noqa: E731
+    assert 1000 * np.linalg.norm(centre(pose) - centre(w2c)) < 5.0
+
+
+def test_board_search_refuses_a_marker_where_none_is(scene):
+    """A marker 'decoded' on a blank image leads to markers whose bits are not there."""
+    from pipeline.calibration.board_search import pose_from_board
+    from pipeline.calibration.markers import Detection
+
+    board, gray, decoded, _w2c, intr = _board_view(scene)
+    blank = np.full_like(gray, 200)
+    one = Detection(decoded.image_points[:4], decoded.world_points[:4], decoded.marker_ids[:4])
+    assert pose_from_board(blank, one, board, intr, min_markers=2) is None
+    # The same image with the markers' ids swapped: the bits disagree with every projection.
+    swapped = Detection(decoded.image_points[:4], decoded.world_points[4:8], decoded.marker_ids[4:8])
+    hit = pose_from_board(gray, swapped, board, intr, min_markers=2)
+    assert hit is None

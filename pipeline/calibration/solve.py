@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.calibration.board_search import pose_from_board
 from pipeline.calibration.bundle import Intrinsics, adjust, initial_pose
 from pipeline.calibration.markers import BoardSpec, Detection, detect, make_detector
 from pipeline.calibration.rigid import similarity
@@ -71,6 +72,8 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
     size = _expected_size(views, images)
     records = [{"file": str(v.path), "split": v.split} for v in views]
     detections: dict[int, Detection] = {}
+    decoded: dict[int, Detection] = {}
+    """Every readable view's decoded markers, enough or not (the board search starts from them)."""
     for i, (v, img) in enumerate(zip(views, images)):
         if img is None:
             records[i]["reason"] = reads[i][1]
@@ -79,6 +82,7 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
         else:
             det = detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), board, detector)
             records[i].update(markers=det.n_markers, corners=len(det.image_points))
+            decoded[i] = det
             if det.n_markers < p.min_markers:
                 records[i]["reason"] = f"{det.n_markers} board marker(s) found, min_markers = {p.min_markers}"
             else:
@@ -98,23 +102,29 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
                         f"{rejected_files(records)}")
     refine = ((("fx", "fy") if p.refine_focal else ()) + (("cx", "cy") if p.refine_principal_point else ())
               + (("k1", "k2") if p.distortion else ()))
-    used = sorted(poses0)
-    while True:
-        ba = adjust([detections[i] for i in used], [poses0[i] for i in used], intr0, refine,
-                    outlier_px=p.outlier_px)
-        bad = {}
-        for k, i in enumerate(used):
-            kept = int(ba.inliers[k].sum()) // 4
-            if kept < p.min_markers:
-                bad[i] = (f"{kept} of {detections[i].n_markers} markers agree with the others' solution, "
-                          f"min_markers = {p.min_markers}")
-            elif not ba.rms(k) <= p.max_view_rms:
-                bad[i] = f"reprojection RMS {ba.rms(k):.2f} px > max_view_rms = {p.max_view_rms}"
-        if not bad or len(used) - len(bad) < p.min_views:
-            break
-        for i, reason in bad.items():
-            records[i]["reason"] = reason
-        used = [i for i in used if i not in bad]
+    ba, used = _adjusted(sorted(poses0), detections, poses0, intr0, refine, records, p)
+    initial = dict(poses0)
+    """Each view's first pose, for the recording."""
+    # Views left out so far get a second look: the board's markers searched for from a first
+    # pose that one decoded marker gives (board_search), with the intrinsics adjusted so far.
+    rescued = []
+    for i in sorted(set(decoded) - set(used)):
+        if decoded[i].n_markers == 0:
+            continue
+        hit = pose_from_board(cv2.cvtColor(images[i], cv2.COLOR_BGR2GRAY), decoded[i], board, ba.intrinsics,
+                              p.min_markers)
+        if hit is None:
+            records[i]["reason"] += "; the board search found no pose either"
+            continue
+        poses0[i], detections[i] = hit
+        initial[i] = hit[0]
+        records[i].pop("reason")
+        records[i].update(board_search_markers=hit[1].n_markers)
+        rescued.append(i)
+    if rescued:
+        # Again from where the first adjustment ended, so that it only has the new views to fit.
+        poses0.update({i: ba.poses[k] for k, i in enumerate(used)})
+        ba, used = _adjusted(sorted(used + rescued), detections, poses0, ba.intrinsics, refine, records, p)
 
     w, h = size
     k_cv = ba.intrinsics.K
@@ -123,7 +133,7 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
         cam = Camera.from_opencv(w, h, k_cv, ba.poses[k])
         out_views[i].camera = cam
         records[i].update(status="used", rms_px=ba.rms(k), inliers=int(ba.inliers[k].sum()))
-        init = Camera.from_opencv(w, h, intr0.K, poses0[i])
+        init = Camera.from_opencv(w, h, intr0.K, initial[i])
         ctx.log.camera(f"world/initial/{i:04d}", init, static=True)
         ctx.log.camera(f"world/refined/{i:04d}", cam, image=images[i][..., ::-1], static=True)
         det = detections[i]
@@ -149,6 +159,29 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
                "cx": ba.intrinsics.cx + 0.5, "cy": ba.intrinsics.cy + 0.5,
                "k1": ba.intrinsics.k1, "k2": ba.intrinsics.k2}
     return Result("aruco", out_views, report, metrics, undistorted)
+
+
+def _adjusted(used: list[int], detections: dict[int, Detection], poses0: dict[int, np.ndarray], intr0: Intrinsics,
+              refine: tuple[str, ...], records: list[dict], p):
+    """Bundle adjustment of the views `used`, again without those whose markers disagree with
+    the solution or whose reprojection RMS is too large (their records say why), for as long as
+    min_views remain. Returns (the adjustment, the views it holds)."""
+    while True:
+        ba = adjust([detections[i] for i in used], [poses0[i] for i in used], intr0, refine,
+                    outlier_px=p.outlier_px)
+        bad = {}
+        for k, i in enumerate(used):
+            kept = int(ba.inliers[k].sum()) // 4
+            if kept < p.min_markers:
+                bad[i] = (f"{kept} of {detections[i].n_markers} markers agree with the others' solution, "
+                          f"min_markers = {p.min_markers}")
+            elif not ba.rms(k) <= p.max_view_rms:
+                bad[i] = f"reprojection RMS {ba.rms(k):.2f} px > max_view_rms = {p.max_view_rms}"
+        if not bad or len(used) - len(bad) < p.min_views:
+            return ba, used
+        for i, reason in bad.items():
+            records[i]["reason"] = reason
+        used = [i for i in used if i not in bad]
 
 
 def _initial_intrinsics(views: list[View], size: tuple[int, int], p) -> Intrinsics:
