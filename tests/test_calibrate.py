@@ -265,3 +265,4 @@ def test_board_search_refuses_a_marker_where_none_is(scene):
     swapped = Detection(decoded.image_points[:4], decoded.world_points[4:8], decoded.marker_ids[4:8])
     hit = pose_from_board(gray, swapped, board, intr, min_markers=2)
     assert hit is None
+

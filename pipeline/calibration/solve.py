@@ -105,10 +105,11 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
     ba, used = _adjusted(sorted(poses0), detections, poses0, intr0, refine, records, p)
     initial = dict(poses0)
     """Each view's first pose, for the recording."""
+    search = p.method == "aruco_features"
     # Views left out so far get a second look: the board's markers searched for from a first
     # pose that one decoded marker gives (board_search), with the intrinsics adjusted so far.
     rescued = []
-    for i in sorted(set(decoded) - set(used)):
+    for i in sorted(set(decoded) - set(used)) if search else ():
         if decoded[i].n_markers == 0:
             continue
         hit = pose_from_board(cv2.cvtColor(images[i], cv2.COLOR_BGR2GRAY), decoded[i], board, ba.intrinsics,
@@ -143,6 +144,8 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
                          colors=[230, 30, 30], radii=1.0)
         ctx.log.set_time("view", i)
         ctx.log.scalar("reprojection_rms_px", ba.rms(k))
+    if search:
+        _register_by_features(ctx, out_views, images, decoded, used, ba, records, p)
     for r in records:
         if "status" not in r:
             r["status"] = "rejected"
@@ -152,13 +155,62 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
         usable = [i for i, v in enumerate(out_views) if v.camera is not None]
         for k, i in enumerate(usable):
             undistorted[k] = cv2.undistort(images[i], k_cv, ba.intrinsics.dist)
-    report = {"method": "aruco", "board": str(board_file), "intrinsics_initial_opencv": intr0.as_dict(),
+    report = {"method": p.method, "board": str(board_file), "intrinsics_initial_opencv": intr0.as_dict(),
               "intrinsics_refined_opencv": ba.intrinsics.as_dict(), "refined": list(refine),
               "overall_rms_px": ba.overall_rms(), "views": records}
     metrics = {"overall_rms_px": ba.overall_rms(), "fx": ba.intrinsics.fx, "fy": ba.intrinsics.fy,
                "cx": ba.intrinsics.cx + 0.5, "cy": ba.intrinsics.cy + 0.5,
                "k1": ba.intrinsics.k1, "k2": ba.intrinsics.k2}
-    return Result("aruco", out_views, report, metrics, undistorted)
+    return Result(p.method, out_views, report, metrics, undistorted)
+
+
+def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int, Detection], used: list[int], ba,
+                          records: list[dict], p) -> None:
+    """Views still without a pose, registered by their image features against the views the
+    markers placed (feature_registration), each guided by its decoded markers' planar-PnP
+    solutions where it has any. Their cameras go into out_views; their records say how."""
+    from pipeline.calibration import feature_registration as fr
+
+    left = [i for i in sorted(decoded) if i not in used]
+    if not left:
+        return
+    intr = ba.intrinsics
+
+    def gray(i):
+        img = cv2.undistort(images[i], intr.K, intr.dist) if p.distortion else images[i]
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+
+    pinhole = Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy)  # the features are undistorted
+    known = {i: (fr.features(gray(i)), ba.poses[k]) for k, i in enumerate(used)}
+    h, w = images[used[0]].shape[:2]
+    with ctx.progress(len(left), "registering views by image features") as bar:
+        for i in left:
+            _register_one(ctx, i, out_views, images, decoded[i], known, intr, pinhole, gray(i), records, p, w, h)
+            bar.advance()
+
+
+def _register_one(ctx, i: int, out_views: list[View], images, det: Detection, known, intr: Intrinsics,
+                  pinhole: Intrinsics, gray: np.ndarray, records: list[dict], p, w: int, h: int) -> None:
+    from pipeline.calibration import feature_registration as fr
+
+    guesses = []
+    for start in range(0, len(det.image_points), 4):
+        count, rvecs, tvecs, _ = cv2.solvePnPGeneric(det.world_points[start:start + 4], det.image_points[start:start + 4],
+                                                     intr.K, intr.dist, flags=cv2.SOLVEPNP_IPPE)
+        for rvec, tvec in zip(rvecs[:count], tvecs[:count]):
+            if tvec[2, 0] > 0:
+                g = np.eye(4)
+                g[:3, :3], g[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+                guesses.append(g)
+    found = fr.register(fr.features(gray), known, pinhole, guesses, p.min_feature_inliers)
+    if found is None:
+        records[i]["reason"] += f"; fewer than min_feature_inliers = {p.min_feature_inliers} image features agree on a pose"
+        return
+    out_views[i].camera = Camera.from_opencv(w, h, intr.K, found.w2c)
+    records[i].pop("reason")
+    records[i].update(status="used", registered_by="features", feature_inliers=found.inliers,
+                      feature_matches=found.matches, rms_px=found.rms_px)
+    ctx.log.camera(f"world/refined/{i:04d}", out_views[i].camera, image=images[i][..., ::-1], static=True)
 
 
 def _adjusted(used: list[int], detections: dict[int, Detection], poses0: dict[int, np.ndarray], intr0: Intrinsics,

@@ -2,6 +2,11 @@
 
 method "aruco": detect the board's markers in every image, initialise each camera by PnP,
 then refine all poses (and, if asked, shared intrinsics) by robust bundle adjustment.
+"aruco_features" (the default): as aruco, then the views it left out looked at again: the
+board's markers searched for from the pose one decoded marker gives (those too small or too
+oblique to decode, fitted and checked once their ids are known), and, for views the board still
+cannot place, image features matched to the placed views, triangulated from them and the view
+found by RANSAC PnP.
 "known": poses given (robot kinematics, a fixed workcell, synthetic truth), validated.
 "colmap": a COLMAP text model, put in metric scale and the board's frame when markers show.
 "transforms": a NeRF-format dataset (instant-ngp, nerfstudio, Blender, Dex-NeRF).
@@ -25,7 +30,7 @@ from pipeline.params import InputPath, NonNegativeFloat, NonNegativeInt, ParamEr
 
 @dataclass
 class Params:
-    method: Literal["aruco", "known", "colmap", "transforms"] = "aruco"
+    method: Literal["aruco_features", "aruco", "known", "colmap", "transforms"] = "aruco_features"
     """How poses are found: from markers, given, or imported (see the module docstring)."""
     images: InputPath | None = None
     """A folder of photos, when they do not come from an input stage (aruco, colmap)."""
@@ -54,7 +59,9 @@ class Params:
     distortion: bool = False
     """aruco: also estimate radial distortion k1, k2, and write undistorted images."""
     min_markers: PositiveInt = 2
-    """A view needs at least this many board markers to be used."""
+    """A view needs at least this many board markers to be placed by them."""
+    min_feature_inliers: PositiveInt = 30
+    """aruco_features: a view placed by image features needs this many of them to agree."""
     min_views: PositiveInt = 8
     """Fail when fewer usable views than this remain (a NeRF of fewer views has too little to
     agree on)."""
@@ -92,7 +99,7 @@ def run(ctx, p: Params) -> None:
         else:
             raise UserError(f"calibrate ({p.method}): no images; give an input stage, `images` or `dataset`")
 
-    if p.method == "aruco":
+    if p.method in ("aruco", "aruco_features"):
         from pipeline.calibration.solve import calibrate_with_markers
 
         if board_file is None:
