@@ -140,12 +140,15 @@ def test_the_nerf_section_shows_the_pose_errors_before_and_after_refinement(tmp_
 
     metrics = {"psnr_test": 26.8, "psnr_test_given_poses": 25.28, "psnr_train": 28.0,
                "pose_refinement": {"moved": errors(0.097, 1.32), "error_before": errors(0.145, 1.85),
-                                   "error_after": errors(0.103, 1.33), "focal_scale": 0.9905}}
+                                   "error_after": errors(0.103, 1.33), "focal_scale": 0.9905,
+                                   "error_after_similarity": dict(errors(0.068, 0.37), scale=0.99676)}}
     summary = {}
     text = "\n".join(_train(None, Entry("train", "train", tmp_path, metrics, {}), summary))
     assert "| training pose error against the truth, as given | 0.145 degrees, 1.85 mm (max 0.290, 3.70) |" in text
     assert "| training pose error against the truth, refined | 0.103 degrees, 1.33 mm (max 0.206, 2.66) |" in text
     assert "| focal lengths refined by | -0.95 % |" in text
+    assert ("| refined, after the similarity that best maps them onto the truth (scale 0.9968) | 0.068 degrees, "
+            "0.37 mm (max 0.136, 0.74) |") in text
     assert "25.28 dB" in text
     assert summary["pose_refinement"]["error_after"]["translation_mm_median"] == 1.33
 

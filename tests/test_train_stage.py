@@ -360,6 +360,10 @@ def test_refined_poses_are_written_and_scored(project):
     for key, moved in scores["moved"].items():  # true poses in: what they moved is their error
         assert scores["error_after"][key] == pytest.approx(moved, rel=1e-3, abs=1e-3)
     assert 0 < scores["moved"]["rotation_deg_median"] < 1.0 and scores["moved"]["translation_mm_max"] < 20
+    # Given true poses, the similarity that best maps them onto the truth is none at all.
+    assert scores["error_before_similarity"]["scale"] == pytest.approx(1.0, abs=1e-6)
+    assert scores["error_before_similarity"]["translation_mm_median"] < 1e-3
+    assert 0.9 < scores["error_after_similarity"]["scale"] < 1.1
 
 
 def test_pose_refinement_with_view_ramp_is_refused(project):

@@ -495,6 +495,10 @@ def _pose_rows(poses: dict, m: dict) -> list[list]:
     if "error_before" in poses:
         rows += [["training pose error against the truth, as given", errors(poses["error_before"])],
                  ["training pose error against the truth, refined", errors(poses["error_after"])]]
+    if "error_after_similarity" in poses:
+        e = poses["error_after_similarity"]
+        rows.append(["refined, after the similarity that best maps them onto the truth (scale "
+                     f"{e['scale']:.4f})", errors(e)])
     if "focal_scale" in poses:
         rows.append(["focal lengths refined by", f"{100 * (poses['focal_scale'] - 1):+.2f} %"])
     if "psnr_test_given_poses" in m:

@@ -492,8 +492,27 @@ def _errors_against_truth(data: Path, transforms: str, before, after, metres_per
     if not idx:
         return {}
     true = [truth[k].c2w for k in idx]
-    return {"error_before": _pose_differences([before[k] for k in idx], true, metres_per_unit),
-            "error_after": _pose_differences([after[k] for k in idx], true, metres_per_unit)}
+    out = {"error_before": _pose_differences([before[k] for k in idx], true, metres_per_unit),
+           "error_after": _pose_differences([after[k] for k in idx], true, metres_per_unit)}
+    if len(idx) >= 3:
+        for name, poses in (("before", before), ("after", after)):
+            moved, scale = _similar_to(np.array([poses[k] for k in idx]), np.array(true))
+            out[f"error_{name}_similarity"] = dict(_pose_differences(moved, true, metres_per_unit), scale=scale)
+    return out
+
+
+def _similar_to(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, float]:
+    """Camera-to-world poses `c2w` moved by the similarity that best maps their centres onto
+    those of `true` (BARF's pose error is measured after it), and that similarity's scale: what
+    is left are the errors of the cameras against each other, not of the frame they share (whose
+    scale only the calibration's board can tell; a NeRF cannot)."""
+    from pipeline.calibration.rigid import similarity
+
+    scale, rot, shift = similarity(c2w[:, :3, 3], true[:, :3, 3])
+    out = c2w.copy()
+    out[:, :3, :3] = rot @ c2w[:, :3, :3]
+    out[:, :3, 3] = scale * c2w[:, :3, 3] @ rot.T + shift
+    return out, float(scale)
 
 
 def _true_cameras(data: Path, transforms: str) -> list:
