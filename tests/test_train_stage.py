@@ -329,7 +329,7 @@ def test_test_time_alignment_fits_held_out_poses_to_the_field(project):
     poses the field was trained in, with the field left as it was."""
     from pipeline.nerf.trainer import Views
 
-    views, box, field, cfg, trainer = _field_on_true_poses(project, refine_poses=True, pose_lr=1e-7)
+    views, box, field, cfg, trainer = _field_on_true_poses(project, refine_poses=True, pose_lr=1e-7, hold_pose_frame=False)
     before_state = trainer.field.state()
     held = slice(0, 4)
     moved = _turned(views.c2w[held], 1.5, 0.015, seed=3)

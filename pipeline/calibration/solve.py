@@ -11,9 +11,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.calibration.board_search import pose_from_board
+from pipeline.calibration.board_search import pose_from_board, projected_markers
 from pipeline.calibration.bundle import Intrinsics, adjust, initial_pose
-from pipeline.calibration.markers import BoardSpec, Detection, detect, make_detector
+from pipeline.calibration.markers import BoardSpec, Detection, detect, make_detector, srgb_to_linear
 from pipeline.calibration.rigid import similarity
 from pipeline.cameras import rigid_problem
 from pipeline.calibration.views import View, resolve_image
@@ -106,6 +106,13 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
     initial = dict(poses0)
     """Each view's first pose, for the recording."""
     search = p.method == "aruco_features"
+    if search:
+        # Each placed view's markers that the decoder missed, found from its adjusted pose
+        # (board_search), join its decoded ones; then all are adjusted again.
+        for k, i in enumerate(used):
+            detections[i] = _with_projected_markers(images[i], detections[i], board, ba.intrinsics, ba.poses[k])
+            poses0[i] = ba.poses[k]
+        ba, used = _adjusted(used, detections, poses0, ba.intrinsics, refine, records, p)
     # Views left out so far get a second look: the board's markers searched for from a first
     # pose that one decoded marker gives (board_search), with the intrinsics adjusted so far.
     rescued = []
@@ -133,7 +140,8 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
     for k, i in enumerate(used):
         cam = Camera.from_opencv(w, h, k_cv, ba.poses[k])
         out_views[i].camera = cam
-        records[i].update(status="used", rms_px=ba.rms(k), inliers=int(ba.inliers[k].sum()))
+        records[i].update(status="used", rms_px=ba.rms(k), inliers=int(ba.inliers[k].sum()),
+                          markers_used=detections[i].n_markers)
         init = Camera.from_opencv(w, h, intr0.K, initial[i])
         ctx.log.camera(f"world/initial/{i:04d}", init, static=True)
         ctx.log.camera(f"world/refined/{i:04d}", cam, image=images[i][..., ::-1], static=True)
@@ -162,6 +170,21 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
                "cx": ba.intrinsics.cx + 0.5, "cy": ba.intrinsics.cy + 0.5,
                "k1": ba.intrinsics.k1, "k2": ba.intrinsics.k2}
     return Result(p.method, out_views, report, metrics, undistorted)
+
+
+def _with_projected_markers(image: np.ndarray, det: Detection, board: BoardSpec, intr: Intrinsics,
+                            w2c: np.ndarray) -> Detection:
+    """`det` with the board's markers that the pose `w2c` puts wholly in view and that
+    board_search finds there, those it does not hold already."""
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary))
+    found = projected_markers(gray, srgb_to_linear(gray), board, dictionary, intr, w2c)
+    new = ~np.isin(found.marker_ids, det.marker_ids)
+    if not new.any():
+        return det
+    return Detection(np.concatenate([det.image_points, found.image_points[new]]),
+                     np.concatenate([det.world_points, found.world_points[new]]),
+                     np.concatenate([det.marker_ids, found.marker_ids[new]]))
 
 
 def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int, Detection], used: list[int], ba,

@@ -63,6 +63,33 @@ class PoseCorrections:
         else:
             self.grad_focal.fill(0)
 
+    def hold_frame(self) -> None:
+        """Take out of the corrections the similarity (scale, turn and shift of all the cameras
+        together) that best maps the given cameras' centres onto the corrected ones, so that the
+        corrected cameras keep the given ones' frame: their scale and placement come from the
+        calibration's board, which a NeRF cannot see (left free, they drifted by 0.1-0.15 %
+        in scale). Needs 3 views or more."""
+        from scipy.spatial.transform import Rotation
+
+        from pipeline.calibration.rigid import similarity
+
+        c2w0 = self.c2w0.to_numpy().astype(np.float64)
+        if len(c2w0) < 3:
+            return
+        self.apply()
+        c2w = self.c2w.to_numpy().astype(np.float64)
+        scale, rot, shift = similarity(c2w0[:, :3, 3], c2w[:, :3, 3])
+        # The corrected cameras moved back by the inverse of that similarity.
+        held_rot = rot.T @ c2w[:, :3, :3]
+        held_centre = (c2w[:, :3, 3] - shift) @ rot / scale
+        twist = np.empty((len(c2w0), 6))
+        twist[:, :3] = Rotation.from_matrix(held_rot @ np.transpose(c2w0[:, :3, :3], (0, 2, 1))).as_rotvec()
+        turn = Rotation.from_rotvec(twist[:, :3]).as_matrix()
+        z = c2w0[:, :3, 2]
+        swing = self.pivot.to_numpy().astype(np.float64)[:, None] * (np.einsum("nij,nj->ni", turn, z) - z)
+        twist[:, 3:] = held_centre - c2w0[:, :3, 3] - swing
+        self.twist.from_numpy(twist.astype(np.float32))
+
     def poses(self) -> np.ndarray:
         """(n, 4, 4) the corrected camera-to-world poses, float64."""
         self.apply()

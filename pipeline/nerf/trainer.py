@@ -29,6 +29,11 @@ MIN_CAPACITY = 1 << 15
 go through them in chunks of this size, and chunks of a few thousand samples (2048 a step)
 made those passes thousands of launches (minutes on the dev VM, more than a minute on an H200)."""
 
+HOLD_FRAME_EVERY = 10
+"""With hold_pose_frame, how often (steps) the corrections' common similarity is taken out: a
+round trip of the corrections to the host, negligible on the CPU, and drift over ten steps is
+far below what it corrects."""
+
 
 @dataclass
 class TrainConfig:
@@ -110,6 +115,10 @@ class TrainConfig:
     """Where a view's correction turns its camera: about the point on its optical axis this
     fraction of its distance to the box's centre in front of it (0: about its own centre; 1: at
     the scene's depth, where a turn orbits the scene and a move shifts the image)."""
+    hold_pose_frame: bool = True
+    """With refine_poses, keep the refined cameras in the given cameras' frame: every
+    HOLD_FRAME_EVERY steps the similarity between the given and corrected camera centres is taken
+    out of the corrections (PoseCorrections.hold_frame)."""
     refine_focal: bool = False
     """With refine_poses, refine one focal-length scale all training views share as well (at
     focal_lr, in log scale): for a camera whose focal length is only guessed."""
@@ -340,6 +349,8 @@ class Trainer:
                 self._pose_gradients(self.poses, self.order, first, n_rays, n_samples)
                 scale = lr / cfg.lr * min(1.0, 2.0 * ramp - 1.0)
                 self.poses.step(cfg.pose_lr * scale, cfg.focal_lr * scale)
+                if cfg.hold_pose_frame and it % HOLD_FRAME_EVERY == 0:
+                    self.poses.hold_frame()
         # The networks' weights in one launch; the table skips entries no sample touched; the
         # environment has no decay.
         adam.adam_matrices(*self._weight_arrays, lr, 0.9, 0.99, 1e-15, it, cfg.l2)

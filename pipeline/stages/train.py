@@ -137,6 +137,12 @@ class Params:
     """Where a view's correction turns its camera: about the point on its optical axis this
     fraction of its distance to the scene box's centre in front of it (0: about its own centre;
     1: at the scene's depth, where a turn orbits the scene and a move shifts the image)."""
+    hold_pose_frame: bool = True
+    """With refine_poses: keep the refined cameras in the frame of the given ones (the similarity
+    between them, scale, turn and shift of all cameras together, is taken out of the corrections
+    every few steps). A NeRF cannot see that frame, only the calibration's board can: left free,
+    the refined cameras of the default scene and of a second layout drifted 0.1-0.15 % in scale
+    (0.9 mm at the cameras' 0.6 m) while their errors against each other fell to 0.4 mm."""
     refine_focal: bool = False
     """With refine_poses: refine one scale of the focal lengths all views share as well, for a
     camera whose focal length is only guessed (transforms.json then holds the refined ones). A
@@ -243,7 +249,7 @@ def run(ctx, p: Params) -> None:
                        view_ramp=p.view_ramp,
                        near_plane=p.near_plane, opaque_floor=p.opaque_floor,
                        refine_poses=p.refine_poses, pose_lr=p.pose_lr, pose_pivot=p.pose_pivot,
-                       pose_delay=p.pose_delay,
+                       pose_delay=p.pose_delay, hold_pose_frame=p.hold_pose_frame,
                        refine_focal=p.refine_focal,
                        seed=seed)
     started = time.perf_counter()
