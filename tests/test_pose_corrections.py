@@ -1,0 +1,62 @@
+"""PoseCorrections.hold_frame: the corrections' common similarity is taken out, what differs
+between the cameras is kept."""
+
+import numpy as np
+import pytest
+import taichi as ti
+from scipy.spatial.transform import Rotation
+
+from pipeline.cameras import look_at
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _taichi():
+    ti.init(arch=ti.cpu, offline_cache=True, log_level=ti.WARN)
+
+
+def _cameras(n=12, seed=0):
+    rng = np.random.default_rng(seed)
+    eyes = rng.normal(size=(n, 3))
+    eyes[:, 2] = np.abs(eyes[:, 2]) + 0.3
+    eyes *= 0.6 / np.linalg.norm(eyes, axis=1, keepdims=True)
+    return np.array([look_at(e, (0.0, 0.0, 0.0)) for e in eyes])
+
+
+@pytest.mark.parametrize("pivot", [0.0, 0.3])
+def test_a_common_similarity_is_taken_out_and_own_corrections_kept(pivot):
+    from pipeline.nerf.pose_corrections import PoseCorrections
+
+    c2w = _cameras()
+    n = len(c2w)
+    pc = PoseCorrections(c2w, np.tile([300.0, 300.0, 160.0, 120.0], (n, 1)), pivot=np.full(n, pivot))
+    rng = np.random.default_rng(1)
+    own = np.concatenate([rng.normal(size=(n, 3)) * 1e-3, rng.normal(size=(n, 3)) * 1e-3], 1)
+    pc.twist.from_numpy(own.astype(np.float32))
+    target = pc.poses()
+    pc.hold_frame()
+    reference = pc.poses()  # the own corrections with their common part taken out
+    # The same cameras, then all moved together: scaled 0.3 %, turned 0.2 degrees, shifted 2 mm.
+    turn = Rotation.from_rotvec(np.radians(0.2) * np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]))
+    together = target.copy()
+    together[:, :3, :3] = turn.as_matrix() @ target[:, :3, :3]
+    together[:, :3, 3] = 1.003 * target[:, :3, 3] @ turn.as_matrix().T + np.array([0.002, -0.001, 0.0015])
+    twist = np.empty((n, 6))
+    twist[:, :3] = Rotation.from_matrix(together[:, :3, :3] @ np.transpose(c2w[:, :3, :3], (0, 2, 1))).as_rotvec()
+    swing = pivot * (np.einsum("nij,nj->ni", Rotation.from_rotvec(twist[:, :3]).as_matrix(), c2w[:, :3, 2])
+                     - c2w[:, :3, 2])
+    twist[:, 3:] = together[:, :3, 3] - c2w[:, :3, 3] - swing
+    pc.twist.from_numpy(twist.astype(np.float32))
+    np.testing.assert_allclose(pc.poses(), together, atol=2e-6)  # the twist above is the moved cameras
+    pc.hold_frame()
+    held = pc.poses()
+    # Moving all cameras together changes nothing once the frame is held.
+    np.testing.assert_allclose(held, reference, atol=2e-6)
+    # The given and the held cameras share their frame: the best similarity between them is none.
+    from pipeline.calibration.rigid import similarity
+
+    scale, rot, shift = similarity(c2w[:, :3, 3], held[:, :3, 3])
+    assert abs(scale - 1) < 1e-5 and np.abs(rot - np.eye(3)).max() < 1e-5 and np.abs(shift).max() < 1e-5
+    # What differs between the cameras stays: their own corrections are still there.
+    assert np.abs(held[:, :3, 3] - c2w[:, :3, 3]).max() > 1e-3
+    pc.hold_frame()
+    np.testing.assert_allclose(pc.poses(), held, atol=1e-6)  # already in the given frame
