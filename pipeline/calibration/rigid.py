@@ -21,6 +21,15 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     return scale, rot, mu_d - scale * rot @ mu_s
 
 
+def moved_by_similarity(c2w: np.ndarray, scale: float, rot: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """Camera-to-world poses (n, 4, 4) moved by the similarity x -> scale rot x + shift: each
+    camera turned by rot and its centre mapped (a copy, float64)."""
+    out = np.array(c2w, np.float64)
+    out[:, :3, :3] = rot @ out[:, :3, :3]
+    out[:, :3, 3] = scale * out[:, :3, 3] @ rot.T + shift
+    return out
+
+
 def rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
     c = (np.trace(r1.T @ r2) - 1) / 2
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))

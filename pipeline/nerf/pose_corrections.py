@@ -71,7 +71,7 @@ class PoseCorrections:
         in scale). Needs 3 views or more."""
         from scipy.spatial.transform import Rotation
 
-        from pipeline.calibration.rigid import similarity
+        from pipeline.calibration.rigid import moved_by_similarity, similarity
 
         c2w0 = self.c2w0.to_numpy().astype(np.float64)
         if len(c2w0) < 3:
@@ -80,10 +80,10 @@ class PoseCorrections:
         c2w = self.c2w.to_numpy().astype(np.float64)
         scale, rot, shift = similarity(c2w0[:, :3, 3], c2w[:, :3, 3])
         # The corrected cameras moved back by the inverse of that similarity.
-        held_rot = rot.T @ c2w[:, :3, :3]
-        held_centre = (c2w[:, :3, 3] - shift) @ rot / scale
+        held = moved_by_similarity(c2w, 1.0 / scale, rot.T, -rot.T @ shift / scale)
+        held_centre = held[:, :3, 3]
         twist = np.empty((len(c2w0), 6))
-        twist[:, :3] = Rotation.from_matrix(held_rot @ np.transpose(c2w0[:, :3, :3], (0, 2, 1))).as_rotvec()
+        twist[:, :3] = Rotation.from_matrix(held[:, :3, :3] @ np.transpose(c2w0[:, :3, :3], (0, 2, 1))).as_rotvec()
         turn = Rotation.from_rotvec(twist[:, :3]).as_matrix()
         z = c2w0[:, :3, 2]
         swing = self.pivot.to_numpy().astype(np.float64)[:, None] * (np.einsum("nij,nj->ni", turn, z) - z)

@@ -406,7 +406,7 @@ class Trainer:
         training cameras' centres onto the refined ones, and their focal lengths scaled as the
         training views' were; then `steps` Adam steps (lr decaying tenfold) on a rigid
         correction per view. Returns (c2w (n, 4, 4), intrinsics (n, 4))."""
-        from pipeline.calibration.rigid import similarity
+        from pipeline.calibration.rigid import moved_by_similarity, similarity
 
         if self.poses is None:
             raise ValueError("align_views: the training views' poses were not refined")
@@ -414,9 +414,7 @@ class Trainer:
         given = np.asarray(self.train.c2w, np.float64)
         refined = self.refined_c2w()
         if len(given) >= 3:
-            scale, rot, shift = similarity(given[:, :3, 3], refined[:, :3, 3])
-            c2w[:, :3, :3] = rot @ c2w[:, :3, :3]
-            c2w[:, :3, 3] = scale * c2w[:, :3, 3] @ rot.T + shift
+            c2w = moved_by_similarity(c2w, *similarity(given[:, :3, 3], refined[:, :3, 3]))
         intrinsics = np.asarray(views.intrinsics, np.float64).copy()
         intrinsics[:, :2] *= self.poses.focal_scale()
         distance = np.linalg.norm(c2w[:, :3, 3] - self.box.mean(axis=0), axis=1)

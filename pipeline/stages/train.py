@@ -512,13 +512,10 @@ def _similar_to(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, float]:
     those of `true` (BARF's pose error is measured after it), and that similarity's scale: what
     is left are the errors of the cameras against each other, not of the frame they share (whose
     scale only the calibration's board can tell; a NeRF cannot)."""
-    from pipeline.calibration.rigid import similarity
+    from pipeline.calibration.rigid import moved_by_similarity, similarity
 
     scale, rot, shift = similarity(c2w[:, :3, 3], true[:, :3, 3])
-    out = c2w.copy()
-    out[:, :3, :3] = rot @ c2w[:, :3, :3]
-    out[:, :3, 3] = scale * c2w[:, :3, 3] @ rot.T + shift
-    return out, float(scale)
+    return moved_by_similarity(c2w, scale, rot, shift), float(scale)
 
 
 def _true_cameras(data: Path, transforms: str) -> list:
