@@ -82,38 +82,49 @@ def projected_markers(gray: np.ndarray, linear: np.ndarray, board: BoardSpec, di
                      np.repeat(np.array(ids, int)[keep], 4))
 
 
+def single_marker_poses(det: Detection, intr: Intrinsics) -> list[np.ndarray]:
+    """World-to-camera poses, two per marker of `det` (planar PnP, IPPE, on its 4 corners),
+    those that put the board in front of the camera: first guesses where few markers are seen."""
+    poses = []
+    for start in range(0, len(det.image_points), 4):
+        sl = slice(start, start + 4)
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(det.world_points[sl], det.image_points[sl], intr.K, intr.dist,
+                                                 flags=cv2.SOLVEPNP_IPPE)
+        for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
+            if tvec[2, 0] > 0:
+                w2c = np.eye(4)
+                w2c[:3, :3], w2c[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+                poses.append(w2c)
+    return poses
+
+
 def pose_from_board(gray: np.ndarray, decoded: Detection, board: BoardSpec, intr: Intrinsics,
                     min_markers: int, rounds: int = 3) -> tuple[np.ndarray, Detection] | None:
     """A world-to-camera pose and the markers it rests on, for a view whose decoded markers
-    alone gave none: each decoded marker's two planar-PnP solutions are tried as first poses,
-    the board's markers searched for with each (projected_markers) and the pose refitted to
-    what was found, `rounds` times; the first pose that finds the most markers wins. None when
-    none finds `min_markers` markers."""
+    alone gave none: each decoded marker's two planar-PnP solutions are tried as first poses
+    (single_marker_poses), the board's markers searched for with each (projected_markers) and
+    the pose refitted to what was found, `rounds` times; the first pose that finds the most
+    markers wins. None when none finds `min_markers` markers."""
     dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary))
     linear = srgb_to_linear(gray)
     best = None
-    for start in range(0, len(decoded.image_points), 4):
-        sl = slice(start, start + 4)
-        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(decoded.world_points[sl], decoded.image_points[sl], intr.K,
-                                                 intr.dist, flags=cv2.SOLVEPNP_IPPE)
-        for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
-            if tvec[2, 0] <= 0:
-                continue
-            found = None
-            for _ in range(rounds):
-                w2c = np.eye(4)
-                w2c[:3, :3], w2c[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-                found = projected_markers(gray, linear, board, dictionary, intr, w2c)
-                if found.n_markers < max(min_markers, 2):
-                    found = None
-                    break
-                ok, rvec, tvec = cv2.solvePnP(found.world_points, found.image_points, intr.K, intr.dist, rvec.copy(),
-                                              tvec.copy(), useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-                if not ok or tvec[2, 0] <= 0:
-                    found = None
-                    break
-            if found is not None and (best is None or found.n_markers > best[1].n_markers):
-                w2c = np.eye(4)
-                w2c[:3, :3], w2c[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-                best = (w2c, found)
+    for w2c in single_marker_poses(decoded, intr):
+        rvec, tvec = cv2.Rodrigues(w2c[:3, :3])[0], w2c[:3, 3].reshape(3, 1).copy()
+        found = None
+        for _ in range(rounds):
+            w2c = np.eye(4)
+            w2c[:3, :3], w2c[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+            found = projected_markers(gray, linear, board, dictionary, intr, w2c)
+            if found.n_markers < max(min_markers, 2):
+                found = None
+                break
+            ok, rvec, tvec = cv2.solvePnP(found.world_points, found.image_points, intr.K, intr.dist, rvec.copy(),
+                                          tvec.copy(), useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+            if not ok or tvec[2, 0] <= 0:
+                found = None
+                break
+        if found is not None and (best is None or found.n_markers > best[1].n_markers):
+            w2c = np.eye(4)
+            w2c[:3, :3], w2c[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+            best = (w2c, found)
     return best

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.calibration.board_search import pose_from_board, projected_markers
+from pipeline.calibration.board_search import pose_from_board, projected_markers, single_marker_poses
 from pipeline.calibration.bundle import Intrinsics, adjust, initial_pose
 from pipeline.calibration.markers import BoardSpec, Detection, detect, make_detector, srgb_to_linear
 from pipeline.calibration.rigid import similarity
@@ -216,16 +216,7 @@ def _register_one(ctx, i: int, out_views: list[View], images, det: Detection, kn
                   pinhole: Intrinsics, gray: np.ndarray, records: list[dict], p, w: int, h: int) -> None:
     from pipeline.calibration import feature_registration as fr
 
-    guesses = []
-    for start in range(0, len(det.image_points), 4):
-        count, rvecs, tvecs, _ = cv2.solvePnPGeneric(det.world_points[start:start + 4], det.image_points[start:start + 4],
-                                                     intr.K, intr.dist, flags=cv2.SOLVEPNP_IPPE)
-        for rvec, tvec in zip(rvecs[:count], tvecs[:count]):
-            if tvec[2, 0] > 0:
-                g = np.eye(4)
-                g[:3, :3], g[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-                guesses.append(g)
-    found = fr.register(fr.features(gray), known, pinhole, guesses, p.min_feature_inliers)
+    found = fr.register(fr.features(gray), known, pinhole, single_marker_poses(det, intr), p.min_feature_inliers)
     if found is None:
         records[i]["reason"] += f"; fewer than min_feature_inliers = {p.min_feature_inliers} image features agree on a pose"
         return
