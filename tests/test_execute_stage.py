@@ -61,6 +61,13 @@ def test_planned_grasps_on_true_depth_lift_the_bottle(project):
     assert (out / "robot" / "yumi.urdf").is_file()
     assert (project.root / "outputs" / "t.rrd").stat().st_size > 0
 
+    # The trials ran in two processes (3 or more trials, two cores or more); in one they give the
+    # same records.
+    project.stages(STAGES.replace("top = 3", "top = 3\nworkers = 1"))
+    code, _, err = project.cli("run")
+    assert code == 0, err
+    assert json.loads((out / "trials.json").read_text())["trials"] == trials
+
 
 def test_inputs_without_a_scene_or_grasps_are_refused(project):
     project.stages(STAGES.replace('inputs = ["scene", "truth", "sensor"]', 'inputs = ["truth"]'))

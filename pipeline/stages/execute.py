@@ -13,7 +13,11 @@ timeline (`trial` numbers them).
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 import zlib
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Annotated
 
@@ -44,6 +48,9 @@ class Params:
     """Inverse-kinematics tolerances and restarts."""
     log_every: PositiveInt = 8
     """Physics steps between the frames sent to Rerun (8 at 240 Hz: 30 frames a second)."""
+    workers: NonNegativeInt = 0
+    """Processes that run trials side by side (0: one per CPU core, at most 8). Every trial builds
+    its own world, so the trials' outcomes do not depend on it."""
 
     def check_params(self) -> None:
         if not self.grasps:
@@ -52,7 +59,6 @@ class Params:
 
 def run(ctx, p: Params) -> None:
     from pipeline.robots.yumi.urdf import write_urdf
-    from pipeline.sim.ik import IkSolver
     from pipeline.sim.world import load_scene, robot_base_pose
 
     scene, methods = _inputs(ctx, p)
@@ -67,13 +73,15 @@ def run(ctx, p: Params) -> None:
             for r in range(p.repeats):
                 jobs.append((method, g, r))
     viewer = _Viewer(ctx, objects, robot_base_pose(p.sim), p.log_every) if ctx.log.enabled else None
-    ik = IkSolver(urdf, robot_base_pose(p.sim), p.ik)
+    specs = [_trial_spec(ctx, objects, method, g, r) for method, g, r in jobs]
+    workers = min(p.workers or min(os.cpu_count() or 1, 8), len(jobs))
+    setup = (objects, table_friction, urdf, p.sim, p.ik, p.trial, p.log_every, viewer is not None)
     records = []
-    try:
-        for n, (method, g, r) in enumerate(ctx.track(jobs, "grasp trials", total=len(jobs))):
-            records.append(_trial(ctx, p, objects, table_friction, urdf, ik, method, g, r, n, viewer))
-    finally:
-        ik.close()
+    with _trials_run_by(workers, setup) as run_all:
+        results = run_all(specs)
+        for n, ((method, g, r), (result, frames)) in enumerate(ctx.track(zip(jobs, results), "grasp trials",
+                                                                       total=len(jobs))):
+            records.append(_record(ctx, viewer, n, method, g, r, specs[n], result, frames))
     (ctx.out / "trials.json").write_text(json.dumps({"trials": records}, indent=1))
     summary = summarize(records, {m: len(g) for m, g in methods})
     (ctx.out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -112,9 +120,9 @@ def _inputs(ctx, p: Params):
     return scene, methods
 
 
-def _trial(ctx, p: Params, objects, table_friction, urdf, ik, method: str, g: dict, repeat: int, n: int,
-           viewer) -> dict:
-    from pipeline.sim.trial import Grasp, nearest_object, run_trial
+def _trial_spec(ctx, objects, method: str, g: dict, repeat: int):
+    """What one trial needs: the grasp, the object it is meant for and its seed."""
+    from pipeline.sim.trial import Grasp, nearest_object
 
     opening = g.get("opening")
     grasp = Grasp(np.asarray(g["centre"], np.float64), np.asarray(g["closing_axis"], np.float64),
@@ -122,10 +130,61 @@ def _trial(ctx, p: Params, objects, table_friction, urdf, ik, method: str, g: di
     contacts = np.asarray(g.get("contacts") or [g["centre"]], np.float64)
     target = nearest_object(objects, contacts)
     seed = zlib.crc32(f"{ctx.seed}/{method}/{g.get('rank', 0)}/{repeat}".encode())
-    recorder = viewer.start(n, grasp) if viewer else None
-    result = run_trial(objects, table_friction, urdf, p.sim, ik, grasp, target, seed, p.trial, recorder, p.log_every)
+    return grasp, target, seed
+
+
+@contextmanager
+def _trials_run_by(workers: int, setup: tuple):
+    """A `map` of `_run_trial` over trial specs, in order: in this process, or in `workers`
+    processes side by side (fresh interpreters, not forks: the stage's process may hold Taichi's
+    threads)."""
+    if workers <= 1:
+        _start_worker(*setup)
+        try:
+            yield lambda specs: map(_run_trial, specs)
+        finally:
+            _stop_worker()
+    else:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
+                                 initargs=setup) as pool:
+            yield lambda specs: pool.map(_run_trial, specs)
+
+
+_WORKER: dict = {}
+"""A trial process's scene, robot and settings (`_start_worker`)."""
+
+
+def _start_worker(objects, table_friction, urdf, sim, ik_config, trial_config, log_every: int, record: bool) -> None:
+    from pipeline.sim.ik import IkSolver
+    from pipeline.sim.world import robot_base_pose
+
+    base = robot_base_pose(sim)
+    _WORKER.update(objects=objects, table_friction=table_friction, urdf=urdf, sim=sim, trial=trial_config,
+                   log_every=log_every, record=record, ik=IkSolver(urdf, base, ik_config),
+                   base_inv=np.linalg.inv(base))
+
+
+def _stop_worker() -> None:
+    if "ik" in _WORKER:
+        _WORKER.pop("ik").close()
+
+
+def _run_trial(spec):
+    """One trial in this process's setting: its result and, where Rerun records, its frames."""
+    from pipeline.sim.trial import run_trial
+
+    grasp, target, seed = spec
+    w = _WORKER
+    frames = _Frames(w["objects"], w["base_inv"]) if w["record"] else None
+    result = run_trial(w["objects"], w["table_friction"], w["urdf"], w["sim"], w["ik"], grasp, target, seed,
+                       w["trial"], frames, w["log_every"])
+    return result, frames
+
+
+def _record(ctx, viewer, n: int, method: str, g: dict, repeat: int, spec, result, frames) -> dict:
+    """Trial n's record for trials.json, its frames sent to Rerun."""
     if viewer:
-        viewer.finish(n, method, g, result)
+        viewer.show(n, method, g, spec[0], result, frames)
     record = result.to_json()
     # Wall time goes to the manifest's timings, not the artifact: the same trial gives the same bytes.
     seconds = record.pop("wall_seconds")
@@ -134,6 +193,34 @@ def _trial(ctx, p: Params, objects, table_friction, urdf, ik, method: str, g: di
     return {"trial": n, "method": method, "rank": g.get("rank"), "repeat": repeat, "quality": g.get("quality"),
             "grasp": {"centre": g["centre"], "closing_axis": g["closing_axis"], "approach": g["approach"]},
             **record}
+
+
+class _Frames:
+    """A trial's recorder (called with world, robot, seconds into the trial): the robot's links'
+    poses under world/robot (which holds the base pose) and the objects' poses, kept for
+    `_Viewer.show`. Plain arrays, so that a trial process can send them back."""
+
+    def __init__(self, objects, base_inv: np.ndarray):
+        from pipeline.robots.yumi.description import yumi
+
+        self.names = [link.name for link in yumi().links[1:]]
+        self.n_objects = len(objects)
+        self.base_inv = base_inv
+        self.times: list[float] = []
+        self.frames = {f"world/robot/links/{nm}": [] for nm in self.names}
+        self.frames.update({f"world/objects/{o.name}": [] for o in objects})
+        self.object_paths = [f"world/objects/{o.name}" for o in objects]
+
+    def __call__(self, world, robot, seconds: float) -> None:
+        from pipeline.robots.kinematics import pose_from
+
+        states = world.pb.getLinkStates(world.robot, [world.link[nm] for nm in self.names],
+                                        computeForwardKinematics=True, physicsClientId=world.cid)
+        for nm, s in zip(self.names, states):
+            self.frames[f"world/robot/links/{nm}"].append(self.base_inv @ pose_from(s[4], s[5]))
+        for k, path in enumerate(self.object_paths):
+            self.frames[path].append(world.object_pose(k))
+        self.times.append(seconds)
 
 
 def summarize(records: list[dict], planned: dict[str, int]) -> dict:
@@ -191,11 +278,13 @@ class _Viewer:
                                np.array([s.size[0] for s in cyls]), np.array([quat(s) for s in cyls]),
                                np.array([s.color for s in cyls]), static=True)
 
-    def start(self, n: int, grasp):
-        """The recorder for trial n, called with (world, robot, seconds into the trial); the frames
-        it keeps are sent at `finish`, one batch per entity."""
+    def show(self, n: int, method: str, g: dict, grasp, result, frames: _Frames | None) -> None:
+        """Trial n in Rerun: the planned grasp, the robot and objects over its simulated time
+        (one batch per entity), and its outcome; trial n starts where trial n - 1 ended."""
+        from scipy.spatial.transform import Rotation
+
         from pipeline.grasp.collision import gripper_boxes
-        from pipeline.robots.kinematics import matrix_to_quat, pose_from
+        from pipeline.robots.kinematics import matrix_to_quat
         from pipeline.robots.yumi import tables as T
 
         log = self.log
@@ -206,34 +295,15 @@ class _Viewer:
         rot = matrix_to_quat(grasp.tool_pose()[:3, :3])
         log.boxes("world/planned_grasp", boxes.reshape(-1, 3), halves, np.tile(rot, (3, 1)),
                   np.tile([[90, 220, 90, 110]], (3, 1)))
-        names = [link.name for link in self.robot.links[1:]]
-        self.times = []
-        self.frames = {f"world/robot/links/{nm}": [] for nm in names}
-        self.frames.update({f"world/objects/{o.name}": [] for o in self.objects})
-
-        def record(world, robot, seconds: float) -> None:
-            pb = world.pb
-            states = pb.getLinkStates(world.robot, [world.link[nm] for nm in names], computeForwardKinematics=True,
-                                      physicsClientId=world.cid)
-            for nm, s in zip(names, states):  # under world/robot, which holds the base pose
-                self.frames[f"world/robot/links/{nm}"].append(self.base_inv @ pose_from(s[4], s[5]))
-            for k, o in enumerate(self.objects):
-                self.frames[f"world/objects/{o.name}"].append(world.object_pose(k))
-            self.times.append(seconds)
-
-        return record
-
-    def finish(self, n: int, method: str, g: dict, result) -> None:
-        from scipy.spatial.transform import Rotation
-
-        if self.times:
-            seconds = self.offset + np.asarray(self.times)
+        times = frames.times if frames else []
+        if times:
+            seconds = self.offset + np.asarray(times)
             trial = np.full(len(seconds), n)
-            for path, poses in self.frames.items():
+            for path, poses in frames.frames.items():
                 poses = np.asarray(poses)
-                self.log.poses_over_time(path, "sim_time", seconds, poses[:, :3, 3],
-                                         Rotation.from_matrix(poses[:, :3, :3]).as_quat(), {"trial": trial})
-        self.log.text("trials", f"trial {n} ({method}, grasp {g.get('rank')}): {result.outcome}"
-                      f"{' - ' + result.detail if result.detail else ''}; lift {result.lift_height * 100:.1f} cm",
-                      level="INFO" if result.outcome == "lifted" else "WARN")
-        self.offset += (self.times[-1] if self.times else 0.0) + 0.5
+                log.poses_over_time(path, "sim_time", seconds, poses[:, :3, 3],
+                                    Rotation.from_matrix(poses[:, :3, :3]).as_quat(), {"trial": trial})
+        log.text("trials", f"trial {n} ({method}, grasp {g.get('rank')}): {result.outcome}"
+                 f"{' - ' + result.detail if result.detail else ''}; lift {result.lift_height * 100:.1f} cm",
+                 level="INFO" if result.outcome == "lifted" else "WARN")
+        self.offset += (times[-1] if times else 0.0) + 0.5
