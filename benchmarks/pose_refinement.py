@@ -91,6 +91,7 @@ def main() -> None:
     ap.add_argument("--focal-lr", type=float, default=1e-3)
     ap.add_argument("--pose-delay", type=float, help="default: the train stage's pose_delay")
     ap.add_argument("--align-steps", type=int, help="default: the train stage's align_test_steps")
+    ap.add_argument("--hold-frame", type=int, help="hold_pose_frame (default: the train stage's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--arch", default="cpu")
     args = ap.parse_args()
@@ -115,7 +116,8 @@ def main() -> None:
                       pose_lr=args.pose_lr or st.pose_lr, level_ramp=args.level_ramp,
                       pose_pivot=st.pose_pivot if args.pivot is None else args.pivot,
                       pose_delay=st.pose_delay if args.pose_delay is None else args.pose_delay,
-                      refine_focal=bool(args.refine) and args.focal != 0, focal_lr=args.focal_lr)
+                      refine_focal=bool(args.refine) and args.focal != 0, focal_lr=args.focal_lr,
+                      hold_pose_frame=st.hold_pose_frame if args.hold_frame is None else bool(args.hold_frame))
     intrinsics = d["train_intrinsics"].astype(np.float64).copy()
     intrinsics[:, :2] *= 1 + args.focal
     views = Views(d["train_images"].astype(np.float32) / 255, start.astype(np.float32), intrinsics.astype(np.float32))
@@ -140,7 +142,7 @@ def main() -> None:
     given = scores(test_c2w, test_intr)
     result = {"pack": args.pack, "seed": args.seed, "deg": args.deg, "cm": args.cm, "focal": args.focal,
               "refine": args.refine, "pose_lr": cfg.pose_lr, "pivot": cfg.pose_pivot, "pose_delay": cfg.pose_delay,
-              "level_ramp": args.level_ramp,
+              "level_ramp": args.level_ramp, "hold_frame": cfg.hold_pose_frame,
               "iterations": args.iterations, "train_seconds": seconds, "start": summary(start, true),
               "psnr_true_test_poses": float(np.mean(given))}
     print(f"held-out PSNR on the true test poses: {np.mean(given):.2f} dB", flush=True)

@@ -299,7 +299,7 @@ def test_pose_refinement_walks_perturbed_cameras_back(project):
     scene, so the pixels, not the angles, are what it recovers first)."""
     views, box, field, cfg, truth = _field_on_true_poses(project)
     moved = _turned(views.c2w, 2.0, 0.02)
-    refined = _trained_on(views, box, field, replace(cfg, refine_poses=True, pose_lr=2e-4, pose_delay=0.0), truth,
+    refined = _trained_on(views, box, field, replace(cfg, refine_poses=True, pose_lr=5e-4, pose_delay=0.0), truth,
                           moved)
     for _ in range(400):
         refined.step(want_loss=False)
@@ -331,12 +331,15 @@ def test_test_time_alignment_fits_held_out_poses_to_the_field(project):
 
     views, box, field, cfg, trainer = _field_on_true_poses(project, refine_poses=True, pose_lr=1e-7, hold_pose_frame=False)
     before_state = trainer.field.state()
+    before_grads = {name: g.to_numpy() for name, g in trainer.field.grads.items()}
     held = slice(0, 4)
     moved = _turned(views.c2w[held], 1.5, 0.015, seed=3)
     c2w, intr = trainer.align_views(Views(views.images[held], moved.astype(np.float32), views.intrinsics[held]),
                                     steps=200)
     for name, values in trainer.field.state().items():
         np.testing.assert_array_equal(values, before_state[name])
+    for name, g in trainer.field.grads.items():  # the field's own gradients are not touched
+        np.testing.assert_array_equal(g.to_numpy(), before_grads[name])
     np.testing.assert_allclose(intr, views.intrinsics[held], rtol=1e-5)
     before = _pixel_error(moved, views.c2w[held], views.intrinsics[held], box)
     after = _pixel_error(c2w, views.c2w[held], views.intrinsics[held], box)

@@ -201,8 +201,10 @@ class NerfField:
         mlp.transpose_all([self.params[n] for n in names], [self.transposed[n] for n in names])
 
     def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
-                 density_clamp: float = 15.0) -> None:
-        """Accumulate d loss / d params into self.grads, after forward() on the same samples."""
+                 density_clamp: float = 15.0, inputs_only: bool = False) -> None:
+        """Accumulate d loss / d params into self.grads, after forward() on the same samples; with
+        `inputs_only`, only the gradients at the networks' inputs (g_enc, g_color_in), for
+        fitting cameras to a frozen field, and self.grads untouched."""
         if self.fused:
             p = self.params
             mlp_fused.backward_inputs(self.rgb, grad_rgb, self.geo, grad_sigma, self.d_hidden, self.c_hidden1,
@@ -220,6 +222,10 @@ class NerfField:
             act.density_and_color_input_backward(self.geo, grad_sigma, self.g_color_in, self.g_geo, n, density_clamp)
             self._input_grad(self.g_geo, "density_w2", self.g_dh, n, gate=self.d_hidden)
             self._input_grad(self.g_dh, "density_w1", self.g_enc, n)
+        if inputs_only:
+            if self.level_weights is not None:
+                level_weights.scale_levels(self.g_enc, self.level_weights, n, self.cfg.features)
+            return
         # Each layer's weight gradient from the gradient at its output and the input it read.
         chunks = max(1, min(self.chunks, n))
         layers = [(grad_y, x, self.grads[name]) for name, grad_y, x in (

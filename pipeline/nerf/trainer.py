@@ -399,13 +399,16 @@ class Trainer:
             return self.poses.corrected_intrinsics()
         return self.intrinsics.to_numpy().astype(np.float64)
 
-    def align_views(self, views: Views, steps: int = 300, lr: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    def align_views(self, views: Views, steps: int = 300, lr: float = 3e-4) -> tuple[np.ndarray, np.ndarray]:
         """Held-out views' poses fitted to their images with the field frozen, as BARF scores a
         field trained with refined poses (the field's frame is the refined cameras', not quite
         the given one). The given poses are first moved by the similarity that maps the given
         training cameras' centres onto the refined ones, and their focal lengths scaled as the
         training views' were; then `steps` Adam steps (lr decaying tenfold) on a rigid
-        correction per view. Returns (c2w (n, 4, 4), intrinsics (n, 4))."""
+        correction per view. Adam's steps are about lr whatever the gradient's size, so where
+        the gradient is mostly noise (few pixels) they walk at random: at 1e-3 the tiny test
+        scene's 64 x 48 views walked from 3 px off to 4-11 px; at 3e-4 they came to 1 px.
+        Returns (c2w (n, 4, 4), intrinsics (n, 4))."""
         from pipeline.calibration.rigid import moved_by_similarity, similarity
 
         if self.poses is None:
@@ -437,8 +440,8 @@ class Trainer:
             self._scored_background(n_rays)
             render.composite_train(sigma, rgb, self.delta, self.starts, self.counts, self.bg, self.target,
                                    self.g_sigma, self.g_rgb, self.g_bg, self.ray_loss, n_rays, self.cfg.t_stop)
-            self.field.backward(self.points, self.g_sigma, self.g_rgb, n_samples, self.cfg.density_clamp)
-            self.field.zero_grad()  # the field stays as trained
+            self.field.backward(self.points, self.g_sigma, self.g_rgb, n_samples, self.cfg.density_clamp,
+                                inputs_only=True)  # the field stays as trained
             self._pose_gradients(aligned, order, 0, n_rays, n_samples)
             aligned.step(lr * 0.1 ** (k / max(steps - 1, 1)))
         return aligned.poses(), aligned.corrected_intrinsics()
