@@ -91,29 +91,31 @@ def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy
         median, first = -1.0, -1.0
         t0 = span[0] + 0.5 * step
         i = 0
-        while t0 + i * step < span[1]:
-            t = t0 + i * step
-            i += 1
-            if occupied(occupancy, o + t * d, box_min, box_max) != 0:
-                raw = raw_at(o, d, t, box_min, box_max, table, resolution, w1, w2, features, hidden)
+        # One density evaluation per pass, at the march's next step or at the bisection's next
+        # point (`bisect` counts the bisections left; -1: marching): each inlined evaluation is
+        # the whole encoding and network, and one site instead of three compiles in a third of
+        # the time.
+        bisect = -1
+        lo, hi, raw_lo, raw_hi, t = 0.0, 0.0, 0.0, 0.0, 0.0
+        while True:
+            at = 0.0
+            if bisect < 0:
+                if t0 + i * step >= span[1]:
+                    break
+                t = t0 + i * step
+                i += 1
+                if occupied(occupancy, o + t * d, box_min, box_max) == 0:
+                    continue
+                at = t
+            elif bisect > refine:  # the bracket's lower end, before the first bisection
+                at = lo
+            else:
+                at = 0.5 * (lo + hi)
+            raw = raw_at(o, d, at, box_min, box_max, table, resolution, w1, w2, features, hidden)
+            if bisect < 0:
                 if first < 0.0 and raw > log_threshold:
-                    lo, hi = ti.max(t - step, span[0]), t
-                    raw_lo = raw_at(o, d, lo, box_min, box_max, table, resolution, w1, w2, features, hidden)
-                    raw_hi = raw
-                    for _ in range(refine):
-                        mid = 0.5 * (lo + hi)
-                        raw_mid = raw_at(o, d, mid, box_min, box_max, table, resolution, w1, w2, features, hidden)
-                        if raw_mid > log_threshold:
-                            hi = mid
-                            raw_hi = raw_mid
-                        else:
-                            lo = mid
-                            raw_lo = raw_mid
-                    first = lo
-                    if raw_lo < log_threshold:  # below at lo, above at hi: a linear step in log sigma
-                        first = lo + (hi - lo) * ti.min((log_threshold - raw_lo) / (raw_hi - raw_lo), 1.0)
-                    if ti.static(not vanilla):
-                        break
+                    lo, hi, raw_hi = ti.max(t - step, span[0]), t, raw
+                    bisect = refine + 1
                 if ti.static(vanilla):
                     if trans >= t_stop:
                         alpha = 1.0 - ti.exp(-ti.exp(raw) * step)
@@ -125,6 +127,24 @@ def render_depth(c2w: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy
                         trans *= 1.0 - alpha
                     elif first >= 0.0:
                         break
+            elif bisect > refine:
+                raw_lo = raw
+                bisect = refine
+            else:
+                if raw > log_threshold:
+                    hi, raw_hi = at, raw
+                else:
+                    lo, raw_lo = at, raw
+                bisect -= 1
+            if bisect == 0:  # the bracket is refined: place the crossing
+                bisect = -1
+                first = lo
+                if raw_lo < log_threshold:  # below at lo, above at hi: a linear step in log sigma
+                    first = lo + (hi - lo) * ti.min((log_threshold - raw_lo) / (raw_hi - raw_lo), 1.0)
+                if ti.static(not vanilla):
+                    break
+                if trans < t_stop:  # opaque already: nothing more to accumulate
+                    break
         if ti.static(vanilla):
             out[0, r] = acc_t / acc / norm if acc >= min_opacity and acc > 0.0 else nan
             out[1, r] = median / norm if median >= 0.0 else nan

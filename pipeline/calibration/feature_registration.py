@@ -29,6 +29,9 @@ EPIPOLAR_PX = 2.0
 a few tenths of a degree)."""
 GUESS_EPIPOLAR_PX = 6.0
 """The same for a view's own matches when only a rough guess of its pose guides them."""
+GUIDED_VIEWS = 12
+"""A guided view is matched to this many known views, those whose cameras are nearest its guess
+(farther ones share little of what it sees)."""
 
 
 @dataclass
@@ -92,6 +95,18 @@ def _fundamental(wa: np.ndarray, wb: np.ndarray, intr: Intrinsics) -> np.ndarray
     return k_inv.T @ tx @ rel[:3, :3] @ k_inv
 
 
+def _near_lines(lines: np.ndarray, points: np.ndarray, tolerance_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(line index, point index) of every homogeneous point within tolerance_px of a normalised
+    line, found in blocks of lines: a view's thousands of features by another's make arrays of
+    tens of MB that are slow to make whole."""
+    rows, cols = [], []
+    for start in range(0, len(lines), 256):
+        r, c = np.nonzero(np.abs(lines[start:start + 256] @ points.T) < tolerance_px)
+        rows.append(r + start)
+        cols.append(c)
+    return np.concatenate(rows), np.concatenate(cols)
+
+
 def guided_matches(fa: Features, fb: Features, wa: np.ndarray, wb: np.ndarray, intr: Intrinsics,
                    which: np.ndarray, tolerance_px: float = None) -> np.ndarray:
     """(m, 2) matches (into a, into b) of the features `which` of view a, each searched for only
@@ -105,13 +120,19 @@ def guided_matches(fa: Features, fb: Features, wa: np.ndarray, wb: np.ndarray, i
     lines = xa @ f.T  # (n, 3) lines in b
     lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True) + 1e-12
     xb = np.c_[fb.points, np.ones(len(fb.points))]
-    near = np.abs(lines @ xb.T) < tolerance_px  # (n, nb)
-    dist = np.sqrt(np.maximum(2.0 - 2.0 * fa.descriptors[which] @ fb.descriptors.T, 0.0))  # unit descriptors
-    dist = np.where(near, dist, np.inf)
-    order = np.argsort(dist, axis=1)[:, :2]
-    best = np.take_along_axis(dist, order, 1)
-    ok = np.isfinite(best[:, 0]) & (best[:, 0] < RATIO * best[:, 1])
-    return np.stack([which[ok], order[ok, 0]], 1)
+    rows, cols = _near_lines(lines, xb, tolerance_px)
+    if len(rows) == 0:
+        return np.zeros((0, 2), int)
+    dot = np.einsum("ij,ij->i", fa.descriptors[which[rows]], fb.descriptors[cols])  # a few % of all pairs
+    dist = np.sqrt(np.maximum(2.0 - 2.0 * dot, 0.0))  # unit descriptors
+    # Each feature's nearest candidate and the next: sorted by feature, then by distance.
+    order = np.lexsort((dist, rows))
+    rows, cols, dist = rows[order], cols[order], dist[order]
+    first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    after = np.minimum(first + 1, len(rows) - 1)
+    second = np.where((first + 1 < len(rows)) & (rows[after] == rows[first]), dist[after], np.inf)
+    ok = dist[first] < RATIO * second
+    return np.stack([which[rows[first[ok]]], cols[first[ok]]], 1)
 
 
 def triangulated(fa: Features, fb: Features, wa: np.ndarray, wb: np.ndarray, intr: Intrinsics,
@@ -148,11 +169,18 @@ def register(view: Features, known: dict[int, tuple[Features, np.ndarray]], intr
             pairs = {j: match(view, f) for j, (f, _) in known.items()}
         else:
             every = np.arange(len(view.points))
-            pairs = {j: guided_matches(view, f, guess, w, intr, every, GUESS_EPIPOLAR_PX) for j, (f, w) in known.items()}
+            pairs = {j: guided_matches(view, known[j][0], guess, known[j][1], intr, every, GUESS_EPIPOLAR_PX)
+                     for j in _nearest_views(guess, known, GUIDED_VIEWS)}
         found = _pose_from_pairs(view, known, intr, pairs, min_inliers)
         if found is not None and (best is None or found.inliers > best.inliers):
             best = found
     return best
+
+
+def _nearest_views(w2c: np.ndarray, known: dict, count: int) -> list[int]:
+    """The `count` known views whose camera centres lie nearest that of the pose w2c."""
+    centre = _centre(w2c)
+    return sorted(known, key=lambda j: float(np.linalg.norm(_centre(known[j][1]) - centre)))[:count]
 
 
 def _pose_from_pairs(view: Features, known, intr: Intrinsics, pairs: dict[int, np.ndarray],
