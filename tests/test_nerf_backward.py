@@ -94,6 +94,32 @@ def test_hash_encoding_input_backward():
     assert rel_error(grad.to_numpy(), finite_difference(loss, points.copy())) < TOL
 
 
+@pytest.mark.parametrize("per_level", [False, True])
+def test_hash_encoding_backward_with_the_points_gradient(per_level):
+    """encode_backward asked for the points' gradient too (in one pass on the per-level path):
+    the table's gradient as without it, the points' against finite differences."""
+    from kernels.nerf import hashgrid
+
+    rng = np.random.default_rng(4)
+    levels, size, feats, n = 3, 64, 2, 7
+    res = np.array([[2, 2, 1], [4, 3, 4], [7, 5, 3]], np.int32)
+    table, res_nd = nd(rng.normal(size=(levels, size, feats))), nd(res)
+    points = rng.uniform(0.01, 0.99, size=(n, 3))
+    weights = nd(rng.normal(size=(n, levels * feats)))
+    out = zeros((n, levels * feats))
+
+    def loss(p):
+        hashgrid.encode_forward(nd(p), table, res_nd, out, n)
+        return float((out.to_numpy() * weights.to_numpy()).sum())
+
+    alone, both, grad_points = zeros(table.shape), zeros(table.shape), zeros((n, 3))
+    hashgrid.encode_backward(nd(points), weights, res_nd, alone, n, per_level)
+    hashgrid.encode_backward(nd(points), weights, res_nd, both, n, per_level, table=table, grad_points=grad_points,
+                             grad_points_levels=zeros((levels, n, 3)))
+    np.testing.assert_array_equal(both.to_numpy(), alone.to_numpy())
+    assert rel_error(grad_points.to_numpy(), finite_difference(loss, points.copy())) < TOL
+
+
 def test_spherical_harmonics_direction_backward():
     """The view encoding's gradient with respect to the direction, from the colour input's
     gradient at its 16 coefficient columns (after 5 others)."""

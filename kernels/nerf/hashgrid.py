@@ -52,8 +52,15 @@ RUN = 16
 """Consecutive samples one GPU thread scatters at a level (encode_backward)."""
 
 
-def encode_backward(points, grad_features, resolution, grad_table, n: int, per_level: bool | None = None) -> None:
+def encode_backward(points, grad_features, resolution, grad_table, n: int, per_level: bool | None = None,
+                    table=None, grad_points=None, grad_points_levels=None) -> None:
     """grad_table += d loss / d table: the 8 corner weights scattered into the table.
+
+    With `table`, `grad_points` (n, 3) and `grad_points_levels` (levels, >= n, 3) given, on the
+    per-level path it also writes grad_points = d loss / d points, as encode_input_backward
+    does, in the same pass over the samples (their cells and corners found once for both:
+    about half the cost of the separate kernel on 2 x64 cores); elsewhere encode_input_backward
+    runs after it.
 
     On a GPU a thread takes a run of RUN consecutive samples at one level and adds their
     gradients up while they stay in one cell, scattering atomically when the cell changes: a
@@ -66,10 +73,18 @@ def encode_backward(points, grad_features, resolution, grad_table, n: int, per_l
     order."""
     if per_level is None:
         per_level = on_cpu()
+    width = grad_table.shape[2]
+    if per_level and grad_points is not None:
+        _encode_backward_per_level_inputs(points, grad_features, resolution, grad_table, table, grad_points_levels, n,
+                                          width)
+        _sum_levels(grad_points_levels, grad_points, n)
+        return
     if per_level:
-        _encode_backward_per_level(points, grad_features, resolution, grad_table, n, grad_table.shape[2])
+        _encode_backward_per_level(points, grad_features, resolution, grad_table, n, width)
     else:
-        _encode_backward(points, grad_features, resolution, grad_table, n, grad_table.shape[2], RUN)
+        _encode_backward(points, grad_features, resolution, grad_table, n, width, RUN)
+    if grad_points is not None:
+        encode_input_backward(points, table, resolution, grad_features, grad_points, n, width)
 
 
 @ti.func
@@ -212,5 +227,46 @@ def encode_input_backward(points: ti.types.ndarray(), table: ti.types.ndarray(),
                     for f in ti.static(range(width)):
                         value += g[f] * table[l, idx, f]
                     acc += value * dw * ti.cast(res, ti.f32)
+        for d in ti.static(range(3)):
+            grad_points[i, d] = acc[d]
+
+
+@kernel
+def _encode_backward_per_level_inputs(points: ti.types.ndarray(), grad_features: ti.types.ndarray(),
+                                      resolution: ti.types.ndarray(), grad_table: ti.types.ndarray(),
+                                      table: ti.types.ndarray(), grad_points_levels: ti.types.ndarray(), n: ti.i32,
+                                      width: ti.template()):
+    """_encode_backward_per_level, and each level's share of d loss / d points into
+    grad_points_levels[l] (encode_input_backward's terms, summed over levels by _sum_levels)."""
+    levels, size = grad_table.shape[0], grad_table.shape[1]
+    for l in range(levels):  # parallel over levels; the samples of a level run in order
+        res = level_resolution(resolution, l)
+        scale = ti.cast(res, ti.f32)
+        for i in range(n):
+            g, nonzero = level_gradient(grad_features, i, l, width)
+            acc = ti.math.vec3(0.0)
+            if nonzero:
+                base, frac = level_cell(points, i, res)
+                for corner in ti.static(range(8)):
+                    w = corner_weight(frac, corner)
+                    dw = corner_weight_gradient(frac, corner)
+                    idx = vertex_index(base + corner_offset(corner), res, size)
+                    value = 0.0
+                    for f in ti.static(range(width)):
+                        grad_table[l, idx, f] = grad_table[l, idx, f] + w * g[f]
+                        value += g[f] * table[l, idx, f]
+                    acc += value * dw * scale
+            for d in ti.static(range(3)):
+                grad_points_levels[l, i, d] = acc[d]
+
+
+@kernel
+def _sum_levels(grad_points_levels: ti.types.ndarray(), grad_points: ti.types.ndarray(), n: ti.i32):
+    """grad_points[i] = the sum over levels of grad_points_levels[l, i]."""
+    for i in range(n):
+        acc = ti.math.vec3(0.0)
+        for l in range(grad_points_levels.shape[0]):
+            for d in ti.static(range(3)):
+                acc[d] += grad_points_levels[l, i, d]
         for d in ti.static(range(3)):
             grad_points[i, d] = acc[d]

@@ -201,10 +201,13 @@ class NerfField:
         mlp.transpose_all([self.params[n] for n in names], [self.transposed[n] for n in names])
 
     def backward(self, points: ti.Ndarray, grad_sigma: ti.Ndarray, grad_rgb: ti.Ndarray, n: int,
-                 density_clamp: float = 15.0, inputs_only: bool = False) -> None:
+                 density_clamp: float = 15.0, inputs_only: bool = False, grad_points: ti.Ndarray | None = None,
+                 grad_points_levels: ti.Ndarray | None = None) -> None:
         """Accumulate d loss / d params into self.grads, after forward() on the same samples; with
         `inputs_only`, only the gradients at the networks' inputs (g_enc, g_color_in), for
-        fitting cameras to a frozen field, and self.grads untouched."""
+        fitting cameras to a frozen field, and self.grads untouched. With `grad_points` (n, 3)
+        and `grad_points_levels` (levels, n, 3, scratch) it also writes the gradient at the
+        box-normalised sample positions (hashgrid.encode_backward)."""
         if self.fused:
             p = self.params
             mlp_fused.backward_inputs(self.rgb, grad_rgb, self.geo, grad_sigma, self.d_hidden, self.c_hidden1,
@@ -239,7 +242,9 @@ class NerfField:
             mlp.linear_backward_weights(layers, self.scratch, n, chunks)
         if self.level_weights is not None:
             level_weights.scale_levels(self.g_enc, self.level_weights, n, self.cfg.features)
-        hashgrid.encode_backward(points, self.g_enc, self.resolution, self.grads["table"], n)
+        hashgrid.encode_backward(points, self.g_enc, self.resolution, self.grads["table"], n,
+                                 table=self.params["table"], grad_points=grad_points,
+                                 grad_points_levels=grad_points_levels)
 
     def _input_grad(self, grad_y: ti.Ndarray, name: str, grad_x: ti.Ndarray, n: int, gate=None) -> None:
         """grad_x = grad_y W (zeroed where `gate`, the ReLU output W read, is clamped)."""

@@ -215,6 +215,8 @@ class Trainer:
         self.g_rgb = _nd(np.zeros((s, 3), np.float32))
         if self.poses is not None:
             self.g_unit = _nd(np.zeros((s, 3), np.float32))
+            self.g_unit_levels = ti.ndarray(ti.f32, shape=(field_cfg.levels, s, 3))
+            """Scratch: each hash level's share of g_unit (hashgrid.encode_backward)."""
             self.g_dirs = _nd(np.zeros((s, 3), np.float32))
             self.ray_view = ti.ndarray(ti.i32, shape=(cfg.max_rays,))
         camera_distance = float(np.median(np.linalg.norm(train.c2w[:, :3, 3] - self.box.mean(axis=0), axis=1)))
@@ -336,17 +338,21 @@ class Trainer:
                                                  cfg.t_stop, cfg.opacity_prior)
         if self.near_distance > 0:
             gradient_scaling.scale_near_camera(self.ts, self.g_sigma, self.g_rgb, n_samples, self.near_distance)
-        # The gradients are zero here: they start so, and each Adam step zeroes them.
-        f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp)
+        # The gradients are zero here: they start so, and each Adam step zeroes them. A step that
+        # moves the cameras has the samples' own gradient made in the same pass.
+        ramp = self._progress(it, 2 * cfg.pose_delay) if self.poses is not None else 0.0
+        moves_cameras = ramp > 0.5
+        f.backward(self.points, self.g_sigma, self.g_rgb, n_samples, cfg.density_clamp,
+                   grad_points=self.g_unit if moves_cameras else None,
+                   grad_points_levels=self.g_unit_levels if moves_cameras else None)
         if self.alpha is None:
             if cfg.opaque_floor:
                 envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.g_bg, n_rays)
             envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
         if self.poses is not None:
-            ramp = self._progress(it, 2 * cfg.pose_delay)
-            if ramp > 0.5:
-                self._pose_gradients(self.poses, self.order, first, n_rays, n_samples)
+            if moves_cameras:
+                self._pose_gradients(self.poses, self.order, first, n_rays, n_samples, points_done=True)
                 scale = lr / cfg.lr * min(1.0, 2.0 * ramp - 1.0)
                 self.poses.step(cfg.pose_lr * scale, cfg.focal_lr * scale)
                 if cfg.hold_pose_frame and it % HOLD_FRAME_EVERY == 0:
@@ -371,15 +377,17 @@ class Trainer:
             self.n_rays = int(np.clip(n_rays * min(max(scale, 0.5), 2.0), 256, cfg.max_rays))
         return loss, n_samples
 
-    def _pose_gradients(self, poses: PoseCorrections, order, first: int, n_rays: int, n_samples: int) -> None:
+    def _pose_gradients(self, poses: PoseCorrections, order, first: int, n_rays: int, n_samples: int,
+                        points_done: bool = False) -> None:
         """Add this step's gradients to the camera corrections `poses` of the views whose pixels
         order[first:first + n_rays] are (the field's backward has left the gradients at its
-        encodings' inputs)."""
+        encodings' inputs, and with `points_done` the samples' own in g_unit)."""
         f = self.field
         if f.fused:
             raise ValueError("refine_poses needs the layer-by-layer networks (the fused ones keep no input gradients)")
-        hashgrid.encode_input_backward(self.points, f.params["table"], f.resolution, f.g_enc, self.g_unit, n_samples,
-                                       f.cfg.features)
+        if not points_done:
+            hashgrid.encode_input_backward(self.points, f.params["table"], f.resolution, f.g_enc, self.g_unit,
+                                           n_samples, f.cfg.features)
         sh.sh_input_backward(self.sdirs, f.g_color_in, GEO_FEATURES, self.g_dirs, n_samples)
         pose_gradient.ray_views(order, first, self.n_pixels, self.ray_view, n_rays)
         poses.backward(self.dirs, self.ts, self.starts, self.counts, self.g_unit, self.g_dirs, self.inv_extent,
