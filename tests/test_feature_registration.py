@@ -88,33 +88,47 @@ def test_featureless_views_are_not_placed(board_photos):
     assert fr.register(fr.features(other.astype(np.uint8)), known, intr) is None
 
 
-def test_the_calibrate_stage_places_a_view_whose_markers_are_covered(board_photos, tmp_path):
-    """method aruco_features (the default): every marker of one photo painted over, the view is
-    placed by its features; method aruco leaves it out, saying why."""
+def _cover_markers(image: np.ndarray, board: dict, w2c: np.ndarray) -> None:
+    """Paint every board marker (grown by 40 %) over in the photo taken from w2c."""
+    for m in board["markers"]:
+        corners = np.array(m["corners"])
+        grown = corners.mean(0) + 1.4 * (corners - corners.mean(0))
+        px = cv2.projectPoints(grown, cv2.Rodrigues(w2c[:3, :3])[0], w2c[:3, 3], K, None)[0].reshape(-1, 2)
+        cv2.fillConvexPoly(image, np.round(px).astype(np.int32), (200, 200, 200))
+
+
+def _photos_with_covered_markers(board_photos, folder, covered) -> None:
+    """The board photos copied into `folder`, those named in `covered` with their markers painted over."""
     photos, board_file, poses = board_photos
-    covered = "0005.png"
-    local = tmp_path / "photos"
-    local.mkdir()
+    folder.mkdir()
     board = json.loads(board_file.read_text())
     for name in poses:
         image = cv2.imread(str(photos / name))
-        if name == covered:
-            w2c = poses[name]
-            for m in board["markers"]:
-                corners = np.array(m["corners"])
-                grown = corners.mean(0) + 1.4 * (corners - corners.mean(0))
-                px = cv2.projectPoints(grown, cv2.Rodrigues(w2c[:3, :3])[0], w2c[:3, 3], K, None)[0].reshape(-1, 2)
-                cv2.fillConvexPoly(image, np.round(px).astype(np.int32), (200, 200, 200))
-        cv2.imwrite(str(local / name), image)
+        if name in covered:
+            _cover_markers(image, board, poses[name])
+        cv2.imwrite(str(folder / name), image)
+
+
+def _calibrated(tmp_path, method: str, images, board_file, min_views: int):
+    """The calibrate stage run with `method` on `images`: (exit code, stdout, stderr), its folder."""
+    project = tmp_path / method
+    project.mkdir()
+    (project / "stages.toml").write_text(
+        f'[pipeline]\nname = "t"\ndevice = "cpu"\n[stages.calibrate]\nkind = "calibrate"\nmethod = "{method}"\n'
+        f'images = "{images}"\nboard = "{board_file}"\nfx = {F}\nrefine_focal = false\nmin_views = {min_views}\n')
+    return run_cli(project, "run", "--rerun", "off"), project / "outputs" / "t" / "calibrate"
+
+
+def test_the_calibrate_stage_places_a_view_whose_markers_are_covered(board_photos, tmp_path):
+    """method aruco_features (the default): every marker of one photo painted over, the view is
+    placed by its features; method aruco leaves it out, saying why."""
+    _, board_file, poses = board_photos
+    covered = "0005.png"
+    local = tmp_path / "photos"
+    _photos_with_covered_markers(board_photos, local, [covered])
     for method in ("aruco", "aruco_features"):
-        project = tmp_path / method
-        project.mkdir()
-        (project / "stages.toml").write_text(
-            f'[pipeline]\nname = "t"\ndevice = "cpu"\n[stages.calibrate]\nkind = "calibrate"\nmethod = "{method}"\n'
-            f'images = "{local}"\nboard = "{board_file}"\nfx = {F}\nrefine_focal = false\nmin_views = 6\n')
-        code, _, err = run_cli(project, "run", "--rerun", "off")
+        (code, _, err), art = _calibrated(tmp_path, method, local, board_file, 6)
         assert code == 0, err
-        art = project / "outputs" / "t" / "calibrate"
         report = json.loads((art / "report.json").read_text())
         view = {os.path.basename(v["file"]): v for v in report["views"]}[covered]
         assert view["markers"] == 0
@@ -130,3 +144,21 @@ def test_the_calibrate_stage_places_a_view_whose_markers_are_covered(board_photo
     truth = Camera.from_opencv(W, H, K, poses[covered])
     assert rotation_error_deg(cam.c2w[:3, :3], truth.c2w[:3, :3]) < 0.3
     assert 1000 * np.linalg.norm(cam.position - truth.position) < 3.0
+
+
+def test_views_placed_by_features_count_towards_min_views(board_photos, tmp_path):
+    """Seven of the twelve photos with every marker painted over, min_views = 7: aruco stops with
+    one line (5 views); aruco_features starts from those 5 and places the rest by their
+    features, each view it places joining the known ones (all 12 here; from the 5 alone, 6)."""
+    board_file = board_photos[1]
+    local = tmp_path / "photos"
+    _photos_with_covered_markers(board_photos, local, [f"{v:04d}.png" for v in range(5, 12)])
+    results = {method: _calibrated(tmp_path, method, local, board_file, 7) for method in ("aruco", "aruco_features")}
+    (code, _, err), _ = results["aruco"]
+    assert code != 0 and "5 view(s) with enough markers, fewer than min_views = 7" in err
+    (code, _, err), art = results["aruco_features"]
+    assert code == 0, err
+    report = json.loads((art / "report.json").read_text())
+    placed = [v for v in report["views"] if v["status"] == "used"]
+    assert len(placed) >= 10, \
+        [(os.path.basename(v["file"]), v.get("reason")) for v in report["views"]]

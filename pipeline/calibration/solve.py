@@ -61,6 +61,10 @@ def _expected_size(views: list[View], images: list[np.ndarray | None]) -> tuple[
     return Counter(sizes).most_common(1)[0][0] if sizes else None
 
 
+START_VIEWS = 4
+"""Views placed by their markers that aruco_features needs for its first adjustment."""
+
+
 def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Result:
     try:
         board = BoardSpec.load(board_file)
@@ -97,8 +101,12 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
             records[i]["reason"] = "PnP found no pose"
         else:
             poses0[i] = pose
-    if len(poses0) < max(p.min_views, 1):
-        raise UserError(f"calibrate: {len(poses0)} view(s) with enough markers, fewer than min_views = {p.min_views}: "
+    # aruco_features places more views after the first adjustment (board search, features), so
+    # it needs only enough to start from; the stage counts every placed view against min_views.
+    start = min(p.min_views, START_VIEWS) if p.method == "aruco_features" else p.min_views
+    if len(poses0) < max(start, 1):
+        need = f"the {start} aruco_features starts from" if start < p.min_views else f"min_views = {p.min_views}"
+        raise UserError(f"calibrate: {len(poses0)} view(s) with enough markers, fewer than {need}: "
                         f"{rejected_files(records)}")
     refine = ((("fx", "fy") if p.refine_focal else ()) + (("cx", "cy") if p.refine_principal_point else ())
               + (("k1", "k2") if p.distortion else ()))
@@ -189,9 +197,10 @@ def _with_projected_markers(image: np.ndarray, det: Detection, board: BoardSpec,
 
 def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int, Detection], used: list[int], ba,
                           records: list[dict], p) -> None:
-    """Views still without a pose, registered by their image features against the views the
-    markers placed (feature_registration), each guided by its decoded markers' planar-PnP
-    solutions where it has any. Their cameras go into out_views; their records say how."""
+    """Views still without a pose, registered by their image features against the views placed
+    so far (feature_registration), each guided by its decoded markers' planar-PnP solutions
+    where it has any; a view placed so joins the known ones, and those left are tried again
+    while any is placed. Their cameras go into out_views; their records say how."""
     from pipeline.calibration import feature_registration as fr
 
     left = [i for i in sorted(decoded) if i not in used]
@@ -207,24 +216,26 @@ def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int,
     known = {i: (fr.features(gray(i)), ba.poses[k]) for k, i in enumerate(used)}
     h, w = images[used[0]].shape[:2]
     with ctx.progress(len(left), "registering views by image features") as bar:
-        for i in left:
-            _register_one(ctx, i, out_views, images, decoded[i], known, intr, pinhole, gray(i), records, p, w, h)
-            bar.advance()
-
-
-def _register_one(ctx, i: int, out_views: list[View], images, det: Detection, known, intr: Intrinsics,
-                  pinhole: Intrinsics, gray: np.ndarray, records: list[dict], p, w: int, h: int) -> None:
-    from pipeline.calibration import feature_registration as fr
-
-    found = fr.register(fr.features(gray), known, pinhole, single_marker_poses(det, intr), p.min_feature_inliers)
-    if found is None:
+        while left:
+            placed = []
+            for i in left:
+                view = fr.features(gray(i))
+                found = fr.register(view, known, pinhole, single_marker_poses(decoded[i], intr), p.min_feature_inliers)
+                if found is None:
+                    continue
+                placed.append(i)
+                known[i] = (view, found.w2c)
+                out_views[i].camera = Camera.from_opencv(w, h, intr.K, found.w2c)
+                records[i].pop("reason")
+                records[i].update(status="used", registered_by="features", feature_inliers=found.inliers,
+                                  feature_matches=found.matches, rms_px=found.rms_px)
+                ctx.log.camera(f"world/refined/{i:04d}", out_views[i].camera, image=images[i][..., ::-1], static=True)
+                bar.advance()
+            left = [i for i in left if i not in placed]
+            if not placed:
+                break
+    for i in left:
         records[i]["reason"] += f"; fewer than min_feature_inliers = {p.min_feature_inliers} image features agree on a pose"
-        return
-    out_views[i].camera = Camera.from_opencv(w, h, intr.K, found.w2c)
-    records[i].pop("reason")
-    records[i].update(status="used", registered_by="features", feature_inliers=found.inliers,
-                      feature_matches=found.matches, rms_px=found.rms_px)
-    ctx.log.camera(f"world/refined/{i:04d}", out_views[i].camera, image=images[i][..., ::-1], static=True)
 
 
 def _adjusted(used: list[int], detections: dict[int, Detection], poses0: dict[int, np.ndarray], intr0: Intrinsics,
