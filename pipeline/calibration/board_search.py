@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from pipeline.calibration.bundle import Intrinsics
-from pipeline.calibration.markers import BoardSpec, Detection, refine_edges, srgb_to_linear
+from pipeline.calibration.markers import BoardSpec, Detection, aruco_dictionary, refine_edges, srgb_to_linear
 
 MAX_WRONG_BITS = 2
 """Of a 4 x 4 marker's 16 inner bits, how many may read wrong (blur at a grazing angle)."""
@@ -105,7 +105,7 @@ def pose_from_board(gray: np.ndarray, decoded: Detection, board: BoardSpec, intr
     (single_marker_poses), the board's markers searched for with each (projected_markers) and
     the pose refitted to what was found, `rounds` times; the first pose that finds the most
     markers wins. None when none finds `min_markers` markers."""
-    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary))
+    dictionary = aruco_dictionary(board.dictionary)
     linear = srgb_to_linear(gray)
     best = None
     for w2c in single_marker_poses(decoded, intr):

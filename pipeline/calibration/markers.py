@@ -63,7 +63,12 @@ def make_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
     params.cornerRefinementWinSize = 3
     params.cornerRefinementMaxIterations = 50
     params.cornerRefinementMinAccuracy = 0.01
-    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
+    return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
+
+
+def aruco_dictionary(name: str):
+    """OpenCV's predefined ArUco dictionary of that name (a board's `dictionary`, e.g. DICT_4X4_50)."""
+    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
 
 
 DETECT_UPSAMPLE = 2

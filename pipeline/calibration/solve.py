@@ -13,7 +13,8 @@ import numpy as np
 
 from pipeline.calibration.board_search import pose_from_board, projected_markers, single_marker_poses
 from pipeline.calibration.bundle import Intrinsics, adjust, initial_pose
-from pipeline.calibration.markers import BoardSpec, Detection, detect, make_detector, srgb_to_linear
+from pipeline.calibration.markers import (BoardSpec, Detection, aruco_dictionary, detect, make_detector,
+                                         srgb_to_linear)
 from pipeline.calibration.rigid import similarity
 from pipeline.cameras import rigid_problem
 from pipeline.calibration.views import View, resolve_image
@@ -185,7 +186,7 @@ def _with_projected_markers(image: np.ndarray, det: Detection, board: BoardSpec,
     """`det` with the board's markers that the pose `w2c` puts wholly in view and that
     board_search finds there, those it does not hold already."""
     gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary))
+    dictionary = aruco_dictionary(board.dictionary)
     found = projected_markers(gray, srgb_to_linear(gray), board, dictionary, intr, w2c)
     new = ~np.isin(found.marker_ids, det.marker_ids)
     if not new.any():

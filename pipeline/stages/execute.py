@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import zlib
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -145,9 +146,16 @@ def _trials_run_by(workers: int, setup: tuple):
         finally:
             _stop_worker()
     else:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
-                                 initargs=setup) as pool:
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
+                                   initargs=setup)
+        try:
             yield lambda specs: pool.map(_run_trial, specs)
+        except BrokenProcessPool:
+            raise UserError("execute: a trial process died (pybullet itself crashed); run again with workers = 1 "
+                            "to see where") from None
+        finally:
+            # On an error or Ctrl-C the trials not started are dropped, not waited for.
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 _WORKER: dict = {}
