@@ -215,8 +215,8 @@ class Trainer:
         self.g_rgb = _nd(np.zeros((s, 3), np.float32))
         if self.poses is not None:
             self.g_unit = _nd(np.zeros((s, 3), np.float32))
-            self.g_unit_levels = ti.ndarray(ti.f32, shape=(field_cfg.levels, s, 3))
-            """Scratch: each hash level's share of g_unit (hashgrid.encode_backward)."""
+            # Scratch for the CPU's per-level encoding backward: each level's share of g_unit.
+            self.g_unit_levels = ti.ndarray(ti.f32, shape=(field_cfg.levels, s, 3)) if on_cpu() else None
             self.g_dirs = _nd(np.zeros((s, 3), np.float32))
             self.ray_view = ti.ndarray(ti.i32, shape=(cfg.max_rays,))
         camera_distance = float(np.median(np.linalg.norm(train.c2w[:, :3, 3] - self.box.mean(axis=0), axis=1)))
