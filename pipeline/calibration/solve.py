@@ -216,16 +216,17 @@ def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int,
     pinhole = Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy)  # the features are undistorted
     known = {i: (fr.features(gray(i)), ba.poses[k]) for k, i in enumerate(used)}
     h, w = images[used[0]].shape[:2]
+    features = {i: fr.features(gray(i)) for i in left}
+    guesses = {i: single_marker_poses(decoded[i], intr) for i in left}
     with ctx.progress(len(left), "registering views by image features") as bar:
         while left:
             placed = []
             for i in left:
-                view = fr.features(gray(i))
-                found = fr.register(view, known, pinhole, single_marker_poses(decoded[i], intr), p.min_feature_inliers)
+                found = fr.register(features[i], known, pinhole, guesses[i], p.min_feature_inliers)
                 if found is None:
                     continue
                 placed.append(i)
-                known[i] = (view, found.w2c)
+                known[i] = (features[i], found.w2c)
                 out_views[i].camera = Camera.from_opencv(w, h, intr.K, found.w2c)
                 records[i].pop("reason")
                 records[i].update(status="used", registered_by="features", feature_inliers=found.inliers,

@@ -225,9 +225,9 @@ class NerfField:
             act.density_and_color_input_backward(self.geo, grad_sigma, self.g_color_in, self.g_geo, n, density_clamp)
             self._input_grad(self.g_geo, "density_w2", self.g_dh, n, gate=self.d_hidden)
             self._input_grad(self.g_dh, "density_w1", self.g_enc, n)
+        if self.level_weights is not None:  # the encoding's gradient, which no weight gradient below reads
+            level_weights.scale_levels(self.g_enc, self.level_weights, n, self.cfg.features)
         if inputs_only:
-            if self.level_weights is not None:
-                level_weights.scale_levels(self.g_enc, self.level_weights, n, self.cfg.features)
             return
         # Each layer's weight gradient from the gradient at its output and the input it read.
         chunks = max(1, min(self.chunks, n))
@@ -240,8 +240,6 @@ class NerfField:
                 mlp.linear_backward_weight(grad_y, x, grad_w, self.scratch, n, chunks)
         else:  # a GPU: the five layers' tiles in one launch
             mlp.linear_backward_weights(layers, self.scratch, n, chunks)
-        if self.level_weights is not None:
-            level_weights.scale_levels(self.g_enc, self.level_weights, n, self.cfg.features)
         hashgrid.encode_backward(points, self.g_enc, self.resolution, self.grads["table"], n,
                                  table=self.params["table"], grad_points=grad_points,
                                  grad_points_levels=grad_points_levels)

@@ -350,13 +350,12 @@ class Trainer:
                 envmap.zero_floor_rays(self.origins, self.dirs, self.box_min, self.box_max, self.g_bg, n_rays)
             envmap.env_backward(self.dirs, self.g_bg, self.env_grad, n_rays)
         lr = self.lr_at(it)
-        if self.poses is not None:
-            if moves_cameras:
-                self._pose_gradients(self.poses, self.order, first, n_rays, n_samples, points_done=True)
-                scale = lr / cfg.lr * min(1.0, 2.0 * ramp - 1.0)
-                self.poses.step(cfg.pose_lr * scale, cfg.focal_lr * scale)
-                if cfg.hold_pose_frame and it % HOLD_FRAME_EVERY == 0:
-                    self.poses.hold_frame()
+        if moves_cameras:
+            self._pose_gradients(self.poses, self.order, first, n_rays, n_samples, points_done=True)
+            scale = lr / cfg.lr * min(1.0, 2.0 * ramp - 1.0)
+            self.poses.step(cfg.pose_lr * scale, cfg.focal_lr * scale)
+            if cfg.hold_pose_frame and it % HOLD_FRAME_EVERY == 0:
+                self.poses.hold_frame()
         # The networks' weights in one launch; the table skips entries no sample touched; the
         # environment has no decay.
         adam.adam_matrices(*self._weight_arrays, lr, 0.9, 0.99, 1e-15, it, cfg.l2)

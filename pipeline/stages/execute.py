@@ -212,7 +212,6 @@ class _Frames:
         from pipeline.robots.yumi.description import yumi
 
         self.names = [link.name for link in yumi().links[1:]]
-        self.n_objects = len(objects)
         self.base_inv = base_inv
         self.times: list[float] = []
         self.frames = {f"world/robot/links/{nm}": [] for nm in self.names}
@@ -258,8 +257,6 @@ class _Viewer:
 
         self.log = ctx.log
         self.offset = 0.0
-        self.objects = objects
-        self.robot = yumi()
         log = self.log
         for o in objects:
             log.mesh(f"world/objects/{o.name}", o.mesh.vertices, o.mesh.faces,
@@ -268,8 +265,7 @@ class _Viewer:
         log.boxes("world/table", np.array([[0.0, 0.0, -0.01]]), np.array([[0.4, 0.4, 0.01]]),
                   np.array([[0.0, 0.0, 0.0, 1.0]]), np.array([[150, 130, 110, 255]]), static=True)
         log.pose("world/robot", base[:3, 3], matrix_to_quat(base[:3, :3]), static=True)
-        self.base_inv = np.linalg.inv(base)
-        for link in self.robot.links:
+        for link in yumi().links:
             self._shapes(f"world/robot/links/{link.name}", link.shapes)
 
     def _shapes(self, path: str, shapes) -> None:
