@@ -31,9 +31,10 @@ import os
 
 import taichi as ti
 
-from kernels import taichi_frontend
+from kernels import taichi_frontend, taichi_ndarray_lifetime
 
 taichi_frontend.install()  # every Taichi kernel of ours comes through this module
+taichi_ndarray_lifetime.install()  # and every ndarray we launch them on
 
 try:
     from taichi.lang import impl as _impl

@@ -19,11 +19,10 @@ def init_taichi(device: str, seed: int, stage: str) -> str:
     'arm64' or 'cuda').
 
     A stage that finds Taichi already started here for the same arch (and nobody else's ti.init
-    since) keeps that runtime, with its compiled kernels: starting Taichi 1.7.4 again in a process
-    whose earlier runtime freed ndarrays now and then breaks a new runtime's ndarrays ("invalid
-    DeviceAllocation"; about 1 start in 25 on the dev VM, and one depth stage in 80 of a run of
-    experiments/singulated.toml failed so). Our kernels draw no Taichi random numbers, so `seed`
-    only seeds a fresh start."""
+    since) keeps that runtime, with its compiled kernels (a new start compiles them again, and
+    in Taichi 1.7.4 an old runtime's ndarray collected after it can free a new one:
+    kernels/taichi_ndarray_lifetime.py patches that). Our kernels draw no Taichi random
+    numbers, so `seed` only seeds a fresh start."""
     global _program
     import taichi as ti
 
