@@ -4,6 +4,11 @@ ground-truth depth and masks, and the depth sensor's camera with its truth.
 
     python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz
     python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/scene.npz.xz   # LZMA: about 25 % smaller
+    python benchmarks/pack_dataset.py outputs/dexnerf/scene .gpudata/cal.npz.xz outputs/dexnerf/calibrate
+
+With a calibrate stage's folder as well, the training views are the ones it placed, their poses
+and intrinsics as it placed them (start_c2w, start_intrinsics) beside the truth (train_c2w), for
+benchmarks/pose_refinement.py to refine from.
 
 A name ending in .xz is the same arrays, stored uncompressed and then LZMA-compressed as a whole
 (a call to the GPU carries at most 64 MiB); `load` reads either.
@@ -22,13 +27,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from pipeline.formats.transforms import read_transforms  # noqa: E402
 
 
-def main(src: str, dst: str) -> None:
+def main(src: str, dst: str, calibrated: str | None = None) -> None:
     import cv2
 
     root = Path(src)
     out = {}
     for split in ("train", "test"):
         cams, files, doc = read_transforms(root / f"transforms_{split}.json")
+        if split == "train" and calibrated:
+            placed = _placed(Path(calibrated))
+            keep = [k for k, f in enumerate(files) if f.name in placed]
+            cams, files = [cams[k] for k in keep], [files[k] for k in keep]
+            out["start_c2w"] = np.stack([placed[f.name].c2w for f in files]).astype(np.float32)
+            out["start_intrinsics"] = np.array([[c.fx, c.fy, c.cx, c.cy] for c in (placed[f.name] for f in files)],
+                                               np.float32)
         out[f"{split}_images"] = np.stack([cv2.imread(str(f))[..., ::-1] for f in files])
         out[f"{split}_c2w"] = np.stack([c.c2w for c in cams]).astype(np.float32)
         out[f"{split}_intrinsics"] = np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32)
@@ -51,6 +63,16 @@ def main(src: str, dst: str) -> None:
     print(dst, f"{Path(dst).stat().st_size / 2**20:.1f} MiB")
 
 
+def _placed(folder: Path) -> dict:
+    """Scene image name -> the camera the calibrate stage in `folder` placed it with (its
+    report.json says which scene image each of its images is)."""
+    import json
+
+    cams, files, _ = read_transforms(folder / "transforms_train.json")
+    source = {w["image"]: Path(w["source"]).name for w in json.loads((folder / "report.json").read_text())["written"]}
+    return {source[f.relative_to(folder).as_posix()]: c for c, f in zip(cams, files)}
+
+
 def load(path: str | Path):
     """The packed arrays of `path` (.npz, or .npz.xz), as np.load gives them."""
     if str(path).endswith(".xz"):
@@ -59,4 +81,4 @@ def load(path: str | Path):
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:3])
+    main(*sys.argv[1:4])

@@ -2,8 +2,8 @@
 dataset (benchmarks/pack_dataset.py) turned about its centre by up to DEG degrees and moved by up
 to CM centimetres (uniform, random axes), its focal lengths guessed FOCAL off (a fraction), then
 trained with the train stage's defaults, with or without `refine_poses`. Prints the pose errors
-every 500 steps (as trained, and after the rigid motion that best maps the cameras onto the
-truth), then the held-out PSNR on the true test poses and after test-time alignment (BARF's
+every 500 steps (as trained, after the rigid motion that best maps the cameras onto the truth,
+and after the best similarity, BARF's measure), then the held-out PSNR on the true test poses and after test-time alignment (BARF's
 protocol: each test pose fitted to its image with the field frozen), and a last line of JSON.
 Needs numpy and taichi only, so that it runs on the GPU machine too.
 
@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pack_dataset import load  # noqa: E402
+from pipeline.calibration.rigid import moved_by_similarity, similarity  # noqa: E402
 
 
 def rotation(axis_angle: np.ndarray) -> np.ndarray:
@@ -57,6 +58,12 @@ def aligned(c2w: np.ndarray, true: np.ndarray) -> np.ndarray:
     out[:, :3, :3] = r @ c2w[:, :3, :3]
     out[:, :3, 3] = (c2w[:, :3, 3] - a0) @ r.T + b0
     return out
+
+
+def similar(c2w: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """`c2w` moved by the similarity (scale too) that best maps its camera centres onto the
+    truth's: BARF's measure of a refinement whose frame nothing fixes."""
+    return moved_by_similarity(c2w, *similarity(c2w[:, :3, 3], true[:, :3, 3]))
 
 
 def pose_errors(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +112,10 @@ def main() -> None:
 
     d = load(args.pack)
     true = d["train_c2w"].astype(np.float64)
-    start = perturbed(true, args.deg, args.cm, args.seed)
+    calibrated = "start_c2w" in d  # a calibrate stage's poses to start from (pack_dataset.py)
+    if calibrated and (args.deg or args.cm or args.focal):
+        raise SystemExit("a pack with calibrated poses starts from them: --deg 0 --cm 0 --focal 0")
+    start = d["start_c2w"].astype(np.float64) if calibrated else perturbed(true, args.deg, args.cm, args.seed)
     print("perturbed:", shown(summary(start, true)), flush=True)
     st = Params()
     field = FieldConfig(8, 2, 16, 16, 1024, 32, box_aspect(d["aabb"]))
@@ -118,7 +128,7 @@ def main() -> None:
                       pose_delay=st.pose_delay if args.pose_delay is None else args.pose_delay,
                       refine_focal=bool(args.refine) and args.focal != 0, focal_lr=args.focal_lr,
                       hold_pose_frame=st.hold_pose_frame if args.hold_frame is None else bool(args.hold_frame))
-    intrinsics = d["train_intrinsics"].astype(np.float64).copy()
+    intrinsics = d["start_intrinsics" if calibrated else "train_intrinsics"].astype(np.float64).copy()
     intrinsics[:, :2] *= 1 + args.focal
     views = Views(d["train_images"].astype(np.float32) / 255, start.astype(np.float32), intrinsics.astype(np.float32))
     trainer = Trainer(field, cfg, views, d["aabb"])
@@ -128,7 +138,8 @@ def main() -> None:
         if args.refine and it % 500 == 0:
             c2w = trainer.refined_c2w()
             focal = f"; focal {100 * (trainer.poses.focal_scale() * (1 + args.focal) - 1):+.2f} %" if args.focal else ""
-            print(f"{it}: {shown(summary(c2w, true))} | aligned: {shown(summary(aligned(c2w, true), true))}{focal}; "
+            print(f"{it}: {shown(summary(c2w, true))} | aligned: {shown(summary(aligned(c2w, true), true))} | "
+                  f"similar: {shown(summary(similar(c2w, true), true))}{focal}; "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
     seconds = time.perf_counter() - t0
     test = d["test_images"].astype(np.float32) / 255
@@ -148,12 +159,16 @@ def main() -> None:
     print(f"held-out PSNR on the true test poses: {np.mean(given):.2f} dB", flush=True)
     if args.refine:
         c2w = trainer.refined_c2w()
-        result.update(refined=summary(c2w, true), refined_aligned=summary(aligned(c2w, true), true))
+        result.update(refined=summary(c2w, true), refined_aligned=summary(aligned(c2w, true), true),
+                      refined_similar=summary(similar(c2w, true), true),
+                      similarity_scale=similarity(c2w[:, :3, 3], true[:, :3, 3])[0])
         if args.focal:
             result["focal_error_percent"] = 100 * (trainer.poses.focal_scale() * (1 + args.focal) - 1)
         steps = st.align_test_steps if args.align_steps is None else args.align_steps
         guessed = test_intr.copy()
         guessed[:, :2] *= 1 + args.focal  # the test views' focal lengths guessed as the training views'
+        if calibrated:
+            guessed[:, :2] = intrinsics[0, :2]  # as calibrated
         fitted, fitted_intr = trainer.align_views(Views(test, test_c2w.astype(np.float32), guessed.astype(np.float32)),
                                                   steps)
         after = scores(fitted, fitted_intr)

@@ -119,8 +119,9 @@ class Params:
     write them as transforms.json. The default scene's poses, each perturbed by up to 1 degree
     and 1 cm, came back from medians of 0.52 degrees and 5.4 mm to 0.11 degrees and 1.5 mm in 5000
     steps, and the held-out PSNR after test-time alignment (align_test_steps) to 0.35 dB under
-    training on the true poses (benchmarks/RESULTS.md, "Camera refinement in training"). Not
-    with view_ramp."""
+    training on the true poses (benchmarks/RESULTS.md, "Camera refinement in training"); in
+    10 000 steps (CUDA) to 0.04-0.06 degrees and 0.2-0.3 mm after the best similarity, within
+    0.4 dB ("Camera refinement on CUDA"). Not with view_ramp."""
     pose_lr: PositiveFloat = 1e-4
     """Adam's learning rate for the pose corrections (radians and world units a step), decayed as
     `lr`. At 1e-3 a correction that turned each camera about the world's origin wandered off
