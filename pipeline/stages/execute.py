@@ -73,7 +73,7 @@ def run(ctx, p: Params) -> None:
         for g in chosen[:p.top or None]:
             for r in range(p.repeats):
                 jobs.append((method, g, r))
-    viewer = _Viewer(ctx, objects, robot_base_pose(p.sim), p.log_every) if ctx.log.enabled else None
+    viewer = _Viewer(ctx, objects, robot_base_pose(p.sim)) if ctx.log.enabled else None
     specs = [_trial_spec(ctx, objects, method, g, r) for method, g, r in jobs]
     workers = min(p.workers or min(os.cpu_count() or 1, 8), len(jobs))
     setup = (objects, table_friction, urdf, p.sim, p.ik, p.trial, p.log_every, viewer is not None)
@@ -251,7 +251,7 @@ class _Viewer:
     """The trials in Rerun: the robot's links and the objects as shapes whose poses change over
     simulated time; trial n starts where trial n - 1 ended on the `sim_time` timeline."""
 
-    def __init__(self, ctx, objects, base: np.ndarray, log_every: int):
+    def __init__(self, ctx, objects, base: np.ndarray):
         from pipeline.robots.kinematics import matrix_to_quat
         from pipeline.robots.yumi.description import yumi
 
