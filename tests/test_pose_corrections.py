@@ -52,11 +52,30 @@ def test_a_common_similarity_is_taken_out_and_own_corrections_kept(pivot):
     # Moving all cameras together changes nothing once the frame is held.
     np.testing.assert_allclose(held, reference, atol=2e-6)
     # The given and the held cameras share their frame: the best similarity between them is none.
-    from pipeline.calibration.rigid import similarity
+    from pipeline.calibration.rigid import frame_similarity
 
-    scale, rot, shift = similarity(c2w[:, :3, 3], held[:, :3, 3])
+    scale, rot, shift = frame_similarity(c2w, held)
     assert abs(scale - 1) < 1e-5 and np.abs(rot - np.eye(3)).max() < 1e-5 and np.abs(shift).max() < 1e-5
     # What differs between the cameras stays: their own corrections are still there.
     assert np.abs(held[:, :3, 3] - c2w[:, :3, 3]).max() > 1e-3
     pc.hold_frame()
     np.testing.assert_allclose(pc.poses(), held, atol=1e-6)  # already in the given frame
+
+
+def test_the_frame_turns_with_the_cameras_orientations_not_their_centres():
+    """Centres turned about the scene all together, orientations left (a board's calibration
+    errs so): the frame's turn is the orientations' (none), where the centres' similarity would
+    report the centres' turn; a true similarity of the whole poses is found either way."""
+    from pipeline.calibration.rigid import frame_similarity, moved_by_similarity, similarity
+
+    c2w = _cameras(16)
+    turn = Rotation.from_rotvec(np.radians(0.08) * np.array([0.6, -0.8, 0.0])).as_matrix()
+    orbited = c2w.copy()
+    orbited[:, :3, 3] = c2w[:, :3, 3] @ turn.T
+    scale, rot, shift = frame_similarity(c2w, orbited)
+    assert Rotation.from_matrix(rot).magnitude() < 1e-9
+    assert np.degrees(Rotation.from_matrix(similarity(c2w[:, :3, 3], orbited[:, :3, 3])[1]).magnitude()) > 0.079
+    moved = moved_by_similarity(c2w, 1.002, turn, np.array([0.01, -0.02, 0.005]))
+    scale, rot, shift = frame_similarity(c2w, moved)
+    np.testing.assert_allclose(rot, turn, atol=1e-9)
+    assert abs(scale - 1.002) < 1e-9 and np.abs(shift - [0.01, -0.02, 0.005]).max() < 1e-9

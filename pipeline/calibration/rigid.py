@@ -21,6 +21,27 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     return scale, rot, mu_d - scale * rot @ mu_s
 
 
+def frame_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) that best maps the camera-to-world poses `src` (n, 4, 4) onto `dst`: R the mean
+    of the cameras' relative orientations (dst R_i src R_i^T), then s and t minimising
+    sum |s R src_i + t - dst_i|^2 over their centres; n >= 2.
+
+    A board's cameras are better turned than placed: a pose from a few markers trades a turn of
+    its centre about the markers against its orientation, and on the grid's arrangements the
+    calibrated centres were turned 0.07-0.08 degrees about the scene all together while the
+    orientations' mean was 0.02-0.03 degrees off (benchmarks/RESULTS.md, "Camera refinement in
+    training"). `similarity` of the centres alone takes the first."""
+    from scipy.spatial.transform import Rotation
+
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    rot = Rotation.from_matrix(dst[:, :3, :3] @ np.transpose(src[:, :3, :3], (0, 2, 1))).mean().as_matrix()
+    a = src[:, :3, 3] @ rot.T
+    b = dst[:, :3, 3]
+    a0, b0 = a.mean(0), b.mean(0)
+    scale = float(((a - a0) * (b - b0)).sum() / max(((a - a0) ** 2).sum(), 1e-300))
+    return scale, rot, b0 - scale * a0
+
+
 def moved_by_similarity(c2w: np.ndarray, scale: float, rot: np.ndarray, shift: np.ndarray) -> np.ndarray:
     """Camera-to-world poses (n, 4, 4) moved by the similarity x -> scale rot x + shift: each
     camera turned by rot and its centre mapped (a copy, float64)."""

@@ -65,20 +65,21 @@ class PoseCorrections:
 
     def hold_frame(self) -> None:
         """Take out of the corrections the similarity (scale, turn and shift of all the cameras
-        together) that best maps the given cameras' centres onto the corrected ones, so that the
+        together) that best maps the given cameras onto the corrected ones (`frame_similarity`:
+        the turn from their orientations, scale and shift from their centres), so that the
         corrected cameras keep the given ones' frame: their scale and placement come from the
         calibration's board, which a NeRF cannot see (left free, they drifted by 0.1-0.15 %
         in scale). Needs 3 views or more."""
         from scipy.spatial.transform import Rotation
 
-        from pipeline.calibration.rigid import moved_by_similarity, similarity
+        from pipeline.calibration.rigid import frame_similarity, moved_by_similarity
 
         c2w0 = self.c2w0.to_numpy().astype(np.float64)
         if len(c2w0) < 3:
             return
         self.apply()
         c2w = self.c2w.to_numpy().astype(np.float64)
-        scale, rot, shift = similarity(c2w0[:, :3, 3], c2w[:, :3, 3])
+        scale, rot, shift = frame_similarity(c2w0, c2w)
         # The corrected cameras moved back by the inverse of that similarity.
         held = moved_by_similarity(c2w, 1.0 / scale, rot.T, -rot.T @ shift / scale)
         held_centre = held[:, :3, 3]

@@ -117,8 +117,9 @@ class TrainConfig:
     the scene's depth, where a turn orbits the scene and a move shifts the image)."""
     hold_pose_frame: bool = True
     """With refine_poses, keep the refined cameras in the given cameras' frame: every
-    HOLD_FRAME_EVERY steps the similarity between the given and corrected camera centres is taken
-    out of the corrections (PoseCorrections.hold_frame)."""
+    HOLD_FRAME_EVERY steps the similarity between the given and corrected cameras (the turn from
+    their orientations, scale and shift from their centres) is taken out of the corrections
+    (PoseCorrections.hold_frame)."""
     refine_focal: bool = False
     """With refine_poses, refine one focal-length scale all training views share as well (at
     focal_lr, in log scale): for a camera whose focal length is only guessed."""
@@ -410,13 +411,13 @@ class Trainer:
         """Held-out views' poses fitted to their images with the field frozen, as BARF scores a
         field trained with refined poses (the field's frame is the refined cameras', not quite
         the given one). The given poses are first moved by the similarity that maps the given
-        training cameras' centres onto the refined ones, and their focal lengths scaled as the
+        training cameras onto the refined ones (`frame_similarity`), and their focal lengths scaled as the
         training views' were; then `steps` Adam steps (lr decaying tenfold) on a rigid
         correction per view. Adam's steps are about lr whatever the gradient's size, so where
         the gradient is mostly noise (few pixels) they walk at random: at 1e-3 the tiny test
         scene's 64 x 48 views walked from 3 px off to 4-11 px; at 3e-4 they came to 1 px.
         Returns (c2w (n, 4, 4), intrinsics (n, 4))."""
-        from pipeline.calibration.rigid import moved_by_similarity, similarity
+        from pipeline.calibration.rigid import frame_similarity, moved_by_similarity
 
         if self.poses is None:
             raise ValueError("align_views: the training views' poses were not refined")
@@ -424,7 +425,7 @@ class Trainer:
         given = np.asarray(self.train.c2w, np.float64)
         refined = self.refined_c2w()
         if len(given) >= 3:
-            c2w = moved_by_similarity(c2w, *similarity(given[:, :3, 3], refined[:, :3, 3]))
+            c2w = moved_by_similarity(c2w, *frame_similarity(given, refined))
         intrinsics = np.asarray(views.intrinsics, np.float64).copy()
         intrinsics[:, :2] *= self.poses.focal_scale()
         distance = np.linalg.norm(c2w[:, :3, 3] - self.box.mean(axis=0), axis=1)
