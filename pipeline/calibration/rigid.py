@@ -29,8 +29,8 @@ def frame_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarra
     A board's cameras are better turned than placed: a pose from a few markers trades a turn of
     its centre about the markers against its orientation, and on the grid's arrangements the
     calibrated centres were turned 0.07-0.08 degrees about the scene all together while the
-    orientations' mean was 0.02-0.03 degrees off (benchmarks/RESULTS.md, "Camera refinement in
-    training"). `similarity` of the centres alone takes the first."""
+    orientations' mean was 0.02-0.03 degrees off (benchmarks/RESULTS.md, "The held frame turned
+    by the cameras' orientations"). `similarity` of the centres alone takes the first."""
     from scipy.spatial.transform import Rotation
 
     src, dst = np.asarray(src, float), np.asarray(dst, float)

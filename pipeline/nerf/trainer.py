@@ -411,8 +411,8 @@ class Trainer:
         """Held-out views' poses fitted to their images with the field frozen, as BARF scores a
         field trained with refined poses (the field's frame is the refined cameras', not quite
         the given one). The given poses are first moved by the similarity that maps the given
-        training cameras onto the refined ones (`frame_similarity`), and their focal lengths scaled as the
-        training views' were; then `steps` Adam steps (lr decaying tenfold) on a rigid
+        training cameras onto the refined ones (`frame_similarity`), and their focal lengths
+        scaled as the training views' were; then `steps` Adam steps (lr decaying tenfold) on a rigid
         correction per view. Adam's steps are about lr whatever the gradient's size, so where
         the gradient is mostly noise (few pixels) they walk at random: at 1e-3 the tiny test
         scene's 64 x 48 views walked from 3 px off to 4-11 px; at 3e-4 they came to 1 px.
