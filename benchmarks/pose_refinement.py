@@ -3,8 +3,10 @@ dataset (benchmarks/pack_dataset.py) turned about its centre by up to DEG degree
 to CM centimetres (uniform, random axes), its focal lengths guessed FOCAL off (a fraction), then
 trained with the train stage's defaults, with or without `refine_poses`. Prints the pose errors
 every 500 steps (as trained, after the rigid motion that best maps the cameras onto the truth,
-and after the best similarity, BARF's measure), then the held-out PSNR on the true test poses and after test-time alignment (BARF's
-protocol: each test pose fitted to its image with the field frozen), and a last line of JSON.
+and after the best similarity, BARF's measure), then the held-out PSNR on the true test poses
+and after test-time alignment (BARF's protocol: each test pose fitted to its image with the
+field frozen), and a last line of JSON. A pack with a calibrate stage's poses
+(pack_dataset.py's third argument) starts from them instead of perturbing the truth.
 Needs numpy and taichi only, so that it runs on the GPU machine too.
 
     python benchmarks/pose_refinement.py .gpudata/default.npz.xz --deg 1 --cm 1 [--refine 0] [--arch cuda]
@@ -60,10 +62,11 @@ def aligned(c2w: np.ndarray, true: np.ndarray) -> np.ndarray:
     return out
 
 
-def similar(c2w: np.ndarray, true: np.ndarray) -> np.ndarray:
+def similar(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, float]:
     """`c2w` moved by the similarity (scale too) that best maps its camera centres onto the
-    truth's: BARF's measure of a refinement whose frame nothing fixes."""
-    return moved_by_similarity(c2w, *similarity(c2w[:, :3, 3], true[:, :3, 3]))
+    truth's, BARF's measure of a refinement whose frame nothing fixes, and that scale."""
+    fit = similarity(c2w[:, :3, 3], true[:, :3, 3])
+    return moved_by_similarity(c2w, *fit), fit[0]
 
 
 def pose_errors(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -116,7 +119,7 @@ def main() -> None:
     if calibrated and (args.deg or args.cm or args.focal):
         raise SystemExit("a pack with calibrated poses starts from them: --deg 0 --cm 0 --focal 0")
     start = d["start_c2w"].astype(np.float64) if calibrated else perturbed(true, args.deg, args.cm, args.seed)
-    print("perturbed:", shown(summary(start, true)), flush=True)
+    print("calibrated:" if calibrated else "perturbed:", shown(summary(start, true)), flush=True)
     st = Params()
     field = FieldConfig(8, 2, 16, 16, 1024, 32, box_aspect(d["aabb"]))
     cfg = TrainConfig(iterations=args.iterations, target_samples=16384, max_rays=8192, seed=args.seed,
@@ -139,7 +142,7 @@ def main() -> None:
             c2w = trainer.refined_c2w()
             focal = f"; focal {100 * (trainer.poses.focal_scale() * (1 + args.focal) - 1):+.2f} %" if args.focal else ""
             print(f"{it}: {shown(summary(c2w, true))} | aligned: {shown(summary(aligned(c2w, true), true))} | "
-                  f"similar: {shown(summary(similar(c2w, true), true))}{focal}; "
+                  f"similar: {shown(summary(similar(c2w, true)[0], true))}{focal}; "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
     seconds = time.perf_counter() - t0
     test = d["test_images"].astype(np.float32) / 255
@@ -159,9 +162,9 @@ def main() -> None:
     print(f"held-out PSNR on the true test poses: {np.mean(given):.2f} dB", flush=True)
     if args.refine:
         c2w = trainer.refined_c2w()
+        moved, scale = similar(c2w, true)
         result.update(refined=summary(c2w, true), refined_aligned=summary(aligned(c2w, true), true),
-                      refined_similar=summary(similar(c2w, true), true),
-                      similarity_scale=similarity(c2w[:, :3, 3], true[:, :3, 3])[0])
+                      refined_similar=summary(moved, true), similarity_scale=scale)
         if args.focal:
             result["focal_error_percent"] = 100 * (trainer.poses.focal_scale() * (1 + args.focal) - 1)
         steps = st.align_test_steps if args.align_steps is None else args.align_steps
