@@ -612,8 +612,9 @@ def test_rays_leaving_through_the_box_floor_see_black():
 
 def test_camera_twist_and_focal_backward():
     """The gradient with respect to each view's rigid correction and to the focal correction
-    all views share, from the gradients at the rays' samples and view directions, against finite
-    differences of the corrections themselves."""
+    all views share (which moves each camera back along its axis, its dolly), from the gradients
+    at the rays' samples and view directions, against finite differences of the corrections
+    themselves."""
     from scipy.spatial.transform import Rotation
 
     from kernels.nerf import pose_gradient
@@ -634,6 +635,7 @@ def test_camera_twist_and_focal_backward():
     a, b = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
     near = 0.3
     pivot = np.array([0.0, 0.7])  # one camera turning about its centre, one about a point in front
+    dolly = np.array([0.9, 0.4])  # how far each moves back as the focal length grows
 
     def directions(rho):
         w = np.concatenate([plane * np.exp(-rho), -np.ones((n_rays, 1))], axis=1)
@@ -644,7 +646,8 @@ def test_camera_twist_and_focal_backward():
         xi, rho = x[:-1].reshape(views, 6), x[-1]
         turn = Rotation.from_rotvec(xi[:, :3]).as_matrix()
         z = c2w[:, :3, 2]
-        centres = c2w[:, :3, 3] + pivot[:, None] * (np.einsum("vij,vj->vi", turn, z) - z) + xi[:, 3:]
+        turned = np.einsum("vij,vj->vi", turn, z)
+        centres = c2w[:, :3, 3] + pivot[:, None] * (turned - z) + xi[:, 3:] + dolly[:, None] * (np.exp(rho) - 1) * turned
         d = np.einsum("nij,nj->ni", turn[ray_view[ray_of]], directions(rho)[ray_of])
         o = centres[ray_view[ray_of]] + near * d
         unit = (o + ts[:, None] * d - box_min) / extent
@@ -652,8 +655,8 @@ def test_camera_twist_and_focal_backward():
 
     grad, grad_focal = zeros((views, 6)), zeros((1,))
     pose_gradient.twist_backward(nd(directions(0.0)), nd(ts), nd(starts), nd(counts), nd(a), nd(b),
-                                 ti.math.vec3(*(1.0 / extent)), near, nd(ray_view), nd(c2w), nd(pivot), grad, grad_focal,
-                                 n_rays)
+                                 ti.math.vec3(*(1.0 / extent)), near, nd(ray_view), nd(c2w), nd(pivot), nd(dolly), grad,
+                                 grad_focal, n_rays)
     want = finite_difference(loss, np.zeros(views * 6 + 1))
     assert rel_error(grad.to_numpy().ravel(), want[:-1]) < TOL
     assert rel_error(grad_focal.to_numpy(), want[-1:]) < TOL
@@ -669,8 +672,9 @@ def test_focal_correction_scales_the_focal_lengths():
 
 
 def test_a_twist_moves_the_pose_as_its_gradient_assumes():
-    """apply_twists turns each camera about its pivot and moves it (exp(omega) R,
-    c + pivot (exp(omega) - I) z + v): the correction twist_backward differentiates."""
+    """apply_twists turns each camera about its pivot, moves it and dollies it back as the focal
+    length grows (exp(omega) R, c + pivot (exp(omega) - I) z + v + dolly (exp(rho) - 1)
+    exp(omega) z): the correction twist_backward differentiates."""
     from scipy.spatial.transform import Rotation
 
     from kernels.nerf import pose_gradient
@@ -682,11 +686,14 @@ def test_a_twist_moves_the_pose_as_its_gradient_assumes():
     twist = rng.normal(scale=0.3, size=(3, 6))
     twist[1, :3] = 1e-6  # the series branch
     pivot = np.array([0.0, 0.5, 2.0])
+    dolly, rho = np.array([0.3, 0.0, 1.2]), 0.05
     out = zeros((3, 4, 4))
-    pose_gradient.apply_twists(nd(c2w0), nd(twist), nd(pivot), out)
+    pose_gradient.apply_twists(nd(c2w0), nd(twist), nd(pivot), nd(dolly), nd(np.array([rho])), out)
     rot = Rotation.from_rotvec(twist[:, :3]).as_matrix()
     want = c2w0.copy()
     want[:, :3, :3] = rot @ c2w0[:, :3, :3]
     centre = c2w0[:, :3, 3] - pivot[:, None] * c2w0[:, :3, 2]  # the point each camera turns about
-    want[:, :3, 3] = centre + np.einsum("vij,vj->vi", rot, c2w0[:, :3, 3] - centre) + twist[:, 3:]
+    turned_z = np.einsum("vij,vj->vi", rot, c2w0[:, :3, 2])
+    want[:, :3, 3] = (centre + np.einsum("vij,vj->vi", rot, c2w0[:, :3, 3] - centre) + twist[:, 3:]
+                      + dolly[:, None] * (np.exp(rho) - 1) * turned_z)
     assert np.abs(out.to_numpy() - want).max() < 1e-9

@@ -79,3 +79,31 @@ def test_the_frame_turns_with_the_cameras_orientations_not_their_centres():
     scale, rot, shift = frame_similarity(c2w, moved)
     np.testing.assert_allclose(rot, turn, atol=1e-9)
     assert abs(scale - 1.002) < 1e-9 and np.abs(shift - [0.01, -0.02, 0.005]).max() < 1e-9
+
+
+def test_a_focal_correction_dollies_each_camera_and_the_held_frame_keeps_the_rest():
+    """With refine_focal, a focal scale exp(rho) moves each camera back along its axis by its
+    dolly distance times (exp(rho) - 1); holding the frame then takes out that common move (a
+    scale of the cameras about the scene) with the rest of the common similarity."""
+    from pipeline.calibration.rigid import frame_similarity
+    from pipeline.nerf.pose_corrections import PoseCorrections
+
+    c2w = _cameras()
+    n = len(c2w)
+    dolly = np.linspace(0.5, 0.7, n)
+    pc = PoseCorrections(c2w, np.tile([300.0, 300.0, 160.0, 120.0], (n, 1)), refine_focal=True, dolly=dolly)
+    rng = np.random.default_rng(2)
+    own = np.concatenate([rng.normal(size=(n, 3)) * 1e-3, rng.normal(size=(n, 3)) * 1e-3], 1)
+    pc.twist.from_numpy(own.astype(np.float32))
+    pc.log_focal.from_numpy(np.array([0.05], np.float32))
+    poses = pc.poses()
+    turned_z = np.einsum("nij,nj->ni", Rotation.from_rotvec(own[:, :3]).as_matrix(), c2w[:, :3, 2])
+    want = c2w[:, :3, 3] + own[:, 3:] + dolly[:, None] * (np.exp(0.05) - 1) * turned_z
+    np.testing.assert_allclose(poses[:, :3, 3], want, atol=2e-6)
+    np.testing.assert_allclose(pc.corrected_intrinsics()[:, :2], 300.0 * np.exp(0.05), rtol=1e-6)
+    pc.hold_frame()
+    held = pc.poses()
+    scale, rot, shift = frame_similarity(c2w, held)
+    assert abs(scale - 1) < 1e-5 and np.abs(rot - np.eye(3)).max() < 1e-5 and np.abs(shift).max() < 1e-5
+    # The cameras' own corrections stay: the held poses still differ from the given ones.
+    assert np.abs(held[:, :3, 3] - c2w[:, :3, 3]).max() > 1e-3

@@ -19,6 +19,10 @@ direction is d = normalize(R w), w = ((u - cx) / f', -(v - cy) / f', -1), so at 
 the camera's third axis in world (R's third column, pointing back from the view) and
 G = near G_o + G_d the gradient at the direction,
     dd/drho = (d . z) (z - (d . z) d),   dL/drho = sum over rays of (d . z) (G . z - (d . z)(G . d)).
+The same correction moves each camera back along its axis, c' = c + s (exp(rho) - 1) z with s
+its `dolly` distance (a dolly zoom: the plane s in front keeps its size in the image, so that
+what the focal length changes is the perspective, not the magnification a field would learn),
+which adds s z . G_o a ray.
 """
 
 import taichi as ti
@@ -31,7 +35,8 @@ def twist_backward(dirs: ti.types.ndarray(), ts: ti.types.ndarray(),
                    ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), grad_unit: ti.types.ndarray(),
                    grad_dirs: ti.types.ndarray(), inv_extent: ti.math.vec3, near: ti.f32,
                    ray_view: ti.types.ndarray(), c2w: ti.types.ndarray(), pivot: ti.types.ndarray(),
-                   grad_twist: ti.types.ndarray(), grad_focal: ti.types.ndarray(), n_rays: ti.i32):
+                   dolly: ti.types.ndarray(), grad_twist: ti.types.ndarray(), grad_focal: ti.types.ndarray(),
+                   n_rays: ti.i32):
     """grad_twist (views, 6) += each ray's share (omega, v), ray r belonging to view ray_view[r],
     and grad_focal[0] += its share of the shared focal correction's gradient (c2w (views, 4, 4)
     the poses the rays came from, pivot (views,) each view's pivot distance).
@@ -56,7 +61,7 @@ def twist_backward(dirs: ti.types.ndarray(), ts: ti.types.ndarray(),
             grad_twist[v, k] += omega[k]
             grad_twist[v, 3 + k] += g_o[k]
         dz = d.dot(z)
-        grad_focal[0] += dz * (g.dot(z) - dz * g.dot(d))
+        grad_focal[0] += dz * (g.dot(z) - dz * g.dot(d)) + dolly[v] * z.dot(g_o)
 
 
 @ti.func
@@ -73,13 +78,15 @@ def rotation_of(w: ti.math.vec3) -> ti.math.mat3:
 
 @kernel
 def apply_twists(c2w0: ti.types.ndarray(), twist: ti.types.ndarray(), pivot: ti.types.ndarray(),
-                 c2w: ti.types.ndarray()):
-    """c2w[v] = c2w0[v] corrected by twist[v] = (omega, v): R' = exp(omega) R,
-    c' = c + pivot[v] (exp(omega) - I) z + v."""
+                 dolly: ti.types.ndarray(), log_focal: ti.types.ndarray(), c2w: ti.types.ndarray()):
+    """c2w[v] = c2w0[v] corrected by twist[v] = (omega, v) and the focal correction rho =
+    log_focal[0]: R' = exp(omega) R, c' = c + pivot[v] (exp(omega) - I) z + v
+    + dolly[v] (exp(rho) - 1) exp(omega) z."""
+    grow = ti.exp(log_focal[0]) - 1.0
     for view in range(c2w0.shape[0]):
         r = rotation_of(ti.math.vec3(twist[view, 0], twist[view, 1], twist[view, 2]))
         z = ti.math.vec3(c2w0[view, 0, 2], c2w0[view, 1, 2], c2w0[view, 2, 2])
-        swing = pivot[view] * (r @ z - z)
+        swing = pivot[view] * (r @ z - z) + dolly[view] * grow * (r @ z)
         for i, j in ti.static(ti.ndrange(3, 3)):
             acc = 0.0
             for k in ti.static(range(3)):

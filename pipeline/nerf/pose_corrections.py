@@ -20,12 +20,18 @@ def _nd(values: np.ndarray) -> ti.Ndarray:
 
 class PoseCorrections:
     def __init__(self, c2w: np.ndarray, intrinsics: np.ndarray, refine_focal: bool = False,
-                 pivot: np.ndarray | None = None):
+                 pivot: np.ndarray | None = None, dolly: np.ndarray | None = None):
         """`pivot` (n,): how far in front of each camera, on its optical axis, lies the point its
-        correction turns it about (world units; None: its own centre)."""
+        correction turns it about (world units; None: its own centre). `dolly` (n,): with
+        refine_focal, how far in front of each camera lies the scene: a focal length f exp(rho)
+        moves the camera back along its axis by dolly (exp(rho) - 1), so that the scene keeps
+        its size in the image and the focal correction is left with what perspective tells
+        (a longer focal length alone would magnify it, which the field would learn instead)."""
         n = len(c2w)
         self.refine_focal = refine_focal
         self.pivot = _nd(np.zeros(n) if pivot is None else pivot)
+        self._dolly_host = np.zeros(n) if dolly is None or not refine_focal else np.asarray(dolly, np.float64)
+        self.dolly = _nd(self._dolly_host)
         self.c2w0 = _nd(c2w)
         self.intrinsics0 = _nd(intrinsics)
         self.c2w = _nd(c2w)
@@ -41,7 +47,7 @@ class PoseCorrections:
 
     def apply(self) -> None:
         """c2w and intrinsics from the given ones and the current corrections."""
-        pose_gradient.apply_twists(self.c2w0, self.twist, self.pivot, self.c2w)
+        pose_gradient.apply_twists(self.c2w0, self.twist, self.pivot, self.dolly, self.log_focal, self.c2w)
         if self.refine_focal:
             pose_gradient.apply_focal(self.intrinsics0, self.log_focal, self.intrinsics)
 
@@ -49,7 +55,7 @@ class PoseCorrections:
                  n_rays: int) -> None:
         """Add this step's rays' share to the corrections' gradients (pose_gradient.twist_backward)."""
         pose_gradient.twist_backward(dirs, ts, starts, counts, grad_unit, grad_dirs, inv_extent, near, ray_view,
-                                     self.c2w, self.pivot, self.grad_twist, self.grad_focal, n_rays)
+                                     self.c2w, self.pivot, self.dolly, self.grad_twist, self.grad_focal, n_rays)
 
     def step(self, lr: float, focal_lr: float | None = None) -> None:
         """One Adam step of the corrections at learning rate lr (radians and world units a step)
@@ -87,7 +93,9 @@ class PoseCorrections:
         twist[:, :3] = Rotation.from_matrix(held[:, :3, :3] @ np.transpose(c2w0[:, :3, :3], (0, 2, 1))).as_rotvec()
         turn = Rotation.from_rotvec(twist[:, :3]).as_matrix()
         z = c2w0[:, :3, 2]
-        swing = self.pivot.to_numpy().astype(np.float64)[:, None] * (np.einsum("nij,nj->ni", turn, z) - z)
+        turned = np.einsum("nij,nj->ni", turn, z)
+        swing = self.pivot.to_numpy().astype(np.float64)[:, None] * (turned - z)
+        swing += self._dolly_host[:, None] * (self.focal_scale() - 1.0) * turned
         twist[:, 3:] = held_centre - c2w0[:, :3, 3] - swing
         self.twist.from_numpy(twist.astype(np.float32))
 

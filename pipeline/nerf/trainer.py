@@ -122,7 +122,12 @@ class TrainConfig:
     (PoseCorrections.hold_frame)."""
     refine_focal: bool = False
     """With refine_poses, refine one focal-length scale all training views share as well (at
-    focal_lr, in log scale): for a camera whose focal length is only guessed."""
+    focal_lr, in log scale): for a camera whose focal length is only guessed. With the frame free
+    (hold_pose_frame off), each camera moves back along its axis by its distance to the box's
+    centre times the scale's growth (a dolly zoom, PoseCorrections' `dolly`): a longer focal
+    length alone would magnify the scene, which a field growing on the guess builds in faster
+    than the focal length comes back. A held frame would take that common move back out, so
+    there the focal length changes alone (it then corrects a field already grown right)."""
     focal_lr: float = 1e-3
     """Adam's learning rate for the focal correction (log scale a step), decayed as pose_lr."""
     l2: float = 1e-6
@@ -190,7 +195,12 @@ class Trainer:
             if cfg.view_ramp > 0:
                 raise ValueError("refine_poses with view_ramp: the view directions' gradient assumes unscaled directions")
             distance = np.linalg.norm(np.asarray(train.c2w)[:, :3, 3] - self.box.mean(axis=0), axis=1)
-            self.poses = PoseCorrections(train.c2w, train.intrinsics, cfg.refine_focal, cfg.pose_pivot * distance)
+            dolly = None
+            if not cfg.hold_pose_frame:  # a held frame would take the dolly's common move back out
+                dolly = np.maximum(np.einsum("ni,ni->n", np.asarray(train.c2w)[:, :3, 3] - self.box.mean(axis=0),
+                                             np.asarray(train.c2w)[:, :3, 2]), 0.0)  # the scene's depth in front
+            self.poses = PoseCorrections(train.c2w, train.intrinsics, cfg.refine_focal, cfg.pose_pivot * distance,
+                                         dolly)
             self.inv_extent = ti.math.vec3(*(1.0 / (self.box[1] - self.box[0])))
         self.n_pixels = train.images.shape[1] * train.images.shape[2]
         dims = tuple(int(np.clip(math.ceil(e / cfg.occupancy_cell), 1, 512)) for e in self.box[1] - self.box[0])

@@ -147,9 +147,12 @@ class Params:
     (0.9 mm at the cameras' 0.6 m) while their errors against each other fell to 0.4 mm."""
     refine_focal: bool = False
     """With refine_poses: refine one scale of the focal lengths all views share as well, for a
-    camera whose focal length is only guessed (transforms.json then holds the refined ones). A
-    first guess 10 % long on the default scene stayed 9.5-9.7 % long after 2000 steps, the poses
-    taking the error (benchmarks/RESULTS.md, "Camera refinement in training")."""
+    camera whose focal length is only guessed (transforms.json then holds the refined ones). With
+    hold_pose_frame = false each camera moves back along its axis with it, so that the scene keeps
+    its size in the image: 5000 steps bring a guess 10 % short to within 0.04 % and one 10 % long
+    to within 0.5-1.1 %. A held frame would take that move back out: there the focal length
+    changes alone and recovers slowly (benchmarks/RESULTS.md, "The focal length refined as a
+    dolly zoom")."""
     align_test_steps: NonNegativeInt = 300
     """With refine_poses: the field trains in the frame of its refined cameras, so each held-out
     view's pose is first fitted to its image with the field frozen (BARF's test-time alignment:
