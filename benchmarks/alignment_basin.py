@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pack_dataset import load  # noqa: E402
-from pose_refinement import rotation, summary  # noqa: E402
+from pose_refinement import rotation, stage_settings, summary  # noqa: E402
 
 
 def turned(c2w: np.ndarray, deg: float, cm: float, rng) -> np.ndarray:
@@ -52,18 +52,10 @@ def main() -> None:
 
     ti.init(arch=getattr(ti, args.arch), offline_cache=True, log_level=ti.ERROR, random_seed=0)
     from pipeline.nerf.evaluation import psnr
-    from pipeline.nerf.field import FieldConfig, box_aspect
-    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
-    from pipeline.stages.train import Params
+    from pipeline.nerf.trainer import Trainer, Views
 
     d = load(args.pack)
-    st = Params()
-    field = FieldConfig(8, 2, 16, 16, 1024, 32, box_aspect(d["aabb"]))
-    cfg = TrainConfig(iterations=args.iterations, target_samples=16384, max_rays=8192, seed=0,
-                      occupancy_warmup=st.occupancy_warmup, occupancy_rewarm=st.occupancy_rewarm,
-                      distortion=st.distortion, distortion_cap=st.distortion_cap, distortion_ramp=st.distortion_ramp,
-                      near_plane=st.near_plane, opaque_floor=st.opaque_floor, refine_poses=True, pose_lr=st.pose_lr,
-                      pose_delay=st.pose_delay, hold_pose_frame=st.hold_pose_frame)
+    field, cfg = stage_settings(d["aabb"], args.iterations, 0, refine_poses=True)
     views = Views(d["train_images"].astype(np.float32) / 255, d["train_c2w"].astype(np.float32),
                   d["train_intrinsics"].astype(np.float32))
     trainer = Trainer(field, cfg, views, d["aabb"])

@@ -87,6 +87,24 @@ def shown(s: dict) -> str:
             f"translation median {s['mm_median']:.2f}, max {s['mm_max']:.2f} mm")
 
 
+def stage_settings(aabb, iterations: int, seed: int, **overrides):
+    """(FieldConfig, TrainConfig) of the train stage's defaults at a CPU-sized step (16 384
+    samples), with `overrides` (TrainConfig fields) on top."""
+    from pipeline.nerf.field import FieldConfig, box_aspect
+    from pipeline.nerf.trainer import TrainConfig
+    from pipeline.stages.train import Params
+
+    st = Params()
+    field = FieldConfig(8, 2, 16, 16, 1024, 32, box_aspect(aabb))
+    settings = dict(iterations=iterations, target_samples=16384, max_rays=8192, seed=seed,
+                    occupancy_warmup=st.occupancy_warmup, occupancy_rewarm=st.occupancy_rewarm,
+                    distortion=st.distortion, distortion_cap=st.distortion_cap, distortion_ramp=st.distortion_ramp,
+                    near_plane=st.near_plane, opaque_floor=st.opaque_floor, pose_lr=st.pose_lr,
+                    pose_pivot=st.pose_pivot, pose_delay=st.pose_delay, hold_pose_frame=st.hold_pose_frame)
+    settings.update(overrides)
+    return field, TrainConfig(**settings)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("pack")
@@ -109,8 +127,7 @@ def main() -> None:
 
     ti.init(arch=getattr(ti, args.arch), offline_cache=True, log_level=ti.ERROR, random_seed=0)
     from pipeline.nerf.evaluation import psnr
-    from pipeline.nerf.field import FieldConfig, box_aspect
-    from pipeline.nerf.trainer import TrainConfig, Trainer, Views
+    from pipeline.nerf.trainer import Trainer, Views
     from pipeline.stages.train import Params
 
     d = load(args.pack)
@@ -121,16 +138,11 @@ def main() -> None:
     start = d["start_c2w"].astype(np.float64) if calibrated else perturbed(true, args.deg, args.cm, args.seed)
     print("calibrated:" if calibrated else "perturbed:", shown(summary(start, true)), flush=True)
     st = Params()
-    field = FieldConfig(8, 2, 16, 16, 1024, 32, box_aspect(d["aabb"]))
-    cfg = TrainConfig(iterations=args.iterations, target_samples=16384, max_rays=8192, seed=args.seed,
-                      occupancy_warmup=st.occupancy_warmup, occupancy_rewarm=st.occupancy_rewarm,
-                      distortion=st.distortion, distortion_cap=st.distortion_cap, distortion_ramp=st.distortion_ramp,
-                      near_plane=st.near_plane, opaque_floor=st.opaque_floor, refine_poses=bool(args.refine),
-                      pose_lr=args.pose_lr or st.pose_lr, level_ramp=args.level_ramp,
-                      pose_pivot=st.pose_pivot if args.pivot is None else args.pivot,
-                      pose_delay=st.pose_delay if args.pose_delay is None else args.pose_delay,
-                      refine_focal=bool(args.refine) and args.focal != 0, focal_lr=args.focal_lr,
-                      hold_pose_frame=st.hold_pose_frame if args.hold_frame is None else bool(args.hold_frame))
+    given = {"pose_lr": args.pose_lr or None, "pose_pivot": args.pivot, "pose_delay": args.pose_delay,
+             "hold_pose_frame": None if args.hold_frame is None else bool(args.hold_frame)}
+    field, cfg = stage_settings(d["aabb"], args.iterations, args.seed, refine_poses=bool(args.refine),
+                                level_ramp=args.level_ramp, refine_focal=bool(args.refine) and args.focal != 0,
+                                focal_lr=args.focal_lr, **{k: v for k, v in given.items() if v is not None})
     intrinsics = d["start_intrinsics" if calibrated else "train_intrinsics"].astype(np.float64).copy()
     intrinsics[:, :2] *= 1 + args.focal
     views = Views(d["train_images"].astype(np.float32) / 255, start.astype(np.float32), intrinsics.astype(np.float32))

@@ -30,8 +30,7 @@ class PoseCorrections:
         n = len(c2w)
         self.refine_focal = refine_focal
         self.pivot = _nd(np.zeros(n) if pivot is None else pivot)
-        self._dolly_host = np.zeros(n) if dolly is None or not refine_focal else np.asarray(dolly, np.float64)
-        self.dolly = _nd(self._dolly_host)
+        self.dolly = _nd(np.zeros(n) if dolly is None or not refine_focal else dolly)
         self.c2w0 = _nd(c2w)
         self.intrinsics0 = _nd(intrinsics)
         self.c2w = _nd(c2w)
@@ -95,7 +94,7 @@ class PoseCorrections:
         z = c2w0[:, :3, 2]
         turned = np.einsum("nij,nj->ni", turn, z)
         swing = self.pivot.to_numpy().astype(np.float64)[:, None] * (turned - z)
-        swing += self._dolly_host[:, None] * (self.focal_scale() - 1.0) * turned
+        swing += self.dolly.to_numpy().astype(np.float64)[:, None] * (self.focal_scale() - 1.0) * turned
         twist[:, 3:] = held_centre - c2w0[:, :3, 3] - swing
         self.twist.from_numpy(twist.astype(np.float32))
 

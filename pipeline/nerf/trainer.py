@@ -194,11 +194,12 @@ class Trainer:
         if cfg.refine_poses:
             if cfg.view_ramp > 0:
                 raise ValueError("refine_poses with view_ramp: the view directions' gradient assumes unscaled directions")
-            distance = np.linalg.norm(np.asarray(train.c2w)[:, :3, 3] - self.box.mean(axis=0), axis=1)
-            dolly = None
-            if not cfg.hold_pose_frame:  # a held frame would take the dolly's common move back out
-                dolly = np.maximum(np.einsum("ni,ni->n", np.asarray(train.c2w)[:, :3, 3] - self.box.mean(axis=0),
-                                             np.asarray(train.c2w)[:, :3, 2]), 0.0)  # the scene's depth in front
+            c2w = np.asarray(train.c2w)
+            offset = c2w[:, :3, 3] - self.box.mean(axis=0)
+            distance = np.linalg.norm(offset, axis=1)
+            # The scene's depth in front of each camera; no dolly with a held frame, which would
+            # take its common move back out.
+            dolly = None if cfg.hold_pose_frame else np.maximum(np.einsum("ni,ni->n", offset, c2w[:, :3, 2]), 0.0)
             self.poses = PoseCorrections(train.c2w, train.intrinsics, cfg.refine_focal, cfg.pose_pivot * distance,
                                          dolly)
             self.inv_extent = ti.math.vec3(*(1.0 / (self.box[1] - self.box[0])))
