@@ -80,5 +80,31 @@ def load(path: str | Path):
     return np.load(path)
 
 
+def sensor_depth_scores(trainer, field_cfg, d) -> dict:
+    """The depth sensor's view of the trained field (DepthRenderer's defaults: m = 15 per metre)
+    against the pack's truth: for "threshold" and "vanilla", the depth errors on the glass and
+    over the whole image (pipeline/nerf/depth_errors.py); "depths": the two maps. The pack is in
+    metres."""
+    import json
+    from dataclasses import asdict
+
+    from pipeline.cameras import Camera
+    from pipeline.nerf.depth_errors import depth_errors
+    from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer
+
+    state = trainer.state()
+    state["config"] = np.array(json.dumps({"field": asdict(field_cfg), "metres_per_unit": 1.0}))
+    camera = Camera.from_json(json.loads(str(d["sensor_camera"])))
+    out = DepthRenderer(DensityModel.from_state(state), DepthConfig()).render(camera)
+    first, opaque = d["sensor_gt_depth"].astype(np.float32), d["sensor_gt_depth_opaque"].astype(np.float32)
+    scores = {"depths": {m: out[m] for m in ("threshold", "vanilla")}}
+    for method in ("threshold", "vanilla"):
+        e = depth_errors(out[method], first, opaque)
+        scores[method] = {k: e[k] for k in ("median_abs_error_mm_transparent", "false_surface_fraction_transparent",
+                                             "see_through_fraction_transparent", "hole_fraction_transparent",
+                                             "median_abs_error_mm_all", "missing_fraction_all")}
+    return scores
+
+
 if __name__ == "__main__":
     main(*sys.argv[1:4])

@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pack_dataset import load  # noqa: E402
+from pack_dataset import load, sensor_depth_scores  # noqa: E402
 from pipeline.calibration.rigid import moved_by_similarity, similarity  # noqa: E402
 
 
@@ -172,6 +172,11 @@ def main() -> None:
               "iterations": args.iterations, "train_seconds": seconds, "start": summary(start, true),
               "psnr_true_test_poses": float(np.mean(given))}
     print(f"held-out PSNR on the true test poses: {np.mean(given):.2f} dB", flush=True)
+    if "sensor_camera" in d:  # the depth sensor's threshold depth, its camera placed by the truth
+        depth = sensor_depth_scores(trainer, field, d)
+        result["threshold_glass_median_mm"] = depth["threshold"]["median_abs_error_mm_transparent"]
+        result["threshold_glass_false_surfaces"] = depth["threshold"]["false_surface_fraction_transparent"]
+        print(f"threshold depth on the glass: median error {result['threshold_glass_median_mm']:.2f} mm", flush=True)
     if args.refine:
         c2w = trainer.refined_c2w()
         moved, scale = similar(c2w, true)

@@ -33,7 +33,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 from depth_render import num  # noqa: E402
-from pack_dataset import load  # noqa: E402
+from pack_dataset import load, sensor_depth_scores  # noqa: E402
 
 FIELD_KEYS = ("levels", "log2_table", "max_resolution", "hidden", "cubic")
 STAGE_KEYS = ("lr", "step_size", "occupancy_cell", "occupancy_threshold", "occupancy_warmup", "occupancy_rewarm",
@@ -53,9 +53,6 @@ def parse_setting(text: str) -> tuple[str, dict]:
 def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int | None):
     import taichi as ti
 
-    from pipeline.cameras import Camera
-    from pipeline.nerf.depth_errors import depth_errors
-    from pipeline.nerf.depth_renderer import DensityModel, DepthConfig, DepthRenderer
     from pipeline.nerf.evaluation import psnr
     from pipeline.nerf.field import FieldConfig, box_aspect
     from pipeline.nerf.health import floor_coverage, footprint
@@ -94,19 +91,10 @@ def run_one(d, name: str, values: dict, seed: int, iterations: int, samples: int
     for k in range(len(test)):
         rgb, _, _ = trainer.render_view(d["test_c2w"][k], d["test_intrinsics"][k], w, h)
         per_view.append(psnr(rgb, test[k]))
-    state = trainer.state()
-    density = state["density_grid"]
+    density = trainer.density_grid.to_numpy()
     box = np.asarray(d["aabb"], np.float64)
-    state["config"] = np.array(json.dumps({"field": asdict(fcfg), "metres_per_unit": 1.0}))
-    camera = Camera.from_json(json.loads(str(d["sensor_camera"])))
-    out = DepthRenderer(DensityModel.from_state(state), DepthConfig()).render(camera)
-    first, opaque = d["sensor_gt_depth"].astype(np.float32), d["sensor_gt_depth_opaque"].astype(np.float32)
-    scores = {}
-    for method in ("threshold", "vanilla"):
-        e = depth_errors(out[method], first, opaque)
-        scores[method] = {k: e[k] for k in ("median_abs_error_mm_transparent", "false_surface_fraction_transparent",
-                                             "see_through_fraction_transparent", "hole_fraction_transparent",
-                                             "median_abs_error_mm_all", "missing_fraction_all")}
+    scores = sensor_depth_scores(trainer, fcfg, d)
+    out = scores.pop("depths")
     row = {"setting": name, "values": values, "seed": seed, "psnr_test": float(np.mean(per_view)),
            "psnr_test_per_view": [round(float(p), 2) for p in per_view],
            "psnr_spread": float(np.median(per_view) - np.min(per_view)),

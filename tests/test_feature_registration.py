@@ -162,3 +162,47 @@ def test_views_placed_by_features_count_towards_min_views(board_photos, tmp_path
     placed = [v for v in report["views"] if v["status"] == "used"]
     assert len(placed) >= 10, \
         [(os.path.basename(v["file"]), v.get("reason")) for v in report["views"]]
+
+
+def test_a_view_left_out_is_handed_on_with_first_guesses_of_its_pose(board_photos, tmp_path):
+    """One photo with all but one marker painted over and its work area blanked: neither the
+    board nor its features place it, so calibrate leaves it out and hands it on in
+    transforms_unplaced.json, with its reason and first guesses (the one marker's planar-PnP
+    solutions), one of them near the truth, for the train stage to place."""
+    from pipeline.formats.transforms import UNPLACED_FILE, read_transforms
+
+    photos, board_file, poses = board_photos
+    name = "0004.png"
+    local = tmp_path / "photos"
+    _photos_with_covered_markers(board_photos, local, [])
+    board = json.loads(board_file.read_text())
+    image = cv2.imread(str(local / name))
+    w2c = poses[name]
+    visible = []
+    for m in board["markers"]:
+        px = cv2.projectPoints(np.array(m["corners"]), cv2.Rodrigues(w2c[:3, :3])[0], w2c[:3, 3], K, None)[0]
+        if np.all((px[..., 0] > 5) & (px[..., 0] < W - 5) & (px[..., 1] > 5) & (px[..., 1] < H - 5)):
+            visible.append(m)
+    keep = max(visible, key=lambda m: -np.linalg.norm(np.mean(m["corners"], 0)))  # the nearest the centre
+    _cover_markers(image, {"markers": [m for m in board["markers"] if m is not keep]}, w2c)
+    work = np.array([[-0.18, -0.18, 0], [0.18, -0.18, 0], [0.18, 0.18, 0], [-0.18, 0.18, 0]], float)
+    px = cv2.projectPoints(work, cv2.Rodrigues(w2c[:3, :3])[0], w2c[:3, 3], K, None)[0].reshape(-1, 2)
+    cv2.fillConvexPoly(image, np.round(px).astype(np.int32), (200, 200, 200))
+    cv2.imwrite(str(local / name), image)
+    (code, _, err), art = _calibrated(tmp_path, "aruco_features", local, board_file, 6)
+    assert code == 0, err
+    report = json.loads((art / "report.json").read_text())
+    view = {os.path.basename(v["file"]): v for v in report["views"]}[name]
+    assert view["status"] == "rejected" and view["guesses"] >= 1, view
+    cams, files, doc = read_transforms(art / UNPLACED_FILE)
+    assert len(cams) == 1 and files[0].is_file()
+    assert files[0].read_bytes() == (local / name).read_bytes()
+    frame = doc["frames"][0]
+    assert "min_markers" in frame["reason"] and len(frame["guesses"]) == view["guesses"]
+    truth = Camera.from_opencv(W, H, K, w2c)
+    errors = [rotation_error_deg(np.array(g)[:3, :3], truth.c2w[:3, :3]) for g in frame["guesses"]]
+    assert min(errors) < 2.0, errors
+    written = {os.path.basename(w["source"]) for w in report["written"]}
+    assert name in written  # the report maps its image back to the photo, as for the placed views
+    metrics = json.loads((art / "metrics.json").read_text())
+    assert metrics["rejected"] == 1 and metrics["rejected_with_guesses"] == 1

@@ -153,6 +153,26 @@ def test_the_nerf_section_shows_the_pose_errors_before_and_after_refinement(tmp_
     assert summary["pose_refinement"]["error_after"]["translation_mm_median"] == 1.33
 
 
+def test_the_nerf_section_lists_the_views_the_field_placed_and_those_it_did_not(tmp_path):
+    from pipeline.stages.report import Entry, _train
+
+    def errors(rot, mm):
+        return {"rotation_deg_median": rot, "rotation_deg_max": 2 * rot, "translation_mm_median": mm,
+                "translation_mm_max": 2 * mm}
+
+    views = [{"file": "images/0040.png", "placed": True, "psnr": 25.1},
+             {"file": "images/0041.png", "placed": False, "psnr": 14.2,
+              "reason": "its best fit scores 14.2 dB, under the 23.9 dB of the views whose poses are known less 3 dB"}]
+    metrics = {"psnr_test": 26.8, "pose_refinement": {
+        "moved": errors(0.097, 1.32), "error_after_with_placed": errors(0.061, 0.65), "views_placed": 41,
+        "views_to_place": 42, "unplaced": {"given": 2, "placed": 1, "views": views}}}
+    text = "\n".join(_train(None, Entry("train", "train", tmp_path, metrics, {}), {}))
+    assert ("| views the calibration left out, placed by the field | 1 of 2; not placed: 0041.png (its best fit "
+            "scores 14.2 dB") in text
+    assert ("| training pose error against the truth, refined, with the views the field placed (41 of the 42 "
+            "calibrate handed on) | 0.061 degrees, 0.65 mm (max 0.122, 1.30) |") in text
+
+
 def test_a_best_grasp_without_contacts_is_reported_without_its_missing_scores(tmp_path):
     """A depth whose candidates found no contacts has a best grasp whose Ferrari-Canny and
     gravity scores are null in the grasp stage's metrics."""

@@ -346,6 +346,69 @@ def test_test_time_alignment_fits_held_out_poses_to_the_field(project):
     assert after < 0.5 * before, (before, after)
 
 
+class _QuietContext:
+    """What _place_unplaced asks of a stage's context: progress bars and warnings (kept)."""
+
+    def __init__(self):
+        self.warnings = []
+
+    def progress(self, total, label):
+        import contextlib
+
+        class Bar:
+            def advance(self, n=1):
+                pass
+
+        return contextlib.nullcontext(Bar())
+
+    def warn(self, message):
+        self.warnings.append(message)
+
+
+def test_left_out_views_are_placed_by_the_frozen_field_or_listed(project, tmp_path, monkeypatch):
+    """transforms_unplaced.json with two views: a training image whose only guess is 1.5 degrees
+    and 1.5 cm off, and an image of noise guessed at a training view's pose. The field places the
+    first (its pixels land closer to the truth, and it scores as the known views do) and
+    refuses the second, saying by how much its best fit fell short. The tiny field (15 dB) fits
+    with the held-out views' gentler steps: at the placement's 1e-3 its weak gradient walks a
+    view off, which the PSNR check then refuses."""
+    from pipeline.formats.transforms import UNPLACED_FILE, read_transforms
+    from pipeline.stages import train
+    from pipeline.stages.train import PLACE_MARGIN_DB, _place_unplaced, _training_view_psnrs
+
+    monkeypatch.setattr(train, "PLACE_STEPS", 200)
+    monkeypatch.setattr(train, "PLACE_LR", 3e-4)
+
+    views, box, field, cfg, trainer = _field_on_true_poses(project, refine_poses=True, pose_lr=1e-7,
+                                                           hold_pose_frame=False)
+    scene = project.root / "outputs" / "t" / "scene"
+    cams, files, doc = read_transforms(scene / "transforms_train.json")
+    noise = tmp_path / "noise.png"
+    cv2.imwrite(str(noise), np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8))
+    guess = _turned(views.c2w[2:3], 1.5, 0.015, seed=3)[0]
+    frames = [{"file_path": str(files[2]), "transform_matrix": guess.tolist(), "reason": "1 board marker(s) found",
+               "guesses": [guess.tolist()]},
+              {"file_path": str(noise), "transform_matrix": cams[5].c2w.tolist(), "reason": "unreadable markers",
+               "guesses": [cams[5].c2w.tolist()]}]
+    data = tmp_path / "calibrate"
+    data.mkdir()
+    (data / UNPLACED_FILE).write_text(json.dumps({k: doc[k] for k in doc if k != "frames"} | {"frames": frames}))
+    reference = _training_view_psnrs(trainer, views)
+    ctx = _QuietContext()
+    placed, record = _place_unplaced(ctx, trainer, data, "calibrate", box, reference, 1.0)
+    assert record["given"] == 2 and record["placed"] == 1 and len(placed) == 1, (reference, {k: v for k, v in record["views"][0].items() if k != "file"})
+    first, second = record["views"]
+    assert first["placed"] and first["calibration"] == "1 board marker(s) found"
+    assert first["psnr"] >= np.median(reference) - PLACE_MARGIN_DB
+    assert not second["placed"] and "dB" in second["reason"] and second["psnr"] < 15
+    assert len(ctx.warnings) == 1 and "noise.png" in ctx.warnings[0]
+    camera, file_path, truth = placed[0]
+    assert file_path == str(files[2]) and truth is not None  # found through the scene's gt/
+    before = _pixel_error(guess[None], views.c2w[2:3], views.intrinsics[2:3], box)
+    after = _pixel_error(camera.c2w[None], views.c2w[2:3], views.intrinsics[2:3], box)
+    assert before > 1.0 and after < 0.75 * before, (before, after)
+
+
 def test_refined_poses_are_written_and_scored(project):
     """With refine_poses the stage writes transforms.json of the refined training poses and
     scores them against the scene's truth; given true poses, refinement keeps them close."""

@@ -31,6 +31,10 @@ class Result:
     metrics: dict = field(default_factory=dict)
     undistorted: dict[int, np.ndarray] | None = None
     """Index among the usable views -> undistorted BGR image, when distortion was removed."""
+    guesses: dict[int, list[Camera]] = field(default_factory=dict)
+    """Index of a rejected view -> first guesses of its camera, best first (image features too
+    few to trust, one marker's planar-PnP solutions): the train stage can place such a view by
+    fitting a guess to its trained field."""
 
 
 def _read(path: Path) -> tuple[np.ndarray | None, str | None]:
@@ -64,6 +68,11 @@ def _expected_size(views: list[View], images: list[np.ndarray | None]) -> tuple[
 
 START_VIEWS = 4
 """Views placed by their markers that aruco_features needs for its first adjustment."""
+GUESS_INLIERS = 12
+"""Image features that must agree on a pose for it to be handed on as a rejected view's first
+guess (RANSAC PnP's pose from fewer is seldom near the truth)."""
+MAX_GUESSES = 3
+"""First guesses handed on for a rejected view, at most."""
 
 
 def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Result:
@@ -161,8 +170,11 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
                          colors=[230, 30, 30], radii=1.0)
         ctx.log.set_time("view", i)
         ctx.log.scalar("reprojection_rms_px", ba.rms(k))
+    guesses = {}
     if search:
-        _register_by_features(ctx, out_views, images, decoded, used, ba, records, p)
+        guesses = _register_by_features(ctx, out_views, images, decoded, used, ba, records, p)
+    if p.distortion:
+        guesses = {}  # their images would need undistorting as the placed views' are
     for r in records:
         if "status" not in r:
             r["status"] = "rejected"
@@ -178,7 +190,7 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
     metrics = {"overall_rms_px": ba.overall_rms(), "fx": ba.intrinsics.fx, "fy": ba.intrinsics.fy,
                "cx": ba.intrinsics.cx + 0.5, "cy": ba.intrinsics.cy + 0.5,
                "k1": ba.intrinsics.k1, "k2": ba.intrinsics.k2}
-    return Result(p.method, out_views, report, metrics, undistorted)
+    return Result(p.method, out_views, report, metrics, undistorted, guesses)
 
 
 def _with_projected_markers(image: np.ndarray, det: Detection, board: BoardSpec, intr: Intrinsics,
@@ -197,16 +209,19 @@ def _with_projected_markers(image: np.ndarray, det: Detection, board: BoardSpec,
 
 
 def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int, Detection], used: list[int], ba,
-                          records: list[dict], p) -> None:
+                          records: list[dict], p) -> dict[int, list[Camera]]:
     """Views still without a pose, registered by their image features against the views placed
     so far (feature_registration), each guided by its decoded markers' planar-PnP solutions
     where it has any; a view placed so joins the known ones, and those left are tried again
-    while any is placed. Their cameras go into out_views; their records say how."""
+    while any is placed. Their cameras go into out_views; their records say how. Returns the
+    first guesses of the views left (Result.guesses): the pose on which fewer than
+    min_feature_inliers but at least GUESS_INLIERS features agree, then the planar-PnP
+    solutions of their decoded markers."""
     from pipeline.calibration import feature_registration as fr
 
     left = [i for i in sorted(decoded) if i not in used]
     if not left:
-        return
+        return {}
     intr = ba.intrinsics
 
     def gray(i):
@@ -236,8 +251,17 @@ def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int,
             left = [i for i in left if i not in placed]
             if not placed:
                 break
+    out = {}
     for i in left:
         records[i]["reason"] += f"; fewer than min_feature_inliers = {p.min_feature_inliers} image features agree on a pose"
+        weak = fr.register(features[i], known, pinhole, guesses[i], min(GUESS_INLIERS, p.min_feature_inliers))
+        poses = ([weak.w2c] if weak is not None else []) + guesses[i]
+        if poses:
+            out[i] = [Camera.from_opencv(w, h, intr.K, w2c) for w2c in poses[:MAX_GUESSES]]
+            records[i]["guesses"] = len(out[i])
+            if weak is not None:
+                records[i]["guess_feature_inliers"] = weak.inliers
+    return out
 
 
 def _adjusted(used: list[int], detections: dict[int, Detection], poses0: dict[int, np.ndarray], intr0: Intrinsics,

@@ -20,6 +20,12 @@ from pipeline.cameras import ROTATION_TOLERANCE, Camera, rigid_problem
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
 
 
+UNPLACED_FILE = "transforms_unplaced.json"
+"""A calibrate stage's training views that it could not place, with first guesses of their poses
+(each frame's `guesses`, camera-to-world, best first, and `reason`), for the train stage to place
+by its field."""
+
+
 def write_transforms(path: Path, cameras: list[Camera], file_paths: list[str], extra: dict[str, Any] | None = None,
                      frame_extra: list[dict[str, Any]] | None = None) -> None:
     if len(cameras) != len(file_paths):

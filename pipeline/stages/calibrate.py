@@ -12,7 +12,10 @@ found by RANSAC PnP.
 "transforms": a NeRF-format dataset (instant-ngp, nerfstudio, Blender, Dex-NeRF).
 
 Writes images/ (hard links, or undistorted copies), transforms.json (the train split),
-transforms_train.json, transforms_test.json, report.json and metrics.json.
+transforms_train.json, transforms_test.json, report.json and metrics.json; and, where training
+views were left out that have first guesses of their poses (aruco_features),
+transforms_unplaced.json: those views, each frame's `guesses` (camera-to-world, best first) and
+`reason`, for the train stage to place by its field.
 """
 
 from __future__ import annotations
@@ -137,7 +140,7 @@ def run(ctx, p: Params) -> None:
 
 def _write_dataset(ctx, usable, result, upstream, aabb) -> None:
     from pipeline.calibration.views import link_or_copy
-    from pipeline.formats.transforms import write_transforms
+    from pipeline.formats.transforms import UNPLACED_FILE, write_transforms
 
     out = ctx.out
     names, cams, splits = [], [], []
@@ -159,10 +162,28 @@ def _write_dataset(ctx, usable, result, upstream, aabb) -> None:
     test = [k for k, s in enumerate(splits) if s == "test"]
     for file, idx in (("transforms.json", train), ("transforms_train.json", train), ("transforms_test.json", test)):
         write_transforms(out / file, [cams[k] for k in idx], [names[k] for k in idx], extra)
-    report = dict(result.report, written=[{"image": n, "source": str(v.path)} for n, v in zip(names, usable)])
+    # Training views left out with first guesses of their poses: the train stage may place them
+    # by its field (train's `place_unplaced`). Their images follow the placed views'.
+    unplaced, unplaced_names, unplaced_extra = [], [], []
+    for i, v in enumerate(result.views):
+        if v.camera is None and v.split == "train" and result.guesses.get(i):
+            name = f"images/{len(names) + len(unplaced):04d}{v.path.suffix.lower()}"
+            link_or_copy(v.path, out / name)
+            record = result.report["views"][i]
+            unplaced.append(result.guesses[i][0])
+            unplaced_names.append(name)
+            unplaced_extra.append({"reason": record.get("reason", ""),
+                                   "guesses": [g.c2w.tolist() for g in result.guesses[i]]})
+    if unplaced:
+        write_transforms(out / UNPLACED_FILE, unplaced, unplaced_names,
+                         dict(extra, poses="first guesses of views calibration could not place"), unplaced_extra)
+    written = list(zip(names, usable)) + [(n, result.views[i]) for n, i in zip(
+        unplaced_names, [i for i, v in enumerate(result.views)
+                         if v.camera is None and v.split == "train" and result.guesses.get(i)])]
+    report = dict(result.report, written=[{"image": n, "source": str(v.path)} for n, v in written])
     (out / "report.json").write_text(json.dumps(report, indent=1))
     metrics = {"method": result.method, "views": len(usable), "rejected": len(result.views) - len(usable),
-               **result.metrics}
+               "rejected_with_guesses": len(unplaced), **result.metrics}
     metrics.update(_errors_against_truth(usable, upstream))
     ctx.write_metrics(metrics)
 

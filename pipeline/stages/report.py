@@ -499,6 +499,16 @@ def _pose_rows(poses: dict, m: dict) -> list[list]:
         e = poses["error_after_similarity"]
         rows.append(["refined, after the similarity that best maps them onto the truth (scale "
                      f"{e['scale']:.4f})", errors(e)])
+    if "unplaced" in poses:
+        left = poses["unplaced"]
+        not_placed = [f"{Path(v['file']).name} ({v['reason']})" for v in left["views"] if not v["placed"]]
+        rows.append(["views the calibration left out, placed by the field",
+                     f"{left['placed']} of {left['given']}" + (f"; not placed: {'; '.join(not_placed)}" if not_placed
+                                                                else "")])
+    if "error_after_with_placed" in poses:
+        rows.append([f"training pose error against the truth, refined, with the views the field placed "
+                     f"({poses['views_placed']} of the {poses['views_to_place']} calibrate handed on)",
+                     errors(poses["error_after_with_placed"])])
     if "focal_scale" in poses:
         rows.append(["focal lengths refined by", f"{100 * (poses['focal_scale'] - 1):+.2f} %"])
     if "psnr_test_given_poses" in m:

@@ -20,7 +20,7 @@ from typing import Annotated
 import numpy as np
 
 from pipeline.errors import UserError
-from pipeline.formats.transforms import usable_box
+from pipeline.formats.transforms import UNPLACED_FILE, usable_box
 from pipeline.params import Fraction, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, Range
 
 Steps = Annotated[int, Range(1, 10_000_000)]
@@ -158,6 +158,15 @@ class Params:
     view's pose is first fitted to its image with the field frozen (BARF's test-time alignment:
     this many steps) and then scored. The PSNR on the given held-out poses is reported beside it
     (0: no alignment)."""
+    place_unplaced: bool = True
+    """With refine_poses: place the training views the calibration left out with first guesses
+    of their poses (calibrate's transforms_unplaced.json) by fitting each guess to its image with
+    the trained field frozen (PLACE_STEPS steps); a view whose best fit scores within
+    PLACE_MARGIN_DB of the held-out views (of the training views where none are held out) joins
+    transforms.json, marked `"placed": "by the field"`, and the others are listed with their
+    reasons. It does not train on them. A field frozen after 5000 steps placed views up to 2
+    degrees and 2.5 cm off to within 0.05 degrees and 0.3 mm (benchmarks/RESULTS.md, "How far off a
+    view may start")."""
     early_stop_every: NonNegativeInt = 0
     """Every this many steps, render the threshold depth (m = 15 per metre) of a view straight
     down on the scene box and stop once it has settled: at two checks in a row, at most
@@ -197,6 +206,16 @@ DEVICE_DEFAULTS = {
     "cpu": {"target_samples": 16384, "levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32},
     "cuda": {"target_samples": 1 << 18, "levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32},
 }
+
+
+PLACE_STEPS = 1000
+"""Adam steps that fit a left-out view's guess to the frozen field (`place_unplaced`)."""
+PLACE_LR = 1e-3
+"""Their learning rate, decayed tenfold: a view 2 degrees and 2.5 cm off came to 0.05 degrees and
+0.3 mm; the held-out views' 300 steps at 3e-4 are made for poses a tenth of a degree off."""
+PLACE_MARGIN_DB = 3.0
+"""A placed view's PSNR may fall this far under the reference views' median: one fitted to
+within 0.1 degrees scores as a held-out view does, one that did not come in 5 dB or more under."""
 
 
 def resources(p: Params, device: str) -> dict[str, float]:
@@ -321,7 +340,7 @@ def run(ctx, p: Params) -> None:
                "parameters": trainer.field.n_params, "samples_per_step_target": sizes["target_samples"],
                "samples_total": samples_total, "test_views": 0}
     if p.refine_poses:
-        metrics["pose_refinement"] = _write_refined_poses(ctx, trainer, train, doc, data, metres_per_unit)
+        metrics["pose_refinement"] = _refined_poses(trainer, train, data, metres_per_unit)
     if convergence is not None:
         metrics["early_stop"] = {"stopped_at": stopped, "iterations_asked": p.iterations, "checks": checks}
     if test is not None and test_cams:
@@ -339,33 +358,159 @@ def run(ctx, p: Params) -> None:
             metrics["psnr_test_given_poses"] = given["psnr_test"]
             test_cams = aligned
         metrics.update(_evaluate(ctx, trainer, test, test_cams, data))
+    if p.refine_poses:
+        placed = []
+        if p.place_unplaced and (data / UNPLACED_FILE).is_file():
+            reference = metrics.get("psnr_test_per_view") or _training_view_psnrs(trainer, train)
+            placed, metrics["pose_refinement"]["unplaced"] = _place_unplaced(
+                ctx, trainer, data, stage, box, reference, metres_per_unit)
+        _write_refined_poses(ctx, trainer, train, doc, placed)
+        if "unplaced" in metrics["pose_refinement"]:
+            metrics["pose_refinement"].update(_errors_with_placed(
+                data, trainer, train, placed, len(train.c2w) + metrics["pose_refinement"]["unplaced"]["given"],
+                metres_per_unit))
+    elif (data / UNPLACED_FILE).is_file():
+        ctx.warn(f"stage {stage} left out views with first guesses of their poses ({UNPLACED_FILE}); they are "
+                 "placed by the field only with refine_poses = true")
     metrics["health"] = _health(trainer, metrics, metres_per_unit)
     for warning in metrics["health"]["warnings"]:
         ctx.warn(warning)
     ctx.write_metrics(metrics)
 
 
-def _write_refined_poses(ctx, trainer, train, doc: dict, data: Path, metres_per_unit: float) -> dict:
-    """transforms.json of the training views with their refined poses (file paths as the input's
-    transforms_train.json gives them, relative to that stage's folder), and how far they moved;
-    with the scene's ground truth beside the images, their errors before and after."""
-    from pipeline.cameras import Camera
-    from pipeline.formats.transforms import write_transforms
-
+def _refined_poses(trainer, train, data: Path, metres_per_unit: float) -> dict:
+    """How far refinement moved the training views; with the scene's ground truth beside the
+    images, their errors before and after."""
     refined = trainer.refined_c2w()
     given = np.asarray(train.c2w, np.float64)
-    h, w = train.images.shape[1:3]
-    cams = [Camera(w, h, *map(float, intr), c2w) for intr, c2w in zip(trainer.refined_intrinsics(), refined)]
-    extra = {k: v for k, v in doc.items() if k in ("aabb", "metres_per_unit", "world")}
-    write_transforms(ctx.out / "transforms.json", cams, [f["file_path"] for f in doc["frames"]],
-                     dict(extra, poses="refined in training"))
-    for k, cam in enumerate(cams):
-        ctx.log.camera(f"world/refined_cameras/{k:04d}", cam, static=True)
-
     out = {"moved": _pose_differences(refined, given, metres_per_unit)}
     if trainer.cfg.refine_focal:
         out["focal_scale"] = trainer.poses.focal_scale()
     out.update(_errors_against_truth(data, "transforms_train.json", given, refined, metres_per_unit))
+    return out
+
+
+def _write_refined_poses(ctx, trainer, train, doc: dict, placed: list) -> None:
+    """transforms.json of the training views with their refined poses (file paths as the input's
+    transforms_train.json gives them, relative to that stage's folder), then the left-out views
+    the field placed (`placed`: (camera, file path, truth) of each), marked so."""
+    from pipeline.cameras import Camera
+    from pipeline.formats.transforms import write_transforms
+
+    h, w = train.images.shape[1:3]
+    cams = [Camera(w, h, *map(float, intr), c2w) for intr, c2w in zip(trainer.refined_intrinsics(),
+                                                                        trainer.refined_c2w())]
+    extra = {k: v for k, v in doc.items() if k in ("aabb", "metres_per_unit", "world")}
+    files = [f["file_path"] for f in doc["frames"]]
+    frame_extra = [{} for _ in cams] + [{"placed": "by the field"} for _ in placed]
+    write_transforms(ctx.out / "transforms.json", cams + [c for c, _, _ in placed], files + [f for _, f, _ in placed],
+                     dict(extra, poses="refined in training"), frame_extra)
+    for k, cam in enumerate(cams + [c for c, _, _ in placed]):
+        ctx.log.camera(f"world/refined_cameras/{k:04d}", cam, static=True)
+
+
+def _training_view_psnrs(trainer, train, count: int = 4) -> list[float]:
+    """PSNR of up to `count` training views, spread over them, rendered at their refined poses."""
+    from pipeline.nerf.evaluation import psnr
+
+    n, h, w = train.images.shape[:3]
+    c2w, intrinsics = trainer.refined_c2w(), trainer.refined_intrinsics()
+    out = []
+    for k in np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(int)):
+        rgb, _, _ = trainer.render_view(c2w[k], intrinsics[k], w, h)
+        reference = train.images[k]
+        if train.alpha is not None:
+            reference = reference * train.alpha[k][..., None] + (1.0 - train.alpha[k][..., None])
+        out.append(psnr(rgb, reference))
+    return out
+
+
+def _place_unplaced(ctx, trainer, data: Path, stage: str, box: np.ndarray, reference: list[float],
+                    metres_per_unit: float) -> tuple[list, dict]:
+    """The views of the input's transforms_unplaced.json placed by the frozen field: every first
+    guess of a view fitted to its image (Trainer.align_views, PLACE_STEPS at PLACE_LR), the best
+    fit kept where its PSNR is within PLACE_MARGIN_DB of the median of `reference` (PSNRs of
+    views whose poses are known). Returns ((camera, file path) of each placed view, the record
+    of every view: its calibration's reason, its best PSNR, whether placed, and its errors
+    against the scene's truth where known). A placed view's entry is (camera, file path, true
+    camera or None)."""
+    from pipeline.cameras import Camera
+    from pipeline.formats.transforms import camera_problem, read_transforms
+    from pipeline.nerf.evaluation import psnr
+    from pipeline.nerf.trainer import Views
+
+    shown = f"{UNPLACED_FILE} (from stage {stage})"
+    try:
+        cams, files, doc = read_transforms(data / UNPLACED_FILE)
+    except (OSError, ValueError) as e:
+        raise UserError(f"train: {shown}: cannot read it ({e})") from None
+    truth = _true_cameras(data, UNPLACED_FILE)
+    images, c2w, intrinsics, owner = [], [], [], []
+    for k, (cam, f, frame) in enumerate(zip(cams, files, doc["frames"])):
+        image = _read_image(f, cam, UNPLACED_FILE)[0] if f.is_file() else None
+        if image is None:
+            continue
+        if image.shape[2] == 4:  # a cut-out, scored on white as the trainer renders it
+            image = image[..., :3] * image[..., 3:] + (1.0 - image[..., 3:])
+        for guess in frame.get("guesses") or [cam.c2w.tolist()]:
+            candidate = cam.with_pose(np.asarray(guess, np.float64))
+            if camera_problem(candidate, box) is None:
+                images.append(image)
+                c2w.append(candidate.c2w)
+                intrinsics.append([cam.fx, cam.fy, cam.cx, cam.cy])
+                owner.append(k)
+    fitted, fitted_intrinsics, scores = [], [], []
+    if images:
+        with ctx.progress(1, f"placing {len(cams)} left-out view(s) by the field") as bar:
+            fitted, fitted_intrinsics = trainer.align_views(
+                Views(np.stack(images), np.stack(c2w).astype(np.float32), np.array(intrinsics, np.float32)),
+                PLACE_STEPS, PLACE_LR)
+            h, w = images[0].shape[:2]
+            scores = [psnr(trainer.render_view(pose, intr, w, h)[0], image)
+                      for pose, intr, image in zip(fitted, fitted_intrinsics, images)]
+            bar.advance()
+    bar_psnr = float(np.median(reference)) - PLACE_MARGIN_DB
+    placed, records = [], []
+    for k, (cam, frame) in enumerate(zip(cams, doc["frames"])):
+        rec = {"file": frame["file_path"], "calibration": frame.get("reason", "")}
+        mine = [j for j, o in enumerate(owner) if o == k]
+        if not mine:
+            rec.update(placed=False, reason="no usable first guess of its pose, or its image is unreadable")
+        else:
+            best = max(mine, key=lambda j: scores[j])
+            rec["psnr"] = float(scores[best])
+            camera = Camera(cam.width, cam.height, *map(float, fitted_intrinsics[best]), fitted[best])
+            if scores[best] >= bar_psnr:
+                rec["placed"] = True
+                placed.append((camera, frame["file_path"], truth[k]))
+            else:
+                rec.update(placed=False, reason=f"its best fit scores {scores[best]:.1f} dB, under the "
+                                                f"{bar_psnr:.1f} dB of the views whose poses are known less "
+                                                f"{PLACE_MARGIN_DB:g} dB")
+            if truth[k] is not None:
+                rec.update({f"error_{key}": value for key, value in
+                            _pose_differences([camera.c2w], [truth[k].c2w], metres_per_unit).items()
+                            if key.endswith("median")})
+        records.append(rec)
+    left = [r for r in records if not r["placed"]]
+    if left:
+        ctx.warn(f"{len(left)} left-out view(s) not placed by the field, trained without: "
+                 + "; ".join(f"{r['file']} ({r['reason']})" for r in left[:3]))
+    return placed, {"given": len(cams), "placed": len(placed), "reference_psnr_median": float(np.median(reference)),
+                    "views": records}
+
+
+def _errors_with_placed(data: Path, trainer, train, placed: list, given: int, metres_per_unit: float) -> dict:
+    """How many training views now have poses (refined, or placed by the field) of the `given`
+    ones (those calibrate placed and those it handed on with guesses), and their errors together
+    against the scene's truth where known (error_after_with_placed)."""
+    poses = list(trainer.refined_c2w()) + [c.c2w for c, _, _ in placed]
+    truths = _true_cameras(data, "transforms_train.json")[:len(train.c2w)] + [t for _, _, t in placed]
+    idx = [k for k, t in enumerate(truths) if t is not None]
+    out = {"views_placed": len(poses), "views_to_place": given}
+    if idx:
+        out["error_after_with_placed"] = _pose_differences([poses[k] for k in idx], [truths[k].c2w for k in idx],
+                                                           metres_per_unit)
     return out
 
 
@@ -440,18 +585,10 @@ def _load_views(path: Path, shown: str | None = None, box: np.ndarray | None = N
     for label, cam, f in zip(labels, cams, files):
         if not f.is_file():
             raise UserError(f"train: {shown}: {label}: image not found")
-        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise UserError(f"train: {shown}: {label}: unreadable image")
-        if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
-            raise UserError(f"train: {shown}: {label}: {f.name} is {img.shape[1]}x{img.shape[0]} but its camera in "
-                            f"{path.name} is {cam.width}x{cam.height}")
-        if img.dtype not in (np.uint8, np.uint16):
-            raise UserError(f"train: {shown}: {label}: {img.dtype} pixels; expected 8- or 16-bit")
-        img = img.astype(np.float32) / np.iinfo(img.dtype).max
-        if img.ndim == 2:
-            img = np.repeat(img[..., None], 3, axis=2)
-        images.append(np.concatenate([img[..., 2::-1], img[..., 3:]], axis=2))  # BGR(A) -> RGB(A)
+        img, problem = _read_image(f, cam, path.name)
+        if problem:
+            raise UserError(f"train: {shown}: {label}: {problem}")
+        images.append(img)
     if len({im.shape for im in images}) != 1:
         raise UserError(f"train: the images of {shown} differ in size or channels (all RGB, or all RGBA)")
     stack = np.stack(images)
@@ -459,6 +596,24 @@ def _load_views(path: Path, shown: str | None = None, box: np.ndarray | None = N
                   np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32),
                   stack[..., 3] if stack.shape[-1] == 4 else None)
     return views, doc, cams
+
+
+def _read_image(f: Path, cam, listed_in: str) -> tuple[np.ndarray | None, str | None]:
+    """(image (h, w, 3 or 4) float32 RGB(A) in [0, 1], None), or (None, what is wrong with it);
+    `cam` is its camera as the file `listed_in` gives it."""
+    import cv2
+
+    img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return None, "unreadable image"
+    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+        return None, f"{f.name} is {img.shape[1]}x{img.shape[0]} but its camera in {listed_in} is {cam.width}x{cam.height}"
+    if img.dtype not in (np.uint8, np.uint16):
+        return None, f"{img.dtype} pixels; expected 8- or 16-bit"
+    img = img.astype(np.float32) / np.iinfo(img.dtype).max
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    return np.concatenate([img[..., 2::-1], img[..., 3:]], axis=2), None  # BGR(A) -> RGB(A)
 
 
 def _model(trainer, fcfg, tcfg, it: int, metres_per_unit: float) -> dict:
