@@ -121,6 +121,8 @@ def main() -> None:
     ap.add_argument("--align-steps", type=int, help="default: the train stage's align_test_steps")
     ap.add_argument("--hold-frame", type=int, help="hold_pose_frame (default: the train stage's)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--samples", type=int, default=16384,
+                    help="samples a step (the train stage's: 16 384 on the CPU, 262 144 on CUDA)")
     ap.add_argument("--arch", default="cpu")
     args = ap.parse_args()
     import taichi as ti
@@ -142,7 +144,9 @@ def main() -> None:
              "hold_pose_frame": None if args.hold_frame is None else bool(args.hold_frame)}
     field, cfg = stage_settings(d["aabb"], args.iterations, args.seed, refine_poses=bool(args.refine),
                                 level_ramp=args.level_ramp, refine_focal=bool(args.refine) and args.focal != 0,
-                                focal_lr=args.focal_lr, **{k: v for k, v in given.items() if v is not None})
+                                focal_lr=args.focal_lr, target_samples=args.samples,
+                                max_rays=max(8192, args.samples // 4),
+                                **{k: v for k, v in given.items() if v is not None})
     intrinsics = d["start_intrinsics" if calibrated else "train_intrinsics"].astype(np.float64).copy()
     intrinsics[:, :2] *= 1 + args.focal
     views = Views(d["train_images"].astype(np.float32) / 255, start.astype(np.float32), intrinsics.astype(np.float32))
@@ -166,7 +170,7 @@ def main() -> None:
                 for k in range(len(test))]
 
     given = scores(test_c2w, test_intr)
-    result = {"pack": args.pack, "seed": args.seed, "deg": args.deg, "cm": args.cm, "focal": args.focal,
+    result = {"pack": args.pack, "seed": args.seed, "samples": args.samples, "deg": args.deg, "cm": args.cm, "focal": args.focal,
               "refine": args.refine, "pose_lr": cfg.pose_lr, "pivot": cfg.pose_pivot, "pose_delay": cfg.pose_delay,
               "level_ramp": args.level_ramp, "hold_frame": cfg.hold_pose_frame,
               "iterations": args.iterations, "train_seconds": seconds, "start": summary(start, true),
