@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pack_dataset import load, sensor_depth_scores  # noqa: E402
-from pipeline.calibration.rigid import moved_by_similarity, similarity  # noqa: E402
+from pipeline.calibration.rigid import frame_similarity, moved_by_similarity, similarity  # noqa: E402
 
 
 def rotation(axis_angle: np.ndarray) -> np.ndarray:
@@ -191,9 +191,15 @@ def main() -> None:
         steps = st.align_test_steps if args.align_steps is None else args.align_steps
         guessed = test_intr.copy()
         guessed[:, :2] *= 1 + args.focal  # the test views' focal lengths guessed as the training views'
+        first = test_c2w
         if calibrated:
             guessed[:, :2] = intrinsics[0, :2]  # as calibrated
-        fitted, fitted_intr = trainer.align_views(Views(test, test_c2w.astype(np.float32), guessed.astype(np.float32)),
+            # The test views start in the calibrated frame, as calibrate's own test poses do (the
+            # pack holds the truth only): the truth moved by the similarity from the true training
+            # cameras to the calibrated ones. From the truth itself they would start off the
+            # field's frame by the board's frame error (0.07 % in scale on layout 2).
+            first = moved_by_similarity(test_c2w, *frame_similarity(true, start))
+        fitted, fitted_intr = trainer.align_views(Views(test, first.astype(np.float32), guessed.astype(np.float32)),
                                                   steps)
         after = scores(fitted, fitted_intr)
         result.update(psnr_aligned_test_poses=float(np.mean(after)), test_alignment=summary(fitted, test_c2w))
