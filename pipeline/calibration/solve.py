@@ -173,8 +173,6 @@ def calibrate_with_markers(ctx, views: list[View], board_file: Path, p) -> Resul
     guesses = {}
     if search:
         guesses = _register_by_features(ctx, out_views, images, decoded, used, ba, records, p)
-    if p.distortion:
-        guesses = {}  # their images would need undistorting as the placed views' are
     for r in records:
         if "status" not in r:
             r["status"] = "rejected"
@@ -214,9 +212,9 @@ def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int,
     so far (feature_registration), each guided by its decoded markers' planar-PnP solutions
     where it has any; a view placed so joins the known ones, and those left are tried again
     while any is placed. Their cameras go into out_views; their records say how. Returns the
-    first guesses of the views left (Result.guesses): the pose on which fewer than
-    min_feature_inliers but at least GUESS_INLIERS features agree, then the planar-PnP
-    solutions of their decoded markers."""
+    first guesses of the views left (Result.guesses; none with `distortion`): the pose on which
+    fewer than min_feature_inliers but at least GUESS_INLIERS features agree, then the
+    planar-PnP solutions of their decoded markers."""
     from pipeline.calibration import feature_registration as fr
 
     left = [i for i in sorted(decoded) if i not in used]
@@ -254,6 +252,8 @@ def _register_by_features(ctx, out_views: list[View], images, decoded: dict[int,
     out = {}
     for i in left:
         records[i]["reason"] += f"; fewer than min_feature_inliers = {p.min_feature_inliers} image features agree on a pose"
+        if p.distortion:
+            continue  # no guesses: their images would need undistorting as the placed views' are
         weak = fr.register(features[i], known, pinhole, guesses[i], min(GUESS_INLIERS, p.min_feature_inliers))
         poses = ([weak.w2c] if weak is not None else []) + guesses[i]
         if poses:

@@ -164,22 +164,19 @@ def _write_dataset(ctx, usable, result, upstream, aabb) -> None:
         write_transforms(out / file, [cams[k] for k in idx], [names[k] for k in idx], extra)
     # Training views left out with first guesses of their poses: the train stage may place them
     # by its field (train's `place_unplaced`). Their images follow the placed views'.
-    unplaced, unplaced_names, unplaced_extra = [], [], []
+    written = list(zip(names, usable))
+    unplaced, unplaced_extra = [], []
     for i, v in enumerate(result.views):
         if v.camera is None and v.split == "train" and result.guesses.get(i):
-            name = f"images/{len(names) + len(unplaced):04d}{v.path.suffix.lower()}"
+            name = f"images/{len(written):04d}{v.path.suffix.lower()}"
             link_or_copy(v.path, out / name)
-            record = result.report["views"][i]
+            written.append((name, v))
             unplaced.append(result.guesses[i][0])
-            unplaced_names.append(name)
-            unplaced_extra.append({"reason": record.get("reason", ""),
+            unplaced_extra.append({"reason": result.report["views"][i].get("reason", ""),
                                    "guesses": [g.c2w.tolist() for g in result.guesses[i]]})
     if unplaced:
-        write_transforms(out / UNPLACED_FILE, unplaced, unplaced_names,
+        write_transforms(out / UNPLACED_FILE, unplaced, [n for n, _ in written[len(names):]],
                          dict(extra, poses="first guesses of views calibration could not place"), unplaced_extra)
-    written = list(zip(names, usable)) + [(n, result.views[i]) for n, i in zip(
-        unplaced_names, [i for i, v in enumerate(result.views)
-                         if v.camera is None and v.split == "train" and result.guesses.get(i)])]
     report = dict(result.report, written=[{"image": n, "source": str(v.path)} for n, v in written])
     (out / "report.json").write_text(json.dumps(report, indent=1))
     metrics = {"method": result.method, "views": len(usable), "rejected": len(result.views) - len(usable),

@@ -418,10 +418,7 @@ def _training_view_psnrs(trainer, train, count: int = 4) -> list[float]:
     out = []
     for k in np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(int)):
         rgb, _, _ = trainer.render_view(c2w[k], intrinsics[k], w, h)
-        reference = train.images[k]
-        if train.alpha is not None:
-            reference = reference * train.alpha[k][..., None] + (1.0 - train.alpha[k][..., None])
-        out.append(psnr(rgb, reference))
+        out.append(psnr(rgb, _on_white(train.images[k], None if train.alpha is None else train.alpha[k])))
     return out
 
 
@@ -430,10 +427,9 @@ def _place_unplaced(ctx, trainer, data: Path, stage: str, box: np.ndarray, refer
     """The views of the input's transforms_unplaced.json placed by the frozen field: every first
     guess of a view fitted to its image (Trainer.align_views, PLACE_STEPS at PLACE_LR), the best
     fit kept where its PSNR is within PLACE_MARGIN_DB of the median of `reference` (PSNRs of
-    views whose poses are known). Returns ((camera, file path) of each placed view, the record
-    of every view: its calibration's reason, its best PSNR, whether placed, and its errors
-    against the scene's truth where known). A placed view's entry is (camera, file path, true
-    camera or None)."""
+    views whose poses are known). Returns ((camera, file path, true camera or None) of each
+    placed view, the record of every view: its calibration's reason, its best PSNR, whether
+    placed, and its errors against the scene's truth where known)."""
     from pipeline.cameras import Camera
     from pipeline.formats.transforms import camera_problem, read_transforms
     from pipeline.nerf.evaluation import psnr
@@ -450,8 +446,8 @@ def _place_unplaced(ctx, trainer, data: Path, stage: str, box: np.ndarray, refer
         image = _read_image(f, cam, UNPLACED_FILE)[0] if f.is_file() else None
         if image is None:
             continue
-        if image.shape[2] == 4:  # a cut-out, scored on white as the trainer renders it
-            image = image[..., :3] * image[..., 3:] + (1.0 - image[..., 3:])
+        if image.shape[2] == 4:
+            image = _on_white(image[..., :3], image[..., 3])
         for guess in frame.get("guesses") or [cam.c2w.tolist()]:
             candidate = cam.with_pose(np.asarray(guess, np.float64))
             if camera_problem(candidate, box) is None:
@@ -494,7 +490,7 @@ def _place_unplaced(ctx, trainer, data: Path, stage: str, box: np.ndarray, refer
         records.append(rec)
     left = [r for r in records if not r["placed"]]
     if left:
-        ctx.warn(f"{len(left)} left-out view(s) not placed by the field, trained without: "
+        ctx.warn(f"{len(left)} left-out view(s) not placed by the field, left without poses: "
                  + "; ".join(f"{r['file']} ({r['reason']})" for r in left[:3]))
     return placed, {"given": len(cams), "placed": len(placed), "reference_psnr_median": float(np.median(reference)),
                     "views": records}
@@ -555,8 +551,6 @@ def _load_views(path: Path, shown: str | None = None, box: np.ndarray | None = N
     (intrinsics, a rigid pose, not absurdly far from the scene box `box` or the file's own) and
     its image. Messages name the file as `shown` (default: its path) and the frame by index and
     file_path as written. With `allow_empty`, a file of no frames gives (None, document, [])."""
-    import cv2
-
     from pipeline.formats.transforms import camera_problem, frame_label, read_transforms
     from pipeline.nerf.trainer import Views
 
@@ -596,6 +590,11 @@ def _load_views(path: Path, shown: str | None = None, box: np.ndarray | None = N
                   np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32),
                   stack[..., 3] if stack.shape[-1] == 4 else None)
     return views, doc, cams
+
+
+def _on_white(rgb: np.ndarray, alpha: np.ndarray | None) -> np.ndarray:
+    """An image (h, w, 3) as the trainer renders it: a cut-out (alpha (h, w)) on white, else as it is."""
+    return rgb if alpha is None else rgb * alpha[..., None] + (1.0 - alpha[..., None])
 
 
 def _read_image(f: Path, cam, listed_in: str) -> tuple[np.ndarray | None, str | None]:
@@ -735,9 +734,7 @@ def _evaluate(ctx, trainer, test, cams, data: Path, write: bool = True) -> dict:
         cam = cams[k]
         intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy])
         rgb, dist, opacity = trainer.render_view(cam.c2w, intr, cam.width, cam.height)
-        reference = test.images[k]
-        if test.alpha is not None:  # cut-outs are scored on white, where the trainer renders them
-            reference = reference * test.alpha[k][..., None] + (1.0 - test.alpha[k][..., None])
+        reference = _on_white(test.images[k], None if test.alpha is None else test.alpha[k])
         psnrs.append(psnr(rgb, reference))
         if not write:
             continue
