@@ -120,11 +120,23 @@ def main() -> None:
     ap.add_argument("--pose-delay", type=float, help="default: the train stage's pose_delay")
     ap.add_argument("--align-steps", type=int, help="default: the train stage's align_test_steps")
     ap.add_argument("--hold-frame", type=int, help="hold_pose_frame (default: the train stage's)")
+    ap.add_argument("--polish", nargs="*", default=[], metavar="STEPS:LR",
+                    help="after training, fit the training views' refined poses with the field frozen, "
+                         "STEPS steps at learning rate LR, each setting from the refined poses")
+    ap.add_argument("--save", help="write the poses (start, truth, refined, polished) to this .npz")
+    ap.add_argument("--plain-frame", action="store_true",
+                    help="hold the frame by an equal-weight fit (frame_similarity's first iteration), not the robust one")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--samples", type=int, default=16384,
                     help="samples a step (the train stage's: 16 384 on the CPU, 262 144 on CUDA)")
     ap.add_argument("--arch", default="cpu")
     args = ap.parse_args()
+    if args.plain_frame:
+        import functools
+
+        import pipeline.calibration.rigid as rigid
+
+        rigid.frame_similarity = functools.partial(rigid.frame_similarity, iterations=1)
     import taichi as ti
 
     ti.init(arch=getattr(ti, args.arch), offline_cache=True, log_level=ti.ERROR, random_seed=0)
@@ -170,6 +182,7 @@ def main() -> None:
                 for k in range(len(test))]
 
     given = scores(test_c2w, test_intr)
+    saved = {"start": start, "true": true}
     result = {"pack": args.pack, "seed": args.seed, "samples": args.samples, "deg": args.deg, "cm": args.cm, "focal": args.focal,
               "refine": args.refine, "pose_lr": cfg.pose_lr, "pivot": cfg.pose_pivot, "pose_delay": cfg.pose_delay,
               "level_ramp": args.level_ramp, "hold_frame": cfg.hold_pose_frame,
@@ -180,12 +193,27 @@ def main() -> None:
         depth = sensor_depth_scores(trainer, field, d)
         result["threshold_glass_median_mm"] = depth["threshold"]["median_abs_error_mm_transparent"]
         result["threshold_glass_false_surfaces"] = depth["threshold"]["false_surface_fraction_transparent"]
-        print(f"threshold depth on the glass: median error {result['threshold_glass_median_mm']:.2f} mm", flush=True)
+        glass = result["threshold_glass_median_mm"]
+        print("threshold depth on the glass: " + ("no depth on it" if glass is None else f"median error {glass:.2f} mm"),
+              flush=True)
     if args.refine:
         c2w = trainer.refined_c2w()
+        saved["refined"] = c2w
         moved, scale = similar(c2w, true)
         result.update(refined=summary(c2w, true), refined_aligned=summary(aligned(c2w, true), true),
                       refined_similar=summary(moved, true), similarity_scale=scale)
+        for spec in args.polish:
+            steps, lr = spec.split(":")
+            t1 = time.perf_counter()
+            polished, _ = trainer.align_views(Views(views.images, c2w.astype(np.float32),
+                                                    trainer.refined_intrinsics().astype(np.float32)),
+                                              int(steps), float(lr), in_field_frame=True)
+            saved[f"polished_{spec}"] = polished
+            result[f"polished_{spec}"] = dict(raw=summary(polished, true), similar=summary(similar(polished, true)[0], true),
+                                              seconds=time.perf_counter() - t1)
+            print(f"polished ({steps} steps at {lr}, {time.perf_counter() - t1:.0f} s): "
+                  f"{shown(summary(polished, true))} | similar: {shown(summary(similar(polished, true)[0], true))}",
+                  flush=True)
         if args.focal:
             result["focal_error_percent"] = 100 * (trainer.poses.focal_scale() * (1 + args.focal) - 1)
         steps = st.align_test_steps if args.align_steps is None else args.align_steps
@@ -205,6 +233,8 @@ def main() -> None:
         result.update(psnr_aligned_test_poses=float(np.mean(after)), test_alignment=summary(fitted, test_c2w))
         print(f"held-out PSNR after test-time alignment ({steps} steps): {np.mean(after):.2f} dB; "
               f"aligned test poses against the truth: {shown(summary(fitted, test_c2w))}", flush=True)
+    if args.save:
+        np.savez(args.save, **saved)
     print(json.dumps(result))
 
 

@@ -81,6 +81,39 @@ def test_the_frame_turns_with_the_cameras_orientations_not_their_centres():
     assert abs(scale - 1.002) < 1e-9 and np.abs(shift - [0.01, -0.02, 0.005]).max() < 1e-9
 
 
+def test_a_few_badly_placed_cameras_do_not_move_the_frame():
+    """Cameras with small errors and three far off (6 mm and 0.4 degrees, a calibration's long
+    tail): the robust fit finds the true similarity to a fraction of the small errors, where
+    equal weights would be pulled by the three."""
+    from pipeline.calibration.rigid import frame_similarity, moved_by_similarity
+
+    c2w = _cameras(40, seed=3)
+    rng = np.random.default_rng(4)
+    noisy = c2w.copy()
+    noisy[:, :3, 3] += rng.normal(size=(40, 3)) * 2e-4
+    noisy[:, :3, :3] = Rotation.from_rotvec(rng.normal(size=(40, 3)) * np.radians(0.01)).as_matrix() @ noisy[:, :3, :3]
+    for i in range(3):
+        noisy[i, :3, 3] += [0.006, 0.0, 0.0]
+        noisy[i, :3, :3] = Rotation.from_rotvec([0.0, np.radians(0.4), 0.0]).as_matrix() @ noisy[i, :3, :3]
+    turn = Rotation.from_rotvec(np.radians(0.5) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    moved = moved_by_similarity(c2w, 1.01, turn, np.array([0.02, 0.01, -0.03]))
+    scale, rot, shift = frame_similarity(noisy, moved)
+    found = moved_by_similarity(noisy, scale, rot, shift)
+    frame = moved_by_similarity(c2w, scale, rot, shift)
+    # The frame found, applied to the exact cameras, puts them within 0.2 mm of where they go
+    # (the small errors alone are 0.35 mm a camera).
+    assert np.linalg.norm(frame[:, :3, 3] - moved[:, :3, 3], axis=1).max() < 2e-4
+    assert np.degrees(Rotation.from_matrix(rot @ turn.T).magnitude()) < 0.005
+    assert abs(scale - 1.01) < 2e-4
+    # An equal-weight fit of the same cameras is off by twice as much (0.64 mm).
+    w_turn = Rotation.from_matrix(moved[:, :3, :3] @ np.transpose(noisy[:, :3, :3], (0, 2, 1))).mean().as_matrix()
+    a, b = noisy[:, :3, 3] @ w_turn.T, moved[:, :3, 3]
+    w_scale = ((a - a.mean(0)) * (b - b.mean(0))).sum() / ((a - a.mean(0)) ** 2).sum()
+    w_frame = moved_by_similarity(c2w, w_scale, w_turn, b.mean(0) - w_scale * a.mean(0))
+    assert np.linalg.norm(w_frame[:, :3, 3] - moved[:, :3, 3], axis=1).max() > 4e-4
+    assert np.isfinite(found).all()
+
+
 def test_a_focal_correction_dollies_each_camera_and_the_held_frame_keeps_the_rest():
     """With refine_focal, a focal scale exp(rho) moves each camera back along its axis by its
     dolly distance times (exp(rho) - 1); holding the frame then takes out that common move (a

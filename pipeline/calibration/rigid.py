@@ -21,10 +21,18 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     return scale, rot, mu_d - scale * rot @ mu_s
 
 
-def frame_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(s, R, t) that best maps the camera-to-world poses `src` (n, 4, 4) onto `dst`: R the mean
-    of the cameras' relative orientations (dst R_i src R_i^T), then s and t minimising
-    sum |s R src_i + t - dst_i|^2 over their centres; n >= 2.
+def frame_similarity(src: np.ndarray, dst: np.ndarray, iterations: int = 100) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) that best maps the camera-to-world poses `src` (n, 4, 4) onto `dst`: R a mean
+    of the cameras' relative orientations (dst R_i src R_i^T), then s and t fitting s R src_i + t
+    to dst_i over their centres; n >= 2.
+
+    The fit is robust: least absolute deviations, by reweighting (each camera weighted by one
+    over its residual, its turn and its centre's distance each measured against their medians,
+    so a camera twice the median's error counts half). A calibration's pose errors have a long
+    tail (on the default scene's board poses: median 1.1 mm, a few of 4-6 mm), and equal weights
+    let those few set the frame: the true cameras, mapped by the inverse of the least-squares
+    fit to their board poses, kept 0.54-0.61 mm of frame error on three arrangements, by this
+    fit's 0.27-0.41 mm (benchmarks/RESULTS.md, "A robust frame").
 
     A board's cameras are better turned than placed: a pose from a few markers trades a turn of
     its centre about the markers against its orientation, and on the grid's arrangements the
@@ -34,12 +42,28 @@ def frame_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarra
     from scipy.spatial.transform import Rotation
 
     src, dst = np.asarray(src, float), np.asarray(dst, float)
-    rot = Rotation.from_matrix(dst[:, :3, :3] @ np.transpose(src[:, :3, :3], (0, 2, 1))).mean().as_matrix()
-    a = src[:, :3, 3] @ rot.T
-    b = dst[:, :3, 3]
-    a0, b0 = a.mean(0), b.mean(0)
-    scale = float(((a - a0) * (b - b0)).sum() / max(((a - a0) ** 2).sum(), 1e-300))
-    return scale, rot, b0 - scale * a0
+    relative = Rotation.from_matrix(dst[:, :3, :3] @ np.transpose(src[:, :3, :3], (0, 2, 1)))
+    a_all, b = src[:, :3, 3], dst[:, :3, 3]
+    weight = np.ones(len(src))
+    for _ in range(max(1, iterations)):
+        turn = relative.mean(weights=weight)
+        a = a_all @ turn.as_matrix().T
+        a0 = weight @ a / weight.sum()
+        b0 = weight @ b / weight.sum()
+        scale = float((weight[:, None] * (a - a0) * (b - b0)).sum()
+                      / max((weight[:, None] * (a - a0) ** 2).sum(), 1e-300))
+        shift = b0 - scale * a0
+        angle = (turn.inv() * relative).magnitude()
+        distance = np.linalg.norm(scale * a + shift - b, axis=1)
+        residual = np.hypot(angle / max(np.median(angle), 1e-300), distance / max(np.median(distance), 1e-300))
+        # One over the residual, capped at 20 times a median camera's weight (an L1 fit's
+        # reweighting, kept finite for cameras that fit exactly).
+        new = 1.0 / np.maximum(residual, 0.05 * max(np.median(residual), 1e-300))
+        new /= new.max()
+        if np.abs(new - weight).max() < 1e-9:
+            break
+        weight = new
+    return scale, turn.as_matrix(), shift
 
 
 def moved_by_similarity(c2w: np.ndarray, scale: float, rot: np.ndarray, shift: np.ndarray) -> np.ndarray:

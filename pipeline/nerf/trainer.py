@@ -418,7 +418,8 @@ class Trainer:
             return self.poses.corrected_intrinsics()
         return self.intrinsics.to_numpy().astype(np.float64)
 
-    def align_views(self, views: Views, steps: int = 300, lr: float = 3e-4) -> tuple[np.ndarray, np.ndarray]:
+    def align_views(self, views: Views, steps: int = 300, lr: float = 3e-4,
+                    in_field_frame: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Held-out views' poses fitted to their images with the field frozen, as BARF scores a
         field trained with refined poses (the field's frame is the refined cameras', not quite
         the given one). The given poses are first moved by the similarity that maps the given
@@ -427,7 +428,8 @@ class Trainer:
         correction per view. Adam's steps are about lr whatever the gradient's size, so where
         the gradient is mostly noise (few pixels) they walk at random: at 1e-3 the tiny test
         scene's 64 x 48 views walked from 3 px off to 4-11 px; at 3e-4 they came to 1 px.
-        Returns (c2w (n, 4, 4), intrinsics (n, 4))."""
+        With `in_field_frame` the views' poses and intrinsics are already the field's (refined
+        ones, say) and are fitted as they are. Returns (c2w (n, 4, 4), intrinsics (n, 4))."""
         from pipeline.calibration.rigid import frame_similarity, moved_by_similarity
 
         if self.poses is None:
@@ -435,10 +437,11 @@ class Trainer:
         c2w = np.asarray(views.c2w, np.float64).copy()
         given = np.asarray(self.train.c2w, np.float64)
         refined = self.refined_c2w()
-        if len(given) >= 3:
+        if len(given) >= 3 and not in_field_frame:
             c2w = moved_by_similarity(c2w, *frame_similarity(given, refined))
         intrinsics = np.asarray(views.intrinsics, np.float64).copy()
-        intrinsics[:, :2] *= self.poses.focal_scale()
+        if not in_field_frame:
+            intrinsics[:, :2] *= self.poses.focal_scale()
         distance = np.linalg.norm(c2w[:, :3, 3] - self.box.mean(axis=0), axis=1)
         aligned = PoseCorrections(c2w, intrinsics, pivot=self.cfg.pose_pivot * distance)
         images = np.asarray(views.images, np.float32)
