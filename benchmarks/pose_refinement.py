@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pack_dataset import load, sensor_depth_scores  # noqa: E402
 from pipeline.calibration.rigid import frame_similarity, moved_by_similarity, similarity  # noqa: E402
+from pipeline.calibration.rigid import pose_errors as rigid_pose_errors  # noqa: E402
 
 
 def rotation(axis_angle: np.ndarray) -> np.ndarray:
@@ -71,9 +72,8 @@ def similar(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, float]:
 
 def pose_errors(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per view: degrees between the rotations, millimetres between the centres."""
-    rel = c2w[:, :3, :3] @ np.transpose(true[:, :3, :3], (0, 2, 1))
-    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)
-    return np.degrees(np.arccos(cos)), 1000 * np.linalg.norm(c2w[:, :3, 3] - true[:, :3, 3], axis=1)
+    rot, dist = rigid_pose_errors(c2w, true)
+    return rot, 1000 * dist
 
 
 def summary(c2w: np.ndarray, true: np.ndarray) -> dict:

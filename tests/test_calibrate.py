@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
+from pipeline.calibration.rigid import rotation_error_deg
 from pipeline.cameras import Camera, look_at
 from pipeline.formats import colmap
 from pipeline.formats.transforms import read_transforms, write_transforms
@@ -66,8 +67,7 @@ def _pose_errors(art, scene):
     rot, trans = [], []
     for c, p in zip(cams + test, paths + tpaths):
         gt = truth[os.path.basename(sources[f"images/{p.name}"])]
-        cos = (np.trace(c.c2w[:3, :3].T @ gt.c2w[:3, :3]) - 1) / 2
-        rot.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        rot.append(rotation_error_deg(c.c2w[:3, :3], gt.c2w[:3, :3]))
         trans.append(1000 * np.linalg.norm(c.position - gt.position))
     return np.median(rot), np.median(trans), cams[0]
 
@@ -239,7 +239,6 @@ def _board_view(scene):
 def test_board_search_finds_the_markers_one_decoded_marker_leads_to(scene):
     from pipeline.calibration.board_search import pose_from_board
     from pipeline.calibration.markers import Detection
-    from pipeline.calibration.rigid import rotation_error_deg
 
     board, gray, decoded, w2c, intr = _board_view(scene)
     one = Detection(decoded.image_points[:4], decoded.world_points[:4], decoded.marker_ids[:4])

@@ -75,15 +75,27 @@ def moved_by_similarity(c2w: np.ndarray, scale: float, rot: np.ndarray, shift: n
     return out
 
 
+def rotation_angles_deg(r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    """Degrees between rotation matrices, pair by pair ((n, 3, 3) each, or one (3, 3) pair).
+
+    The angle comes from both the sine (the skew part of r1^T r2) and the cosine (its trace)
+    by atan2. arccos of the trace alone loses small angles: rotations stored in float32, off
+    the orthogonal by 6e-8, read 0.013 degrees apart (a median over a scene's cameras) when
+    they were the same."""
+    m = np.einsum("...ji,...jk->...ik", np.asarray(r1, float), np.asarray(r2, float))
+    axial = np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    sine = 0.5 * np.linalg.norm(axial, axis=-1)
+    cosine = 0.5 * (np.trace(m, axis1=-2, axis2=-1) - 1.0)
+    return np.degrees(np.arctan2(sine, cosine))
+
+
 def rotation_error_deg(r1: np.ndarray, r2: np.ndarray) -> float:
-    c = (np.trace(r1.T @ r2) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    """Degrees between two rotation matrices (`rotation_angles_deg`)."""
+    return float(rotation_angles_deg(r1, r2))
 
 
 def pose_errors(estimated, true) -> tuple[np.ndarray, np.ndarray]:
     """Per pair of camera-to-world 4x4 poses: the rotation between them in degrees and the
     distance between the camera centres (world units)."""
-    rot = np.array([rotation_error_deg(a[:3, :3], b[:3, :3]) for a, b in zip(estimated, true)])
-    dist = np.array([float(np.linalg.norm(np.asarray(a)[:3, 3] - np.asarray(b)[:3, 3]))
-                     for a, b in zip(estimated, true)])
-    return rot, dist
+    a, b = np.asarray(estimated, float).reshape(-1, 4, 4), np.asarray(true, float).reshape(-1, 4, 4)
+    return rotation_angles_deg(a[:, :3, :3], b[:, :3, :3]), np.linalg.norm(a[:, :3, 3] - b[:, :3, 3], axis=1)

@@ -16,6 +16,7 @@ from typing import Annotated
 
 import numpy as np
 
+from pipeline.calibration.rigid import rotation_error_deg
 from pipeline.params import PositiveFloat, Range
 from pipeline.robots.kinematics import matrix_to_quat
 from pipeline.robots.yumi import arm as yumi_arm
@@ -46,9 +47,6 @@ class IkSolution:
     ok: bool
 
 
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    c = (np.trace(a.T @ b) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def _wrap_into(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -99,7 +97,7 @@ class IkSolver:
     def check(self, arm: str, q, target: np.ndarray) -> IkSolution:
         pose = self.tool_pose(arm, q)
         pos = float(np.linalg.norm(pose[:3, 3] - target[:3, 3]))
-        ang = _angle_deg(pose[:3, :3], target[:3, :3])
+        ang = rotation_error_deg(pose[:3, :3], target[:3, :3])
         lo, hi = self.limits[arm]
         within = bool(np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9))
         c = self.config
