@@ -142,7 +142,8 @@ class Params:
     """With refine_poses: keep the refined cameras in the frame of the given ones (the similarity
     between them, scale, turn and shift of all cameras together, is taken out of the corrections
     every few steps; the turn is their orientations', which a board fixes better than the turn of
-    their centres). A NeRF cannot see that frame, only the calibration's board can: left free,
+    their centres; fitted robustly, so that the few cameras a calibration placed worst do not set
+    it). A NeRF cannot see that frame, only the calibration's board can: left free,
     the refined cameras of the default scene and of a second layout drifted 0.1-0.15 % in scale
     (0.9 mm at the cameras' 0.6 m) while their errors against each other fell to 0.4 mm."""
     refine_focal: bool = False
