@@ -296,10 +296,12 @@ def test_pose_refinement_walks_perturbed_cameras_back(project):
     """A field trained on the true poses, then trained on with every view's camera turned by 2
     degrees about its centre and moved by 2 cm: the refinement brings the cameras back, as the
     scene's points project through them (a turn and a sideways move look alike on a shallow
-    scene, so the pixels, not the angles, are what it recovers first)."""
+    scene, so the pixels, not the angles, are what it recovers first). At pose_lr 3e-4 the
+    cameras come from 3.9 px off to 2.4 px (2.5 at 2e-4); at 5e-4, with numpy 2.4 / scipy 1.17 /
+    Warp 1.20, they wandered off to 4.6 px (Adam's steps too long for this small field)."""
     views, box, field, cfg, truth = _field_on_true_poses(project)
     moved = _turned(views.c2w, 2.0, 0.02)
-    refined = _trained_on(views, box, field, replace(cfg, refine_poses=True, pose_lr=5e-4, pose_delay=0.0), truth,
+    refined = _trained_on(views, box, field, replace(cfg, refine_poses=True, pose_lr=3e-4, pose_delay=0.0), truth,
                           moved)
     for _ in range(400):
         refined.step(want_loss=False)
