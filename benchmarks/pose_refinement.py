@@ -208,11 +208,11 @@ def main() -> None:
             polished, _ = trainer.align_views(Views(views.images, c2w.astype(np.float32),
                                                     trainer.refined_intrinsics().astype(np.float32)),
                                               int(steps), float(lr), in_field_frame=True)
+            took = time.perf_counter() - t1
+            raw, alike = summary(polished, true), summary(similar(polished, true)[0], true)
             saved[f"polished_{spec}"] = polished
-            result[f"polished_{spec}"] = dict(raw=summary(polished, true), similar=summary(similar(polished, true)[0], true),
-                                              seconds=time.perf_counter() - t1)
-            print(f"polished ({steps} steps at {lr}, {time.perf_counter() - t1:.0f} s): "
-                  f"{shown(summary(polished, true))} | similar: {shown(summary(similar(polished, true)[0], true))}",
+            result[f"polished_{spec}"] = dict(raw=raw, similar=alike, seconds=took)
+            print(f"polished ({steps} steps at {lr}, {took:.0f} s): {shown(raw)} | similar: {shown(alike)}",
                   flush=True)
         if args.focal:
             result["focal_error_percent"] = 100 * (trainer.poses.focal_scale() * (1 + args.focal) - 1)

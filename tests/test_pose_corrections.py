@@ -105,11 +105,9 @@ def test_a_few_badly_placed_cameras_do_not_move_the_frame():
     assert np.linalg.norm(frame[:, :3, 3] - moved[:, :3, 3], axis=1).max() < 2e-4
     assert np.degrees(Rotation.from_matrix(rot @ turn.T).magnitude()) < 0.005
     assert abs(scale - 1.01) < 2e-4
-    # An equal-weight fit of the same cameras is off by twice as much (0.64 mm).
-    w_turn = Rotation.from_matrix(moved[:, :3, :3] @ np.transpose(noisy[:, :3, :3], (0, 2, 1))).mean().as_matrix()
-    a, b = noisy[:, :3, 3] @ w_turn.T, moved[:, :3, 3]
-    w_scale = ((a - a.mean(0)) * (b - b.mean(0))).sum() / ((a - a.mean(0)) ** 2).sum()
-    w_frame = moved_by_similarity(c2w, w_scale, w_turn, b.mean(0) - w_scale * a.mean(0))
+    # An equal-weight fit of the same cameras (the reweighting's first round) is off by twice
+    # as much (0.64 mm).
+    w_frame = moved_by_similarity(c2w, *frame_similarity(noisy, moved, iterations=1))
     assert np.linalg.norm(w_frame[:, :3, 3] - moved[:, :3, 3], axis=1).max() > 4e-4
     assert np.isfinite(found).all()
 

@@ -47,8 +47,6 @@ class IkSolution:
     ok: bool
 
 
-
-
 def _wrap_into(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Each angle moved by whole turns into [lo, hi] where that is possible."""
     q = q.copy()
