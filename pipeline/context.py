@@ -11,6 +11,8 @@ from typing import Any, Iterable, Iterator, TypeVar
 
 import numpy as np
 
+from pipeline.artifacts import NONE, Input, outputs_of
+from pipeline.errors import UserError
 from pipeline.progress import RunProgress, Task
 from pipeline.viz import StageLog
 
@@ -26,6 +28,9 @@ class InputArtifact:
     path: Path
     labels: dict[str, Any]
     """Its matrix values, e.g. {'threshold': 15}."""
+    kind: str = ""
+    module: str = ""
+    """Its kind's module, whose OUTPUTS declare what the folder holds."""
 
 
 @dataclass
@@ -69,6 +74,32 @@ class StageContext:
         if len(found) != 1:
             raise ValueError(f"input {ref!r} of stage {self.name} has {len(found)} instances; use ctx.inputs({ref!r})")
         return found[0].path
+
+    def upstream(self) -> list[Input]:
+        """Every input instance, in the order of `inputs`, read through its kind's declarations."""
+        seen, out = set(), []
+        for arts in self._inputs.values():
+            for a in arts:
+                if a.name not in seen:
+                    seen.add(a.name)
+                    out.append(Input(a.name, a.kind, a.path, a.labels, outputs_of(a.module) if a.module else NONE))
+        return out
+
+    def providers(self, artifact: str) -> list[Input]:
+        """The inputs whose kind declares the output `artifact` (e.g. 'model'), in input order."""
+        return [i for i in self.upstream() if i.declares(artifact)]
+
+    def provider(self, artifact: str, hint: str) -> Input:
+        """The one input that declares `artifact`; a UserError (with `hint`: which stage to list)
+        if there is none or more than one."""
+        found = self.providers(artifact)
+        if len(found) == 1:
+            return found[0]
+        given = ", ".join(f"{i.name} ({i.kind})" for i in self.upstream()) or "none"
+        if not found:
+            raise UserError(f"{self.kind}: no input declares {artifact!r}; {hint} (inputs: {given})")
+        raise UserError(f"{self.kind}: {len(found)} inputs declare {artifact!r} ({', '.join(i.name for i in found)}); "
+                        f"list one")
 
     def rng(self) -> np.random.Generator:
         """A generator seeded by the pipeline seed and this stage's name: reproducible, and

@@ -178,8 +178,26 @@ def load(path: str | Path) -> Graph:
         for stage in _expand(spec, stages, bases, root, outputs, where):
             stages[stage.name] = stage
             bases.setdefault(base, []).append(stage.name)
+    _check_inputs(stages, where)
     return Graph(file=file, root=root, stages=stages, bases=bases, outputs=outputs,
                  **{k: settings[k] for k in ("name", "device", "seed")})
+
+
+def _check_inputs(stages: dict[str, Stage], where: _Where) -> None:
+    """Each kind's checks of its parameters against its inputs' (a kind's optional
+    `check_inputs(params, upstream)`, upstream being the input instances' Stage objects, raising
+    ParamError): a depth stage's m against its train stage's occupancy threshold, a grasp
+    stage's depth image against what its input declares."""
+    for stage in stages.values():
+        check = getattr(stage.module, "check_inputs", None)
+        if check is None:
+            continue
+        try:
+            check(stage.params, [stages[u] for u in stage.upstream])
+        except P.ParamError as e:
+            key = f"matrix.{e.key}" if e.key in stage.labels else e.key
+            raise where.error(stage.base, key, e.message + (f" (in instance {stage.name})" if stage.labels else "")
+                              ) from None
 
 
 def _outputs_folder(settings: dict[str, Any], root: Path, file: Path, where: _Where) -> Path:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.artifacts import outputs_of
 from pipeline.cache import MANIFEST, Store
 from pipeline.errors import UserError
 from pipeline.graph import Graph
@@ -52,6 +53,10 @@ class Selection:
             selected &= graph.upstream_closure(names(self.until, "--until"))
         forced = graph.downstream(names(self.force, "--force")) & selected if self.force else set()
         return selected, forced
+
+
+class MissingOutput(Exception):
+    """A stage returned without writing an output its kind declares (a bug in the kind)."""
 
 
 @dataclass
@@ -92,6 +97,10 @@ def run_stage(task: StageTask, out: Path, log, progress) -> dict[str, float]:
     module.run(ctx, task.params)
     if (out / MANIFEST).exists():
         raise UserError(f"a stage may not write {MANIFEST} into its artifact folder; the engine owns that name")
+    missing = outputs_of(task.module).missing(out, task.params)
+    if missing:
+        raise MissingOutput(f"stage {task.name} (kind {task.kind}) did not write its declared output "
+                            + ", ".join(f"{rel} ({name})" for name, rel in missing))
     return ctx.timings
 
 
@@ -117,6 +126,8 @@ class Outcome:
 def failure(e: BaseException) -> Outcome:
     if isinstance(e, UserError):  # the stage found a problem with what it was given
         return Outcome(None, error=str(e), refused=True)
+    if isinstance(e, MissingOutput):  # the kind's bug, but its line says all there is
+        return Outcome(None, error=str(e))
     return Outcome(None, error=f"{type(e).__name__}: {e}".strip(), trace=traceback.format_exc().rstrip())
 
 
@@ -221,7 +232,8 @@ class Runner:
         inputs = {}
         for slot in stage.inputs:
             inputs[slot.ref] = [InputArtifact(n, self.store.entry(self.store.pointer(self.graph.name, n)),
-                                              self.graph.stages[n].labels) for n in slot.instances]
+                                              self.graph.stages[n].labels, self.graph.stages[n].kind,
+                                              self.graph.stages[n].module.__name__) for n in slot.instances]
         return StageTask(stage.name, stage.kind, stage.module.__name__, stage.params, self.graph.root,
                          self.graph.seed, self.graph.device, stage.labels, inputs)
 

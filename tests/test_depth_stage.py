@@ -124,8 +124,7 @@ def test_bad_depth_settings_are_refused_by_name(project):
     for extra, message in (('methods = ["expected"]', "[stages.depth] methods[0]:"),
                            ("step = 0.005", "[stages.depth] step: expected number in (0, 0.002]"),
                            ("threshold = -1.0", "[stages.depth] threshold: expected number > 0"),
-                           ('model = "nope.npz"', "no input holds nope.npz"),
-                           ("checkpoint = 7", "checkpoints/model_00007.npz (inputs: train, scene); its train stage "
+                           ("checkpoint = 7", "input train has no checkpoints/model_00007.npz; its train stage "
                                               "saves it only if `checkpoints` lists that iteration")):
         project.stages(STAGES.replace("iterations = 300", "iterations = 20") + extra + "\n")
         code, _, err = project.cli("run", "--rerun", "off")
@@ -134,7 +133,7 @@ def test_bad_depth_settings_are_refused_by_name(project):
     project.stages(STAGES.replace("iterations = 300", "iterations = 20").replace('inputs = ["train", "scene"]',
                                                                                  'inputs = ["scene"]'))
     code, _, err = project.cli("run", "--rerun", "off")
-    assert code == 2 and "no input holds model.npz" in err and "list a train stage" in err
+    assert code == 2 and "[stages.depth] inputs: expected a train stage among the inputs; got scene (scene)" in err
 
 
 def test_depth_errors_count_holes_see_through_and_false_surfaces():

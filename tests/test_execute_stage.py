@@ -18,7 +18,7 @@ kind = "grasp"
 inputs = ["scene"]
 policy = "rank"
 candidates = 300
-depth = "sensor/depth.npy"
+depth = "sensor"
 
 [stages.execute]
 kind = "execute"
@@ -29,10 +29,15 @@ top = 3
 BROKEN_GRASPS = '''
 from dataclasses import dataclass
 
+from pipeline.artifacts import Artifact, Outputs, read_json
+
 
 @dataclass
 class Params:
     pass
+
+
+OUTPUTS = Outputs(grasps=Artifact("grasps.json", "grasps of a user's own planner", read=read_json))
 
 
 def run(ctx, p):
@@ -70,12 +75,13 @@ def test_planned_grasps_on_true_depth_lift_the_bottle(project):
 
 
 def test_inputs_without_a_scene_or_grasps_are_refused(project):
+    # Refused when the stages file loads, before anything runs.
     project.stages(STAGES.replace('inputs = ["scene", "truth", "sensor"]', 'inputs = ["truth"]'))
-    code, _, err = project.cli("run", "--rerun", "off")
-    assert code != 0 and "gt/scene.json" in err and "Traceback" not in err
+    code, _, err = project.cli("status")
+    assert code == 2 and "[stages.execute] inputs: expected the scene stage among the inputs" in err, err
     project.stages(STAGES.replace('inputs = ["scene", "truth", "sensor"]', 'inputs = ["scene"]'))
-    code, _, err = project.cli("run", "--rerun", "off")
-    assert code != 0 and "grasp stage" in err and "Traceback" not in err
+    code, _, err = project.cli("status")
+    assert code == 2 and "expected at least one grasp stage among the inputs; got scene (scene)" in err, err
     project.stages(STAGES.replace("top = 3", "top = 3\nrepeats = 0"))
     code, _, err = project.cli("run", "--rerun", "off")
     assert code != 0 and "repeats" in err and "Traceback" not in err

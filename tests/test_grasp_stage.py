@@ -47,7 +47,7 @@ def test_best_grasp_on_true_depth_holds_the_bottle(project):
 
     # The structured-light sensor sees through the glass to the table: nothing to grasp, and
     # the stage says so instead of failing.
-    project.stages(STAGES.replace('candidates = 400', 'candidates = 400\ndepth = "sensor/depth.npy"'))
+    project.stages(STAGES.replace('candidates = 400', 'candidates = 400\ndepth = "sensor"'))
     code, _, err = project.cli("run", "--rerun", "off")
     assert code == 0, err
     sensor = json.loads((out / "grasp" / "metrics.json").read_text())
@@ -55,12 +55,14 @@ def test_best_grasp_on_true_depth_holds_the_bottle(project):
 
 
 def test_bad_depth_input_is_refused_with_its_name(project):
-    project.stages(STAGES.replace('candidates = 400', 'depth = "sensor/nothing.npy"'))
-    code, _, err = project.cli("run", "--rerun", "off")
-    assert code != 0 and "nothing.npy" in err and "not found" in err
-    # A file that is not a depth array, and a camera file that is not a camera: named, no traceback.
-    for key, value, words in (("depth", "sensor/camera.json", "is not a .npy array"),
-                              ("depth", "sensor/mask.png", "is not a .npy array"),
+    # A depth image the input does not declare: refused when the stages file loads.
+    for value in ("nothing", "sensor/depth.npy", "sensor_camera"):
+        project.stages(STAGES.replace('candidates = 400', f'depth = "{value}"'))
+        code, _, err = project.cli("status")
+        assert code == 2 and f"[stages.grasp] depth: expected one of the depth images scene (scene) declares: " \
+            f"sensor, truth, truth_opaque; got {value!r}" in err, err
+    # A camera file that is missing or not a camera: named, no traceback.
+    for key, value, words in (("camera", "sensor/nothing.json", "not found"),
                               ("camera", "sensor/depth.npy", "is not a camera.json")):
         project.stages(STAGES.replace('candidates = 400', f'{key} = "{value}"'))
         code, _, err = project.cli("run", "--rerun", "off")

@@ -31,7 +31,6 @@ OUT_OF_RANGE = [
     ("train", {"iterations": -5}, "iterations"),
     ("train", {"iterations": 10**12}, "iterations"),
     ("train", {"occupancy_threshold": math.nan}, "occupancy_threshold"),
-    ("train", {"occupancy_threshold": 15.0}, "occupancy_threshold"),
     ("train", {"occupancy_threshold": -1.0}, "occupancy_threshold"),
     ("train", {"distortion": -0.1}, "distortion"),
     ("train", {"target_samples": 0}, "target_samples"),
@@ -239,3 +238,16 @@ def test_a_ring_count_that_does_not_match_the_elevations_is_refused(project):
     err, _ = _refused(project, SCENE + "per_ring = [8, 8]\n", "per_ring")
     assert "[stages.scene.cameras] per_ring: expected one camera count per elevation (4), got 2" in err
 
+
+
+@pytest.mark.parametrize("occupancy, matrix, needle", [
+    (20.0, "", "threshold: expected m above the occupancy_threshold = 20 of train stage train"),
+    (5.0, "matrix = { threshold = [1.0, 15.0] }\n",
+     "matrix.threshold: expected m above the occupancy_threshold = 5 of train stage train"),
+])
+def test_a_depth_threshold_at_or_under_its_trainings_occupancy_threshold_is_refused_at_load(project, occupancy,
+                                                                                         matrix, needle):
+    text = (SCENE + f'\n[stages.train]\nkind = "train"\ninputs = ["scene"]\noccupancy_threshold = {occupancy}\n'
+            f'\n[stages.depth]\nkind = "depth"\ninputs = ["train", "scene"]\n{matrix}')
+    err, _ = _refused(project, text, "[stages.depth]", command="run")
+    assert "[stages.depth] " + needle in err, err

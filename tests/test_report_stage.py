@@ -8,12 +8,20 @@ import pytest
 
 from test_depth_stage import STAGES as DEPTH_STAGES
 
+
+def _entry(name, kind, folder, metrics, manifest):
+    """A report entry for a stage of `kind` whose artifacts lie in `folder`."""
+    from pipeline.artifacts import Input, outputs_of
+    from pipeline.stages.report import Entry
+
+    return Entry(name, kind, Input(name, kind, folder, manifest.get("labels", {}),
+                                   outputs_of(f"pipeline.stages.{kind}")), metrics, manifest)
+
 STAGES = DEPTH_STAGES + """
 [stages.grasp_threshold]
 kind = "grasp"
 inputs = ["depth"]
-depth = "threshold.npy"
-camera = "camera.json"
+depth = "threshold"
 
 [stages.grasp_truth]
 kind = "grasp"
@@ -77,13 +85,12 @@ def test_report_needs_inputs(project):
 
 def test_report_of_a_sweep_has_grids_and_a_picture_per_instance(project):
     project.stages(DEPTH_STAGES.replace('inputs = ["train", "scene"]',
-                                        'inputs = ["train", "scene"]\nmatrix = { threshold = [5.0, 15.0] }') + """
+                                        'inputs = ["train", "scene"]\nmatrix = { threshold = [10.0, 15.0] }') + """
 [stages.grasp]
 kind = "grasp"
 inputs = ["depth"]
 foreach = "depth"
-depth = "threshold.npy"
-camera = "camera.json"
+depth = "threshold"
 
 [stages.execute]
 kind = "execute"
@@ -100,28 +107,28 @@ inputs = ["execute", "depth"]
     art = project.root / "outputs" / "t" / "report"
     text = (art / "report.md").read_text()
     grid = text.split("## Grasps lifted, per instance and depth method")[1].split("##")[0]
-    assert "| threshold=15.0 |" in grid and "| threshold=5.0 |" in grid and "| all |" in grid
+    assert "| threshold=15.0 |" in grid and "| threshold=10.0 |" in grid and "| all |" in grid
     depth_grid = text.split("## Depth on the glass, per instance and method")[1].split("##")[0]
-    assert "| threshold=15.0 | threshold |" in depth_grid and "| threshold=5.0 | threshold |" in depth_grid
+    assert "| threshold=15.0 | threshold |" in depth_grid and "| threshold=10.0 | threshold |" in depth_grid
     assert depth_grid.count("| sensor |") == 1
-    for picture in ("depth_threshold-15.0.png", "depth_threshold-5.0.png", "success_threshold-15.0.png",
-                    "success_threshold-5.0.png"):
+    for picture in ("depth_threshold-15.0.png", "depth_threshold-10.0.png", "success_threshold-15.0.png",
+                    "success_threshold-10.0.png"):
         assert f"]({picture})" in text and (art / picture).is_file(), picture
-    assert set(json.loads((art / "metrics.json").read_text())["grid"]) == {"threshold=15.0", "threshold=5.0"}
+    assert set(json.loads((art / "metrics.json").read_text())["grid"]) == {"threshold=15.0", "threshold=10.0"}
     # m is a number: success against it, if any grasp was tried
     tried = any(json.loads((project.root / "outputs" / "t" / f"execute@threshold={m}" / "summary.json").read_text())
-                ["methods"][f"grasp@threshold={m}"]["trials"] for m in ("15.0", "5.0"))
+                ["methods"][f"grasp@threshold={m}"]["trials"] for m in ("15.0", "10.0"))
     assert ("](success_sweep.png)" in text) == tried and (art / "success_sweep.png").is_file() == tried
 
 
 def test_train_grid_has_a_row_per_nerf(tmp_path):
     from pipeline.stages.report import Entry, _train_grid
 
-    entries = [Entry(f"train@lights={k}", "train", tmp_path, {"psnr_test": v, "ssim_test": 0.9, "psnr_train": v + 1,
+    entries = [_entry(f"train@lights={k}", "train", tmp_path, {"psnr_test": v, "ssim_test": 0.9, "psnr_train": v + 1,
                      "expected_depth_error_opaque_median_mm": 0.4},
                      {"labels": {"lights": k}, "timings": {"training": 250.0}})  # the time: in the manifest
                for k, v in (("single", 24.5), ("array", 26.75))]
-    entries.append(Entry("train@lights=none", "train", tmp_path, {"psnr_train": 30.0, "test_views": 0},
+    entries.append(_entry("train@lights=none", "train", tmp_path, {"psnr_train": 30.0, "test_views": 0},
                          {"labels": {"lights": "none"}}))
     summary = {}
     text = "\n".join(_train_grid(entries, summary))
@@ -143,7 +150,7 @@ def test_the_nerf_section_shows_the_pose_errors_before_and_after_refinement(tmp_
                                    "error_after": errors(0.103, 1.33), "focal_scale": 0.9905,
                                    "error_after_similarity": dict(errors(0.068, 0.37), scale=0.99676)}}
     summary = {}
-    text = "\n".join(_train(None, Entry("train", "train", tmp_path, metrics, {}), summary))
+    text = "\n".join(_train(None, _entry("train", "train", tmp_path, metrics, {}), summary))
     assert "| training pose error against the truth, as given | 0.145 degrees, 1.85 mm (max 0.290, 3.70) |" in text
     assert "| training pose error against the truth, refined | 0.103 degrees, 1.33 mm (max 0.206, 2.66) |" in text
     assert "| focal lengths refined by | -0.95 % |" in text
@@ -166,7 +173,7 @@ def test_the_nerf_section_lists_the_views_the_field_placed_and_those_it_did_not(
     metrics = {"psnr_test": 26.8, "pose_refinement": {
         "moved": errors(0.097, 1.32), "error_after_with_placed": errors(0.061, 0.65), "views_placed": 41,
         "views_to_place": 42, "unplaced": {"given": 2, "placed": 1, "views": views}}}
-    text = "\n".join(_train(None, Entry("train", "train", tmp_path, metrics, {}), {}))
+    text = "\n".join(_train(None, _entry("train", "train", tmp_path, metrics, {}), {}))
     assert ("| views the calibration left out, placed by the field | 1 of 2; not placed: 0041.png (its best fit "
             "scores 14.2 dB") in text
     assert ("| training pose error against the truth, refined, with the views the field placed (41 of the 42 "
@@ -180,7 +187,7 @@ def test_a_best_grasp_without_contacts_is_reported_without_its_missing_scores(tm
 
     metrics = {"candidates": 64, "collision_free": 3, "best_quality": 0.0, "best_robust_ferrari_canny": None,
                "best_gravity_resistance": None}
-    text = "\n".join(_grasps(None, Entry("grasp_threshold", "grasp", tmp_path, metrics, {}), {}))
+    text = "\n".join(_grasps(None, _entry("grasp_threshold", "grasp", tmp_path, metrics, {}), {}))
     assert ("3 of 64 candidates collision-free; the best has quality 0.00 (robust Ferrari-Canny -, gravity "
             "resistance -)") in text
 
@@ -194,9 +201,9 @@ def test_success_grid_sets_the_papers_numbers_beside_ours_with_a_verdict_each(tm
         folder = tmp_path / obj
         folder.mkdir()
         (folder / "summary.json").write_text(json.dumps({"methods": {
-            f"grasp_{m}@object={obj}": {"lifted": a, "trials": b, "success_rate": a / b if b else None}
+            f"grasp_{m}@object={obj}": {"lifted": a, "trials": b, "success_rate": a / b if b else None, "depth": m}
             for m, (a, b) in methods.items()}}))
-        entries.append(Entry(f"execute@object={obj}", "execute", folder, {}, {"labels": {"object": obj}}))
+        entries.append(_entry(f"execute@object={obj}", "execute", folder, {}, {"labels": {"object": obj}}))
     paper = {"object=bottle": {"threshold": "10/10", "sensor": "0/10"},
              "object=lion": {"threshold": "10/10", "sensor": "0/10"}}
     summary = {"paper": "Table 1"}

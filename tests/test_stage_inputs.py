@@ -20,15 +20,21 @@ BOX = [[-0.2, -0.2, -0.01], [0.2, 0.2, 0.2]]
 
 FILES_KIND = '''
 """Test kind: copies the folder `source` into its artifact, as a user's own stage kind would
-write a dataset (no checks of its own)."""
+write a dataset (no checks of its own), and declares its views."""
 import shutil
 from dataclasses import dataclass
+
+from pipeline.artifacts import Artifact, Outputs
 
 
 @dataclass
 class Params:
     source: str = ""
     """The folder to copy."""
+
+
+OUTPUTS = Outputs(train_views=Artifact("transforms_train.json", "the training views", optional=True),
+                  test_views=Artifact("transforms_test.json", "the held-out views", optional=True))
 
 
 def run(ctx, p):

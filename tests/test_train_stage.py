@@ -397,7 +397,12 @@ def test_left_out_views_are_placed_by_the_frozen_field_or_listed(project, tmp_pa
     (data / UNPLACED_FILE).write_text(json.dumps({k: doc[k] for k in doc if k != "frames"} | {"frames": frames}))
     reference = _training_view_psnrs(trainer, views)
     ctx = _QuietContext()
-    placed, record = _place_unplaced(ctx, trainer, data, "calibrate", box, reference, 1.0)
+    from pipeline.artifacts import Input, outputs_of
+    from pipeline.stages.train import _Dataset
+
+    dataset = _Dataset(Input("calibrate", "calibrate", data, {}, outputs_of("pipeline.stages.calibrate")),
+                       Input("scene", "scene", scene, {}, outputs_of("pipeline.stages.scene")))
+    placed, record = _place_unplaced(ctx, trainer, dataset, "calibrate", box, reference, 1.0)
     assert record["given"] == 2 and record["placed"] == 1 and len(placed) == 1, (reference, {k: v for k, v in record["views"][0].items() if k != "file"})
     first, second = record["views"]
     assert first["placed"] and first["calibration"] == "1 board marker(s) found"
@@ -405,7 +410,7 @@ def test_left_out_views_are_placed_by_the_frozen_field_or_listed(project, tmp_pa
     assert not second["placed"] and "dB" in second["reason"] and second["psnr"] < 15
     assert len(ctx.warnings) == 1 and "noise.png" in ctx.warnings[0]
     camera, file_path, truth = placed[0]
-    assert file_path == str(files[2]) and truth is not None  # found through the scene's gt/
+    assert file_path == str(files[2]) and truth is not None  # found through the scene input
     before = _pixel_error(guess[None], views.c2w[2:3], views.intrinsics[2:3], box)
     after = _pixel_error(camera.c2w[None], views.c2w[2:3], views.intrinsics[2:3], box)
     assert before > 1.0 and after < 0.75 * before, (before, after)

@@ -27,7 +27,9 @@ from typing import Annotated, Literal
 
 import numpy as np
 
+from pipeline.artifacts import Artifact, Outputs, read_json
 from pipeline.errors import UserError
+from pipeline.formats.transforms import UNPLACED_FILE
 from pipeline.params import InputPath, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, PositiveInt, Range
 
 
@@ -41,7 +43,8 @@ class Params:
     """transforms / known: a transforms.json or a folder of transforms_{train,test}.json;
     colmap: the folder holding cameras.txt, images.txt and points3D.txt."""
     board: InputPath | None = None
-    """The board description (marker ids and world corners); default: the input's gt/board.json."""
+    """The board description (marker ids and world corners); default: the board the input
+    declares (a scene stage's)."""
     fx: NonNegativeFloat = 0.0
     """Initial focal length in pixels; 0 takes the input dataset's, else `fov`."""
     fy: NonNegativeFloat = 0.0
@@ -87,18 +90,32 @@ class Params:
                                       "needs it")
 
 
+OUTPUTS = Outputs(
+    views=Artifact("transforms.json", "the training views' calibrated cameras and images (a NeRF dataset)"),
+    train_views=Artifact("transforms_train.json", "the training views' calibrated cameras and images"),
+    test_views=Artifact("transforms_test.json", "the held-out views' calibrated cameras and images"),
+    images=Artifact("images", "the placed views' images (linked or undistorted), NNNN.png"),
+    unplaced=Artifact(UNPLACED_FILE, "training views left out, with first guesses of their poses", optional=True),
+    report=Artifact("report.json", "every view's status (used or why not), the intrinsics, the images' sources",
+                    read=read_json),
+    metrics=Artifact("metrics.json", "views placed and rejected, the intrinsics, the errors against the truth",
+                     read=read_json),
+)
+
+
 def run(ctx, p: Params) -> None:
     from pipeline.calibration import views as V
 
-    upstream = ctx.input(ctx.input_names[0]) if ctx.input_names else None
-    board_file = p.board or (upstream / "gt" / "board.json" if upstream and (upstream / "gt" / "board.json").exists() else None)
+    source = ctx.upstream()[0] if ctx.input_names else None
+    upstream = source.folder if source is not None else None
+    board_file = p.board or (source.path("board") if source is not None and source.has("board") else None)
     if p.method != "colmap":
         if p.method in ("transforms", "known") and p.dataset is not None:
             views = V.from_transforms(p.dataset)
         elif p.images is not None:
             views = V.from_folder(p.images, p.test_every)
         elif upstream is not None:
-            views = V.from_transforms(upstream, ctx.inputs(ctx.input_names[0])[0].name)
+            views = V.from_transforms(upstream, source.name)
         else:
             raise UserError(f"calibrate ({p.method}): no images; give an input stage, `images` or `dataset`")
 
@@ -106,7 +123,8 @@ def run(ctx, p: Params) -> None:
         from pipeline.calibration.solve import calibrate_with_markers
 
         if board_file is None:
-            raise UserError("calibrate (aruco): no board description; set `board` or use an input with gt/board.json")
+            raise UserError("calibrate (aruco): no board description; set `board` or use an input that declares its "
+                            "board (a scene stage)")
         result = calibrate_with_markers(ctx, views, board_file, p)
     elif p.method in ("known", "transforms"):
         from pipeline.calibration.solve import validated
@@ -134,11 +152,11 @@ def run(ctx, p: Params) -> None:
     # stage), scaled as their poses are (method transforms' `scale`).
     own = p.dataset if p.method in ("transforms", "known") and p.dataset is not None else (
         None if p.images is not None or p.method == "colmap" else upstream)
-    _write_dataset(ctx, usable, result, upstream,
+    _write_dataset(ctx, usable, result, source,
                    _scene_box(own, [upstream, p.dataset], p.scale if p.method == "transforms" else 1.0))
 
 
-def _write_dataset(ctx, usable, result, upstream, aabb) -> None:
+def _write_dataset(ctx, usable, result, source, aabb) -> None:
     from pipeline.calibration.views import link_or_copy
     from pipeline.formats.transforms import UNPLACED_FILE, write_transforms
 
@@ -181,7 +199,7 @@ def _write_dataset(ctx, usable, result, upstream, aabb) -> None:
     (out / "report.json").write_text(json.dumps(report, indent=1))
     metrics = {"method": result.method, "views": len(usable), "rejected": len(result.views) - len(usable),
                "rejected_with_guesses": len(unplaced), **result.metrics}
-    metrics.update(_errors_against_truth(usable, upstream))
+    metrics.update(_errors_against_truth(usable, source))
     ctx.write_metrics(metrics)
 
 
@@ -209,14 +227,14 @@ def _scene_box(own, others, scale: float = 1.0) -> list | None:
     return None
 
 
-def _errors_against_truth(usable, upstream: Path | None) -> dict:
-    """Pose errors against the scene's ground truth (gt/transforms.json), when there is one."""
+def _errors_against_truth(usable, source) -> dict:
+    """Pose errors against the scene's true cameras, when the input declares them."""
     from pipeline.calibration.rigid import pose_errors
     from pipeline.formats.transforms import cameras_by_image
 
-    if upstream is None or not (upstream / "gt" / "transforms.json").is_file():
+    if source is None or not source.has("true_cameras"):
         return {}
-    truth = cameras_by_image(upstream / "gt" / "transforms.json")
+    truth = cameras_by_image(source.path("true_cameras"))
     pairs = [(v.camera, truth[v.path.resolve()]) for v in usable if v.path.resolve() in truth]
     if not pairs:
         return {}

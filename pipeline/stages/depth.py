@@ -16,12 +16,12 @@ from __future__ import annotations
 import json
 import time
 import zipfile
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
 import numpy as np
 
+from pipeline.artifacts import Artifact, Input, Outputs, read_json, read_npy
 from pipeline.errors import UserError
 from pipeline.params import NonNegativeFloat, ParamError, PositiveFloat, Range
 
@@ -61,11 +61,9 @@ class RenderCamera:
 
 @dataclass
 class Params:
-    model: str = "model.npz"
-    """The model in the train stage's folder (or e.g. checkpoints/model_01000.npz)."""
     checkpoint: Annotated[int, Range(0, 10_000_000)] = 0
-    """A training checkpoint's iteration, in place of `model` (0: `model`): reads
-    checkpoints/model_NNNNN.npz, so a matrix can sweep training time."""
+    """A training checkpoint's iteration, in place of the final model (0: the final model), so
+    that a matrix can sweep training time."""
     methods: list[Literal["vanilla", "threshold", "median"]] = field(default_factory=lambda: list(METHODS))
     """Depths to render: vanilla, threshold, median."""
     threshold: PositiveFloat = 15.0
@@ -81,10 +79,52 @@ class Params:
     """The render camera (default: the PhoXi S looking down from 0.7 m)."""
 
     def check_params(self) -> None:
-        if not self.model:
-            raise ParamError("model", "expected a model file in the train stage's folder, got an empty string")
         if not self.methods:
             raise ParamError("methods", f"expected at least one of {', '.join(METHODS)}")
+
+
+def _rendered(method: str):
+    return lambda p: method in p.methods
+
+
+def _each_method(p) -> list[dict]:
+    return [{"method": m} for m in p.methods]
+
+
+OUTPUTS = Outputs(
+    vanilla=Artifact("vanilla.npy", "NeRF's expected depth (float32 z-depth, metres, NaN holes)", read=read_npy,
+                     when=_rendered("vanilla"), camera="camera"),
+    threshold=Artifact("threshold.npy", "Dex-NeRF's threshold depth (float32 z-depth, metres, NaN holes)",
+                       read=read_npy, when=_rendered("threshold"), camera="camera"),
+    median=Artifact("median.npy", "the median depth (float32 z-depth, metres, NaN holes)", read=read_npy,
+                    when=_rendered("median"), camera="camera"),
+    sensor=Artifact("sensor.npy", "the scene sensor's own depth, when the camera is the scene's sensor",
+                    read=read_npy, optional=True, camera="camera"),
+    truth=Artifact("truth.npy", "the scene's true first surface, when the camera is the scene's sensor",
+                   read=read_npy, optional=True, camera="camera"),
+    camera=Artifact("camera.json", "the render camera", read=read_json),
+    color=Artifact("{method}_color.png", "a method's depth in false colour", each=_each_method),
+    millimetres=Artifact("{method}_mm.png", "a method's depth as 16-bit millimetres (0: hole)", each=_each_method),
+    points=Artifact("{method}.ply", "a method's world-frame point cloud", each=_each_method),
+    comparison=Artifact("comparison.png", "the methods and the truth side by side, with their errors",
+                        optional=True),
+    metrics=Artifact("metrics.json", "each method's holes and errors against the truth", read=read_json),
+)
+
+
+def check_inputs(p: Params, upstream) -> None:
+    """A NeRF among the inputs, and the threshold m above every input train stage's occupancy
+    threshold: the grid it trains with skips space of density under that, where the threshold
+    depth would find nothing."""
+    from pipeline.artifacts import declaring, listed
+
+    if not declaring(upstream, "model"):
+        raise ParamError("inputs", f"expected a train stage among the inputs; got {listed(upstream)}")
+    for stage in upstream:
+        if stage.kind == "train" and stage.params.occupancy_threshold >= p.threshold:
+            raise ParamError("threshold", f"expected m above the occupancy_threshold = "
+                                          f"{stage.params.occupancy_threshold:g} of train stage {stage.name} (its "
+                                          f"occupancy grid skips space of lower density), got {p.threshold:g}")
 
 
 def resources(p: Params, device: str) -> dict[str, float]:
@@ -116,9 +156,8 @@ def run(ctx, p: Params) -> None:
 
     if p.checkpoint < 0:
         raise UserError(f"depth: checkpoint = {p.checkpoint}; expected an iteration (0: the final model)")
-    if p.checkpoint:
-        p = replace(p, model=f"checkpoints/model_{p.checkpoint:05d}.npz")
-    model_file, scene = _find_inputs(ctx, p)
+    trained, artifact, scene = _find_inputs(ctx, p)
+    model_file = trained.path(artifact, iteration=p.checkpoint)
     try:
         model = DensityModel.load(model_file)
     except (ModelError, OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
@@ -145,7 +184,7 @@ def run(ctx, p: Params) -> None:
     (ctx.out / "camera.json").write_text(json.dumps(camera.to_json(), indent=1))
     np.save(ctx.out / "opacity.npy", rendered["opacity"].astype(np.float32))
     metrics = {"device": arch, "threshold_per_metre": p.threshold, "step_m": p.step,
-               "occupied_fraction": renderer.occupied_fraction, "model": p.model,
+               "occupied_fraction": renderer.occupied_fraction, "model": trained.relative(artifact, iteration=p.checkpoint),
                "ground_truth": "the scene's sensor view" if truth is not None else None, "methods": {}}
     lo, hi = _depth_range(depths, truth)
     _write_maps(ctx, camera, depths, lo, hi)
@@ -162,38 +201,33 @@ def run(ctx, p: Params) -> None:
     ctx.write_metrics(metrics)
 
 
-def _find_inputs(ctx, p: Params) -> tuple[Path, Path | None]:
-    """(the model file, the scene folder or None) among the inputs."""
-    model, scene = None, None
-    for name in ctx.input_names:
-        folder = ctx.input(name)
-        if (folder / p.model).is_file() and model is None:
-            model = folder / p.model
-        elif (folder / "gt" / "scene.json").is_file() and scene is None:
-            scene = folder
-    if model is None:
-        hint = ("; its train stage saves it only if `checkpoints` lists that iteration" if p.checkpoint
-                else "; list a train stage in `inputs`")
-        raise UserError(f"depth: no input holds {p.model} (inputs: {', '.join(ctx.input_names) or 'none'})" + hint)
-    return model, scene
+def _find_inputs(ctx, p: Params) -> tuple[Input, str, Input | None]:
+    """(the train input, the name of its model artifact to read, the scene input or None): the
+    input that declares a NeRF model and the one that declares the scene's sensor view."""
+    trained = ctx.provider("model", "list a train stage in `inputs`")
+    if p.checkpoint:
+        if not trained.has("checkpoint", iteration=p.checkpoint):
+            raise UserError(f"depth: input {trained.name} has no {trained.relative('checkpoint', iteration=p.checkpoint)}"
+                            "; its train stage saves it only if `checkpoints` lists that iteration")
+    scenes = ctx.providers("sensor_camera")
+    return trained, "checkpoint" if p.checkpoint else "model", scenes[0] if scenes else None
 
 
-def _scene_truth(scene: Path, camera) -> dict | None:
+def _scene_truth(scene: Input, camera) -> dict | None:
     """The scene's first-surface and opaque depth (and its sensor's depth) for `camera` when
     `camera` is the scene's sensor camera; None otherwise."""
     from pipeline.cameras import Camera
 
-    sensor = scene / "sensor"
-    if not (sensor / "camera.json").is_file():
+    if not scene.has("sensor_camera"):
         return None
-    theirs = Camera.from_json(json.loads((sensor / "camera.json").read_text()))
+    theirs = Camera.from_json(scene.read("sensor_camera"))
     same = ((theirs.width, theirs.height) == (camera.width, camera.height)
             and np.allclose([theirs.fx, theirs.fy, theirs.cx, theirs.cy], [camera.fx, camera.fy, camera.cx, camera.cy])
             and np.allclose(theirs.c2w, camera.c2w, atol=1e-6))
     if not same:
         return None
-    return {"first": np.load(sensor / "gt_depth.npy"), "opaque": np.load(sensor / "gt_depth_opaque.npy"),
-            "sensor": np.load(sensor / "depth.npy").astype(np.float32) if (sensor / "depth.npy").is_file() else None}
+    return {"first": scene.read("truth"), "opaque": scene.read("truth_opaque"),
+            "sensor": scene.read("sensor").astype(np.float32) if scene.has("sensor") else None}
 
 
 def _depth_range(depths: dict, truth: dict | None) -> tuple[float, float]:

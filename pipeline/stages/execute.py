@@ -24,6 +24,7 @@ from typing import Annotated
 
 import numpy as np
 
+from pipeline.artifacts import Artifact, Outputs, read_json
 from pipeline.errors import UserError
 from pipeline.params import NonNegativeInt, ParamError, PositiveInt, Range
 from pipeline.sim.ik import IkConfig
@@ -33,8 +34,6 @@ from pipeline.sim.world import SimConfig
 
 @dataclass
 class Params:
-    grasps: str = "grasps.json"
-    """The grasp file in each grasp input's folder."""
     top: NonNegativeInt = 10
     """Grasps executed per method: its best `top` in rank order (0: all)."""
     collision_free_only: bool = True
@@ -53,20 +52,37 @@ class Params:
     """Processes that run trials side by side (0: one per CPU core, at most 8). Every trial builds
     its own world, so the trials' outcomes do not depend on it."""
 
-    def check_params(self) -> None:
-        if not self.grasps:
-            raise ParamError("grasps", "expected a grasp file in each grasp input's folder, got an empty string")
+
+
+OUTPUTS = Outputs(
+    trials=Artifact("trials.json", "one record per trial: method, grasp, object, outcome, lift height, contacts",
+                    read=read_json),
+    summary=Artifact("summary.json", "grasp success per method and per object", read=read_json),
+    robot=Artifact("robot/yumi.urdf", "the robot the trials ran with"),
+    metrics=Artifact("metrics.json", "trials and successes per method", read=read_json),
+)
+
+
+def check_inputs(p: Params, upstream) -> None:
+    """A scene and at least one stage of grasps among the inputs."""
+    from pipeline.artifacts import declaring, listed
+
+    if not declaring(upstream, "scene"):
+        raise ParamError("inputs", f"expected the scene stage among the inputs (for the objects the robot meets); "
+                                   f"got {listed(upstream)}")
+    if not declaring(upstream, "grasps"):
+        raise ParamError("inputs", f"expected at least one grasp stage among the inputs; got {listed(upstream)}")
 
 
 def run(ctx, p: Params) -> None:
     from pipeline.robots.yumi.urdf import write_urdf
     from pipeline.sim.world import load_scene, robot_base_pose
 
-    scene, methods = _inputs(ctx, p)
+    scene, methods, depths = _inputs(ctx, p)
     if p.top < 0 or p.repeats < 1:
         raise UserError(f"execute: top must be >= 0 and repeats >= 1 (got top = {p.top}, repeats = {p.repeats})")
-    objects, table_friction = load_scene(scene / "gt", ctx.out / "collision")
-    urdf = write_urdf(ctx.out / "robot" / "yumi.urdf")
+    objects, table_friction = load_scene(scene, ctx.out / "collision")
+    urdf = write_urdf(OUTPUTS.path(ctx.out, "robot"))
     jobs = []
     for method, grasps in methods:
         chosen = [g for g in grasps if g.get("collision_free", True) or not p.collision_free_only]
@@ -83,42 +99,46 @@ def run(ctx, p: Params) -> None:
         for n, ((method, g, r), (result, frames)) in enumerate(ctx.track(zip(jobs, results), "grasp trials",
                                                                        total=len(jobs))):
             records.append(_record(ctx, viewer, n, method, g, r, specs[n], result, frames))
-    (ctx.out / "trials.json").write_text(json.dumps({"trials": records}, indent=1))
+    OUTPUTS.path(ctx.out, "trials").write_text(json.dumps({"trials": records}, indent=1))
     summary = summarize(records, {m: len(g) for m, g in methods})
-    (ctx.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    for m, depth in depths.items():  # which depth each method's grasps were planned on, for the report
+        if depth is not None:
+            summary["methods"][m]["depth"] = depth
+    OUTPUTS.path(ctx.out, "summary").write_text(json.dumps(summary, indent=1))
     ctx.write_metrics({"trials": len(records),
                        "success_rate": {m: s["success_rate"] for m, s in summary["methods"].items()},
                        "outcomes": {m: s["outcomes"] for m, s in summary["methods"].items()}})
 
 
 def _inputs(ctx, p: Params):
-    """The scene's folder and [(method name, its grasps)] from the inputs."""
+    """The scene's ground-truth folder, [(method name, its grasps)] and {method name: the depth
+    image its grasps were planned on} from the inputs: the one that declares the scene's objects
+    and those that declare grasps."""
     if not ctx.input_names:
         raise UserError("execute: needs inputs: the scene stage and at least one grasp stage")
-    scene, methods = None, []
-    for ref in ctx.input_names:
-        for art in ctx.inputs(ref):
-            if (art.path / "gt" / "scene.json").is_file():
-                scene = art.path
-            elif (art.path / p.grasps).is_file():
-                try:
-                    grasps = json.loads((art.path / p.grasps).read_text())["grasps"]
-                except (ValueError, KeyError, TypeError) as e:
-                    raise UserError(f"execute: {art.path / p.grasps} is not a grasps.json "
-                                    f"({e.__class__.__name__}: {e})") from None
-                for k, g in enumerate(grasps):
-                    if not all(len(np.ravel(g.get(key, []))) == 3 for key in ("centre", "closing_axis", "approach")):
-                        raise UserError(f"execute: {art.path / p.grasps}: grasp {k} needs `centre`, `closing_axis` "
-                                        "and `approach`, three numbers each")
-                methods.append((art.name, grasps))
-            else:
-                raise UserError(f"execute: input {art.name} holds neither gt/scene.json (a scene) nor "
-                                f"{p.grasps} (grasps)")
+    scene, methods, depths = None, [], {}
+    for inp in ctx.upstream():
+        if inp.declares("scene"):
+            scene = inp.path("ground_truth")
+        elif inp.declares("grasps"):
+            shown = f"{inp.relative('grasps')} (from stage {inp.name})"
+            try:
+                grasps = inp.read("grasps")["grasps"]
+            except (KeyError, TypeError) as e:
+                raise UserError(f"execute: {shown} is not a grasps.json ({e.__class__.__name__}: {e})") from None
+            for k, g in enumerate(grasps):
+                if not all(len(np.ravel(g.get(key, []))) == 3 for key in ("centre", "closing_axis", "approach")):
+                    raise UserError(f"execute: {shown}: grasp {k} needs `centre`, `closing_axis` and `approach`, "
+                                    "three numbers each")
+            methods.append((inp.name, grasps))
+            depths[inp.name] = inp.read("metrics").get("depth") if inp.has("metrics") else None
+        else:
+            raise UserError(f"execute: input {inp.name} (kind {inp.kind}) declares neither a scene nor grasps")
     if scene is None:
-        raise UserError("execute: no input holds gt/scene.json; list the scene stage in `inputs`")
+        raise UserError("execute: no input declares the scene's objects; list the scene stage in `inputs`")
     if not methods:
-        raise UserError(f"execute: no input holds {p.grasps}; list a grasp stage in `inputs`")
-    return scene, methods
+        raise UserError("execute: no input declares grasps; list a grasp stage in `inputs`")
+    return scene, methods, depths
 
 
 def _trial_spec(ctx, objects, method: str, g: dict, repeat: int):

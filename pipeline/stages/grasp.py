@@ -2,9 +2,11 @@
 the image, scored by robust analytic metrics, collision-checked in Warp (the YuMi gripper swept
 along its approach against the depth's point cloud and the table).
 
-Reads a depth image (float32 metres, z-depth, NaN for holes) and its camera.json from the input
-stage: by default the scene stage's sensor view, with `depth = "sensor/gt_depth.npy"` (true first
-surface) or `"sensor/depth.npy"` (the structured-light sensor). Writes grasps.json (ranked:
+Reads a depth image (float32 metres, z-depth, NaN for holes) and its camera from the input
+stage, named as the input's kind declares it: `depth = "threshold"` (or vanilla, median) of a
+depth stage, `"truth"` (the true first surface) or `"sensor"` (the structured-light sensor) of
+a scene stage or of a depth stage rendered from the scene's sensor; from a kind that declares
+no depth images, a file in its folder with its `camera`. Writes grasps.json (ranked:
 collision-free first, then quality), metrics.json and grasps.png (the depth with the best grasps
 drawn as jaws: green to red by quality, the best one thick).
 """
@@ -18,6 +20,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 
+from pipeline.artifacts import Artifact, Outputs, read_json
 from pipeline.errors import UserError
 from pipeline.grasp.cem import CemConfig
 from pipeline.grasp.planner import CollisionConfig, QualityConfig
@@ -27,10 +30,13 @@ from pipeline.params import NonNegativeInt, ParamError, Range
 
 @dataclass
 class Params:
-    depth: str = "sensor/gt_depth.npy"
-    """The depth image in the input stage's folder: (h, w) float32 z-depth in metres, NaN holes."""
-    camera: str = "sensor/camera.json"
-    """Its camera (transforms.json-style intrinsics and camera-to-world) in the input's folder."""
+    depth: str = "truth"
+    """The depth image: the name of one the input's kind declares (threshold, vanilla, median,
+    sensor, truth), or a file in the input's folder ((h, w) float32 z-depth in metres, NaN holes)
+    when its kind declares none."""
+    camera: str = ""
+    """Its camera (transforms.json-style intrinsics and camera-to-world): unset, the one the input
+    declares with the depth image; else a file in the input's folder."""
     mask: str = ""
     """Optional segmentation image in the input's folder, or an absolute path (nonzero = an
     object); grasps then start on its edges only."""
@@ -57,9 +63,29 @@ class Params:
     """Also draw the colliding candidates in Rerun."""
 
     def check_params(self) -> None:
-        for key in ("depth", "camera"):
-            if not getattr(self, key):
-                raise ParamError(key, "expected a file in the input stage's folder, got an empty string")
+        if not self.depth:
+            raise ParamError("depth", "expected a depth image the input declares, or a file in its folder, "
+                                      "got an empty string")
+
+
+OUTPUTS = Outputs(
+    grasps=Artifact("grasps.json", "the grasps ranked (collision-free first, then quality), with the depth's camera",
+                    read=read_json),
+    picture=Artifact("grasps.png", "the depth with the best grasps drawn as jaws"),
+    metrics=Artifact("metrics.json", "candidates, collision-free ones and the best grasp's metrics", read=read_json),
+)
+
+
+def check_inputs(p: Params, upstream) -> None:
+    """`depth` names a depth image the input's kind declares (any file, for a kind that declares none)."""
+    from pipeline.artifacts import outputs_of
+
+    if not upstream:
+        return
+    declared = [n for n, a in outputs_of(upstream[0].module.__name__).items() if a.camera]
+    if declared and p.depth not in declared:
+        raise ParamError("depth", f"expected one of the depth images {upstream[0].name} ({upstream[0].kind}) "
+                                  f"declares: {', '.join(declared)}; got {p.depth!r}")
 
 
 def run(ctx, p: Params) -> None:
@@ -70,15 +96,11 @@ def run(ctx, p: Params) -> None:
 
     if not ctx.input_names:
         raise UserError("grasp: needs an input stage holding a depth image (the scene or depth stage)")
-    folder = ctx.input(ctx.input_names[0])
-    stage = ctx.inputs(ctx.input_names[0])[0].name
-    depth_file, camera_file = folder / p.depth, folder / p.camera
-    # Messages name the files as the parameters do, in the input stage, not its store folder.
-    shown = {"depth": f"{p.depth} (from stage {stage})", "camera": f"{p.camera} (from stage {stage})"}
-    for f, what in ((depth_file, "depth"), (camera_file, "camera")):
-        if not f.is_file():
-            raise UserError(f"grasp: {what} file {getattr(p, what)} not found in stage {stage}'s folder "
-                            f"(parameter `{what}` = {getattr(p, what)!r})")
+    source = ctx.upstream()[0]
+    stage, folder = source.name, source.folder
+    depth_file, depth_rel, camera_file, camera_rel = _depth_and_camera(source, p)
+    # Messages name the files as the input stage holds them, not by its store folder.
+    shown = {"depth": f"{depth_rel} (from stage {stage})", "camera": f"{camera_rel} (from stage {stage})"}
     try:
         depth = np.load(depth_file)
     except (ValueError, OSError, EOFError) as e:
@@ -116,16 +138,16 @@ def run(ctx, p: Params) -> None:
                           cem=p.cem if p.policy == "cem" else None, obstacles=seen if speckles else None)
     seconds = time.perf_counter() - t
     grasps = planned.to_json()
-    (ctx.out / "grasps.json").write_text(json.dumps({"camera": camera.to_json(), "depth": p.depth,
-                                                     "grasps": grasps}, indent=1))
-    cv2.imwrite(str(ctx.out / "grasps.png"), _picture(depth, planned, camera, p)[..., ::-1])
+    OUTPUTS.path(ctx.out, "grasps").write_text(json.dumps({"camera": camera.to_json(), "depth": depth_rel,
+                                                           "grasps": grasps}, indent=1))
+    cv2.imwrite(str(OUTPUTS.path(ctx.out, "picture")), _picture(depth, planned, camera, p)[..., ::-1])
     free = [g for g in grasps if g["collision_free"]]
     best = grasps[0] if grasps else None
     # The planning time goes to the manifest, not the artifact: the same grasps give the same
     # bytes, so a rerun upstream that changes nothing does not rerun the trials.
     ctx.timings["planning"] = seconds
     ctx.write_metrics({
-        "policy": p.policy, "candidates": len(grasps), "collision_free": len(free),
+        "depth": p.depth, "policy": p.policy, "candidates": len(grasps), "collision_free": len(free),
         "with_contacts": int(planned.found.sum()), "speckle_pixels_removed": speckles,
         "best_quality": best["quality"] if best else None,
         "best_collision_free": best["collision_free"] if best else None,
@@ -136,6 +158,33 @@ def run(ctx, p: Params) -> None:
         ctx.log.camera("world/camera", camera, depth=depth, static=True)
         ctx.log.points("world/points", planned.points, radii=0.001)  # the cloud the grasps were checked against
         _log_grasps(ctx, planned, p)
+
+
+def _depth_and_camera(source, p: Params) -> tuple:
+    """(depth file, its name in the input, camera file, its name) of the grasp input `source`:
+    the depth image its kind declares by the name `depth`, with the camera declared with it;
+    else the files of those names in its folder."""
+    declared = [n for n, a in source.outputs.items() if a.camera]
+    if p.depth in declared:
+        camera = p.camera or source.outputs[p.depth].camera
+        depth_rel = source.relative(p.depth)
+        camera_rel = source.relative(camera) if camera in source.outputs else camera
+    elif declared:
+        raise UserError(f"grasp: depth = {p.depth!r}: input {source.name} (kind {source.kind}) declares the depth "
+                        f"images {', '.join(declared)}")
+    else:
+        if not p.camera:
+            raise UserError(f"grasp: input {source.name} (kind {source.kind}) declares no depth images, so `depth` is "
+                            f"a file in its folder and `camera` must name its camera file too")
+        depth_rel, camera_rel = p.depth, p.camera
+    files = []
+    for rel, what in ((depth_rel, "depth"), (camera_rel, "camera")):
+        f = source.folder / rel
+        if not f.is_file():
+            raise UserError(f"grasp: {what} file {rel} not found in stage {source.name}'s folder "
+                            f"(parameter `{what}` = {getattr(p, what) or rel!r})")
+        files.append(f)
+    return files[0], depth_rel, files[1], camera_rel
 
 
 def _checked_depth(depth: np.ndarray, shown: str, camera, camera_shown: str) -> np.ndarray:

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.artifacts import Artifact, Input, Outputs, read_json
+from pipeline.cache import MANIFEST
 from pipeline.errors import UserError
 from pipeline.params import ParamError
 
@@ -47,13 +49,30 @@ class Params:
                     raise ParamError(key, f"expected 0 <= lifted <= trials and trials > 0, got {text!r}")
 
 
+OUTPUTS = Outputs(
+    report=Artifact("report.md", "the report, with its pictures beside it"),
+    metrics=Artifact("metrics.json", "the headline numbers", read=read_json),
+)
+
+
 @dataclass
 class Entry:
     name: str
     kind: str
-    path: Path
+    input: Input
+    """The stage's artifacts, read through its kind's declared outputs."""
     metrics: dict[str, Any]
     manifest: dict[str, Any]
+
+    def has(self, artifact: str, **fields) -> bool:
+        return self.input.has(artifact, **fields)
+
+    def path(self, artifact: str, **fields) -> Path:
+        return self.input.path(artifact, **fields)
+
+    def read(self, artifact: str, default: Any) -> Any:
+        """The artifact read by its kind's reader, or `default` where the kind has none."""
+        return self.input.read(artifact) if self.input.has(artifact) else default
 
 
 def run(ctx, p: Params) -> None:
@@ -77,17 +96,18 @@ def run(ctx, p: Params) -> None:
             lines += section(ctx, e, summary)
     lines += _timings(entries)
     text = "\n".join(lines).rstrip() + "\n"
-    (ctx.out / "report.md").write_text(text)
+    OUTPUTS.path(ctx.out, "report").write_text(text)
     ctx.log.document("report", text)
     ctx.write_metrics(summary)
 
 
 def _entries(ctx) -> list[Entry]:
     out = []
-    for ref in ctx.input_names:
-        for a in ctx.inputs(ref):
-            manifest = _read_json(a.path / ".pipeline.json")
-            out.append(Entry(a.name, manifest.get("kind", "?"), a.path, _read_json(a.path / "metrics.json"), manifest))
+    for inp in ctx.upstream():
+        manifest = _read_json(inp.folder / MANIFEST)
+        e = Entry(inp.name, inp.kind, inp, {}, manifest)
+        e.metrics = e.read("metrics", {})
+        out.append(e)
     return out
 
 
@@ -98,11 +118,12 @@ def _read_json(path: Path) -> dict:
         return {}
 
 
-def _copy(ctx, src: Path, name: str) -> str | None:
-    """Copy a picture into the report (and show it in Rerun); its name there, or None if the
-    stage wrote none."""
-    if not src.is_file():
+def _copy(ctx, e: Entry, artifact: str, name: str) -> str | None:
+    """Copy a picture an input declares into the report (and show it in Rerun); its name there,
+    or None if the stage wrote none."""
+    if not e.has(artifact):
         return None
+    src = e.path(artifact)
     if src != ctx.out / name:
         shutil.copyfile(src, ctx.out / name)
     _show(ctx, name)
@@ -153,17 +174,18 @@ def _number(v: float | None, spec: str) -> str:
 def _execute(ctx, e: Entry, summary: dict) -> list[str]:
     from pipeline.report.plots import success_bars
 
-    doc = _read_json(e.path / "summary.json")
+    doc = e.read("summary", {})
     methods = doc.get("methods", {})
     if not methods:
         return []
+    column = _columns(methods)
     lines = [f"## Grasp success: the YuMi in simulation (`{e.name}`)", ""]
     rows, names, lifted, trials = [], [], [], []
     for method, m in methods.items():
         o = m.get("outcomes", {})
         rows.append([method, _fraction(m) if m.get("trials") else "no grasp", _pct(m.get("success_rate")),
                      m.get("grasps_planned"), ", ".join(f"{k} {v}" for k, v in o.items() if v) or "no trial"])
-        names.append(_column(method))
+        names.append(column[method])
         lifted.append(int(m.get("lifted", 0)))
         trials.append(int(m.get("trials", 0)))
     lines += _table(["method", "lifted", "success", "grasps planned", "outcomes"], rows)
@@ -191,8 +213,10 @@ def _success_grid(ctx, entries: list[Entry], summary: dict, paper: dict[str, dic
     for e in entries:
         row = _instance(e)
         rows.append(row)
-        for method, m in _read_json(e.path / "summary.json").get("methods", {}).items():
-            col = _column(method)
+        methods = e.read("summary", {}).get("methods", {})
+        column = _columns(methods)
+        for method, m in methods.items():
+            col = column[method]
             if col not in columns:
                 columns.append(col)
             grid[row, col] = m
@@ -360,9 +384,12 @@ def _instance(e: Entry) -> str:
     return ", ".join(f"{k}={v}" for k, v in e.manifest.get("labels", {}).items()) or e.name
 
 
-def _column(method: str) -> str:
-    """A method's column: its grasp stage's table name without 'grasp_' ('threshold')."""
-    return method.split("@")[0].removeprefix("grasp_")
+def _columns(methods: dict[str, dict]) -> dict[str, str]:
+    """Each method's column: the depth image its grasps were planned on ('threshold'), as the
+    trials record it, or its grasp stage's table name where two share a depth or none is known."""
+    depth = {name: m.get("depth") or name.split("@")[0] for name, m in methods.items()}
+    shared = [d for d in depth.values() if list(depth.values()).count(d) > 1]
+    return {name: name.split("@")[0] if d in shared else d for name, d in depth.items()}
 
 
 def _fraction(m: dict | None) -> str:
@@ -402,16 +429,16 @@ def _depth(ctx, e: Entry, summary: dict) -> list[str]:
     from pipeline.scenes.contact_sheet import contact_sheet
 
     lines = [f"## Depth of the glass (`{e.name}`)", ""]
-    order = [m for m in ("sensor", "vanilla", "threshold", "median", "truth") if (e.path / f"{m}_color.png").is_file()]
+    order = [m for m in ("sensor", "vanilla", "threshold", "median", "truth") if e.has("color", method=m)]
     labels = {"sensor": "sensor (PhoXi-like)", "vanilla": "NeRF expected depth", "median": "NeRF median depth",
               "threshold": f"Dex-NeRF threshold, m = {e.metrics.get('threshold_per_metre', '?')}/m",
               "truth": "ground truth"}
-    images = [cv2.imread(str(e.path / f"{m}_color.png"))[..., ::-1] for m in order]
+    images = [cv2.imread(str(e.path("color", method=m)))[..., ::-1] for m in order]
     if images:
         sheet = contact_sheet(images, [labels[m] for m in order], columns=len(images))
         cv2.imwrite(str(ctx.out / f"depth{_suffix(e)}.png"), sheet[..., ::-1])
         ctx.log.image("pictures/depth", sheet)
-        errors = _copy(ctx, e.path / "comparison.png", f"depth_errors{_suffix(e)}.png")
+        errors = _copy(ctx, e, "comparison", f"depth_errors{_suffix(e)}.png")
         lines += [f"![depth methods side by side](depth{_suffix(e)}.png)", "",
                   "Near is red, far is blue, black is no depth."
                   + (f" Errors against the truth, per pixel: [{errors}]({errors})." if errors else ""), ""]
@@ -526,7 +553,7 @@ def _grasps(ctx, e: Entry, summary: dict) -> list[str]:
               f"{_number(m.get('best_quality'), '.2f')} (robust Ferrari-Canny "
               f"{_number(m.get('best_robust_ferrari_canny'), '.4f')}, gravity resistance "
               f"{_number(m.get('best_gravity_resistance'), '.2f')}).", ""]
-    name = _copy(ctx, e.path / "grasps.png", f"grasps_{e.name.split('@')[0]}{_suffix(e)}.png")
+    name = _copy(ctx, e, "picture", f"grasps_{e.name.split('@')[0]}{_suffix(e)}.png")
     if name:
         lines += [f"![grasps on {e.name}]({name})", ""]
     return lines
@@ -549,7 +576,7 @@ def _scene(ctx, e: Entry, summary: dict) -> list[str]:
              f"{', '.join(m.get('objects', []))}; {m.get('views', '?')} views ({m.get('train_views', '?')} training, "
              f"{m.get('test_views', '?')} held out) at {m.get('width', '?')} x {m.get('height', '?')}, "
              f"{m.get('spp', '?')} samples per pixel.", ""]
-    name = _copy(ctx, e.path / "contact_sheet.png", f"scene{_suffix(e)}.png")
+    name = _copy(ctx, e, "contact_sheet", f"scene{_suffix(e)}.png")
     if name:
         lines += ["![the scene's views and its sensor](scene.png)", ""]
     return lines

@@ -18,6 +18,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 
+from pipeline.artifacts import Artifact, Outputs, read_json, read_npy
 from pipeline.errors import UserError
 from pipeline.params import (Fraction, InputPath, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat,
                              Range)
@@ -239,6 +240,38 @@ def _check_pose(pose: dict, key: str) -> None:
         raise ParamError(f"{key}.target", "expected a point other than the eye")
     if "up" in pose and not np.any(pose["up"]):
         raise ParamError(f"{key}.up", "expected a direction, got the zero vector")
+
+
+def _sensor(p) -> bool:
+    return p.sensor.enabled
+
+
+OUTPUTS = Outputs(
+    views=Artifact("transforms.json", "the training views' cameras and images (a NeRF dataset)"),
+    train_views=Artifact("transforms_train.json", "the training views' cameras and images"),
+    test_views=Artifact("transforms_test.json", "the held-out views' cameras and images"),
+    images=Artifact("images", "every view's image, NNNN.png"),
+    ground_truth=Artifact("gt", "the scene's ground truth: scene.json, meshes/, collision/, depth/, board.json"),
+    scene=Artifact("gt/scene.json", "the objects (meshes, poses, masses, materials), the table and the lights",
+                   read=read_json),
+    true_cameras=Artifact("gt/transforms.json", "every view's true camera"),
+    board=Artifact("gt/board.json", "the ArUco board's markers and their world corners"),
+    # One per view, named by its image's stem (0007): not checked one by one after the run.
+    view_depth=Artifact("gt/depth/{view}.npy", "a view's true first-surface depth", read=read_npy, optional=True),
+    view_depth_opaque=Artifact("gt/depth_opaque/{view}.npy", "a view's true depth of the first opaque surface",
+                               read=read_npy, optional=True),
+    sensor=Artifact("sensor/depth.npy", "the structured-light sensor's depth (float32 metres, NaN holes)",
+                    read=read_npy, when=_sensor, camera="sensor_camera"),
+    truth=Artifact("sensor/gt_depth.npy", "the true first surface's depth in the sensor's view", read=read_npy,
+                   when=_sensor, camera="sensor_camera"),
+    truth_opaque=Artifact("sensor/gt_depth_opaque.npy", "the true depth of the first opaque surface in the "
+                          "sensor's view", read=read_npy, when=_sensor, camera="sensor_camera"),
+    sensor_camera=Artifact("sensor/camera.json", "the sensor's camera", read=read_json, when=_sensor),
+    sensor_image=Artifact("sensor/image.png", "the sensor camera's colour image", when=_sensor),
+    sensor_mask=Artifact("sensor/mask.png", "the objects' ids in the sensor's view (0: table)", when=_sensor),
+    contact_sheet=Artifact("contact_sheet.png", "some views, the sensor's image and depths side by side"),
+    metrics=Artifact("metrics.json", "views, sizes and the sensor's holes on the objects", read=read_json),
+)
 
 
 def run(ctx, p: Params) -> None:

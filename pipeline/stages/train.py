@@ -1,6 +1,8 @@
 """An Instant-NGP-style NeRF trained with handwritten Taichi kernels (no autograd framework).
 
-Reads a dataset (transforms_train.json, transforms_test.json, images) from its input stage;
+Reads the training and held-out views (transforms files and images) of the first input that
+declares them (a scene or calibrate stage), scored against the true cameras and depths of a
+scene input where one is listed;
 writes model.npz (every parameter, the occupancy grid, the scene box, the configuration),
 metrics.json (loss curve, train and test PSNR, samples; no wall-clock values: the seconds go to
 the manifest's timings), checkpoints/model_NNNNN.npz at the iterations asked for,
@@ -19,8 +21,9 @@ from typing import Annotated
 
 import numpy as np
 
+from pipeline.artifacts import Artifact, Outputs, read_json
 from pipeline.errors import UserError
-from pipeline.formats.transforms import UNPLACED_FILE, usable_box
+from pipeline.formats.transforms import usable_box
 from pipeline.params import Fraction, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, Range
 
 Steps = Annotated[int, Range(1, 10_000_000)]
@@ -54,9 +57,10 @@ class Params:
     occupancy_cell: PositiveFloat = 0.006
     """Edge of an occupancy-grid cell in metres (each axis of the scene box gets as many cells
     as fit, at most 512)."""
-    occupancy_threshold: Annotated[float, Range(0, 15, hi_open=True)] = 5.0
-    """Density per metre above which a cell is marched through; must stay below the depth
-    threshold m (15 per metre), or glass is skipped as empty."""
+    occupancy_threshold: NonNegativeFloat = 5.0
+    """Density per metre above which a cell is marched through; must stay below the threshold m
+    of every depth stage this one feeds (checked when the stages file loads), or glass is
+    skipped as empty."""
     occupancy_warmup: Annotated[int, Range(0, 10_000_000)] = 64
     """Steps before empty space is skipped."""
     occupancy_rewarm: Fraction = 0.2
@@ -219,6 +223,25 @@ PLACE_MARGIN_DB = 3.0
 within 0.1 degrees scores as a held-out view does, one that did not come in 5 dB or more under."""
 
 
+OUTPUTS = Outputs(
+    model=Artifact("model.npz", "the NeRF: every parameter, the occupancy grid, the scene box, the configuration"),
+    checkpoint=Artifact("checkpoints/model_{iteration:05d}.npz", "the NeRF at a training iteration `checkpoints` "
+                        "lists (none past an early stop)", optional=True),
+    views=Artifact("transforms.json", "the training views with their refined poses", when=lambda p: p.refine_poses),
+    test_renders=Artifact("test", "the held-out views rendered, NNN.png", optional=True),
+    metrics=Artifact("metrics.json", "loss curve, PSNR, samples, the poses' errors", read=read_json),
+)
+
+
+def check_inputs(p: Params, upstream) -> None:
+    """An input that declares training views."""
+    from pipeline.artifacts import declaring, listed
+
+    if not declaring(upstream, "train_views"):
+        raise ParamError("inputs", f"expected a stage that declares training views (a scene or calibrate stage) "
+                                   f"among the inputs; got {listed(upstream)}")
+
+
 def resources(p: Params, device: str) -> dict[str, float]:
     """What a task of this stage asks a Ray cluster for (`--executor ray`): a GPU when the
     pipeline's device is cuda (training on it), else one CPU."""
@@ -231,19 +254,13 @@ def run(ctx, p: Params) -> None:
     from pipeline.nerf.taichi_device import init_taichi
     from pipeline.nerf.trainer import TrainConfig, Trainer
 
-    if not ctx.input_names:
-        raise UserError("train: needs an input stage with transforms_train.json (a scene or calibrate stage)")
-    data = ctx.input(ctx.input_names[0])
-    stage = ctx.inputs(ctx.input_names[0])[0].name
+    data = _Dataset.of(ctx)
+    stage = data.name
     # Messages name the input stage's file, not its folder in the store (objects/<id>/).
-    shown = f"transforms_train.json (from stage {stage})"
-    if not (data / "transforms_train.json").is_file():
-        raise UserError(f"train: stage {stage} wrote no transforms_train.json (a scene or calibrate stage does)")
+    shown = data.shown("train_views")
     if not (p.distortion >= 0 and math.isfinite(p.distortion)):
         raise UserError(f"train: distortion = {p.distortion}; expected a weight of 0 or more")
-    if p.occupancy_threshold >= 15.0:
-        raise UserError("train: occupancy_threshold must stay below the depth threshold m = 15 per metre")
-    train, doc, _ = _load_views(data / "transforms_train.json", shown, need_box=True)
+    train, doc, _ = _load_views(data.path("train_views"), shown, need_box=True)
     box = usable_box(doc)
     # World units: metres unless the dataset says otherwise; the depth stage states its density
     # threshold per metre and converts with this.
@@ -252,9 +269,8 @@ def run(ctx, p: Params) -> None:
         raise UserError(f"train: {shown}: metres_per_unit = {metres_per_unit!r}; expected a positive number")
     # No test split (a scene's cameras.test_every = 0, a dataset of training views only): train,
     # and report no held-out scores.
-    test, _, test_cams = (_load_views(data / "transforms_test.json", f"transforms_test.json (from stage {stage})",
-                                      box=box, allow_empty=True)
-                          if (data / "transforms_test.json").exists() else (None, None, []))
+    test, _, test_cams = (_load_views(data.path("test_views"), data.shown("test_views"), box=box, allow_empty=True)
+                          if data.has("test_views") else (None, None, []))
     seed = ctx.seed if p.seed is None else p.seed
     arch = init_taichi(ctx.device, seed, "train")
 
@@ -309,7 +325,7 @@ def run(ctx, p: Params) -> None:
             if it % 100 == 0:
                 _check_finite(trainer, it)
             if it in p.checkpoints:
-                np.savez(ctx.out / "checkpoints" / f"model_{it:05d}.npz",
+                np.savez(OUTPUTS.path(ctx.out, "checkpoint", iteration=it),
                          **_model(trainer, fcfg, tcfg, it, metres_per_unit))
             if p.preview_every and it % p.preview_every == 0 and test is not None and ctx.log.enabled:
                 _preview(ctx, trainer, test, test_cams, it)
@@ -330,7 +346,7 @@ def run(ctx, p: Params) -> None:
                         break
     train_seconds = time.perf_counter() - t0
     steps_run = stopped or p.iterations
-    np.savez(ctx.out / "model.npz", **_model(trainer, fcfg, tcfg, steps_run, metres_per_unit))
+    np.savez(OUTPUTS.path(ctx.out, "model"), **_model(trainer, fcfg, tcfg, steps_run, metres_per_unit))
     # The model's cost goes to the manifest (`pipeline show`, the report's training time), not
     # to metrics.json: CPU training is deterministic, and a retrained model of the same bytes
     # must leave what reads it fresh (early cutoff), which a wall-clock field would defeat.
@@ -361,7 +377,7 @@ def run(ctx, p: Params) -> None:
         metrics.update(_evaluate(ctx, trainer, test, test_cams, data))
     if p.refine_poses:
         placed = []
-        if p.place_unplaced and (data / UNPLACED_FILE).is_file():
+        if p.place_unplaced and data.has("unplaced"):
             reference = metrics.get("psnr_test_per_view") or _training_view_psnrs(trainer, train)
             placed, metrics["pose_refinement"]["unplaced"] = _place_unplaced(
                 ctx, trainer, data, stage, box, reference, metres_per_unit)
@@ -370,8 +386,8 @@ def run(ctx, p: Params) -> None:
             metrics["pose_refinement"].update(_errors_with_placed(
                 data, trainer, train, placed, len(train.c2w) + metrics["pose_refinement"]["unplaced"]["given"],
                 metres_per_unit))
-    elif (data / UNPLACED_FILE).is_file():
-        ctx.warn(f"stage {stage} left out views with first guesses of their poses ({UNPLACED_FILE}); they are "
+    elif data.has("unplaced"):
+        ctx.warn(f"stage {stage} left out views with first guesses of their poses ({data.relative('unplaced')}); they are "
                  "placed by the field only with refine_poses = true")
     metrics["health"] = _health(trainer, metrics, metres_per_unit)
     for warning in metrics["health"]["warnings"]:
@@ -379,7 +395,7 @@ def run(ctx, p: Params) -> None:
     ctx.write_metrics(metrics)
 
 
-def _refined_poses(trainer, train, data: Path, metres_per_unit: float) -> dict:
+def _refined_poses(trainer, train, data: _Dataset, metres_per_unit: float) -> dict:
     """How far refinement moved the training views; with the scene's ground truth beside the
     images, their errors before and after."""
     refined = trainer.refined_c2w()
@@ -387,7 +403,7 @@ def _refined_poses(trainer, train, data: Path, metres_per_unit: float) -> dict:
     out = {"moved": _pose_differences(refined, given, metres_per_unit)}
     if trainer.cfg.refine_focal:
         out["focal_scale"] = trainer.poses.focal_scale()
-    out.update(_errors_against_truth(data, "transforms_train.json", given, refined, metres_per_unit))
+    out.update(_errors_against_truth(data, "train_views", given, refined, metres_per_unit))
     return out
 
 
@@ -423,7 +439,7 @@ def _training_view_psnrs(trainer, train, count: int = 4) -> list[float]:
     return out
 
 
-def _place_unplaced(ctx, trainer, data: Path, stage: str, box: np.ndarray, reference: list[float],
+def _place_unplaced(ctx, trainer, data: _Dataset, stage: str, box: np.ndarray, reference: list[float],
                     metres_per_unit: float) -> tuple[list, dict]:
     """The views of the input's transforms_unplaced.json placed by the frozen field: every first
     guess of a view fitted to its image (Trainer.align_views, PLACE_STEPS at PLACE_LR), the best
@@ -436,15 +452,15 @@ def _place_unplaced(ctx, trainer, data: Path, stage: str, box: np.ndarray, refer
     from pipeline.nerf.evaluation import psnr
     from pipeline.nerf.trainer import Views
 
-    shown = f"{UNPLACED_FILE} (from stage {stage})"
+    shown = data.shown("unplaced")
     try:
-        cams, files, doc = read_transforms(data / UNPLACED_FILE)
+        cams, files, doc = read_transforms(data.path("unplaced"))
     except (OSError, ValueError) as e:
         raise UserError(f"train: {shown}: cannot read it ({e})") from None
-    truth = _true_cameras(data, UNPLACED_FILE)
+    truth = data.true_cameras("unplaced")
     images, c2w, intrinsics, owner = [], [], [], []
     for k, (cam, f, frame) in enumerate(zip(cams, files, doc["frames"])):
-        image = _read_image(f, cam, UNPLACED_FILE)[0] if f.is_file() else None
+        image = _read_image(f, cam, data.relative("unplaced"))[0] if f.is_file() else None
         if image is None:
             continue
         if image.shape[2] == 4:
@@ -497,12 +513,12 @@ def _place_unplaced(ctx, trainer, data: Path, stage: str, box: np.ndarray, refer
                     "views": records}
 
 
-def _errors_with_placed(data: Path, trainer, train, placed: list, given: int, metres_per_unit: float) -> dict:
+def _errors_with_placed(data: _Dataset, trainer, train, placed: list, given: int, metres_per_unit: float) -> dict:
     """How many training views now have poses (refined, or placed by the field) of the `given`
     ones (those calibrate placed and those it handed on with guesses), and their errors together
     against the scene's truth where known (error_after_with_placed)."""
     poses = list(trainer.refined_c2w()) + [c.c2w for c, _, _ in placed]
-    truths = _true_cameras(data, "transforms_train.json")[:len(train.c2w)] + [t for _, _, t in placed]
+    truths = data.true_cameras("train_views")[:len(train.c2w)] + [t for _, _, t in placed]
     idx = [k for k, t in enumerate(truths) if t is not None]
     out = {"views_placed": len(poses), "views_to_place": given}
     if idx:
@@ -649,11 +665,11 @@ def _pose_differences(a, b, metres_per_unit: float) -> dict:
             "translation_mm_median": float(np.median(mm)), "translation_mm_max": float(np.max(mm))}
 
 
-def _errors_against_truth(data: Path, transforms: str, before, after, metres_per_unit: float) -> dict:
-    """error_before and error_after: the poses `before` and `after` of the first views of
-    data/`transforms` against their true cameras, where the views are a synthetic scene's (none
+def _errors_against_truth(data: _Dataset, views: str, before, after, metres_per_unit: float) -> dict:
+    """error_before and error_after: the poses `before` and `after` of the first views of the
+    dataset's artifact `views` against their true cameras, where a scene input knows them (none
     otherwise)."""
-    truth = _true_cameras(data, transforms)[:len(before)]
+    truth = data.true_cameras(views)[:len(before)]
     idx = [k for k, t in enumerate(truth) if t is not None]
     if not idx:
         return {}
@@ -678,26 +694,81 @@ def _similar_to(c2w: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, float]:
     return moved_by_similarity(c2w, scale, rot, shift), float(scale)
 
 
-def _true_cameras(data: Path, transforms: str) -> list:
-    """The true camera of each view of data/`transforms` where the views are a synthetic scene's
-    (its gt/transforms.json: in `data` itself, or in the scene a calibrate stage linked the
-    images from, as its report.json says), else None for that view."""
-    from pipeline.formats.transforms import cameras_by_image, read_transforms
+class _Dataset:
+    """The train stage's input views, read through what its inputs declare: the first input
+    that declares training views (a scene or calibrate stage, or a user's kind) gives them; the
+    first that declares true cameras (that input itself when it is a scene, or a scene listed
+    after it) gives the truth they are scored against."""
 
-    _, paths, _ = read_transforms(data / transforms)
-    report = data / "report.json"
-    written = ({w["image"]: w["source"] for w in json.loads(report.read_text()).get("written", [])}
-               if report.exists() else {})
-    truths: dict[Path, dict] = {}
-    out = []
-    for f in paths:
-        rel = f.relative_to(data).as_posix() if f.is_relative_to(data) else None
-        src = Path(written[rel]).resolve() if rel in written else f.resolve()
-        truth_file = src.parent.parent / "gt" / "transforms.json"
-        if truth_file not in truths:
-            truths[truth_file] = cameras_by_image(truth_file) if truth_file.is_file() else {}
-        out.append(truths[truth_file].get(src))
-    return out
+    def __init__(self, views, truth):
+        self.views = views
+        self.truth = truth
+        self.name = views.name
+
+    @staticmethod
+    def of(ctx) -> "_Dataset":
+        if not ctx.input_names:
+            raise UserError("train: needs an input stage that declares training views (a scene or calibrate stage)")
+        views = ctx.providers("train_views")
+        if not views:
+            given = ", ".join(f"{i.name} ({i.kind})" for i in ctx.upstream())
+            raise UserError(f"train: no input declares training views (transforms_train.json); list a scene or "
+                            f"calibrate stage (inputs: {given})")
+        truth = ctx.providers("true_cameras")
+        return _Dataset(views[0], truth[0] if truth else None)
+
+    def has(self, artifact: str) -> bool:
+        return self.views.has(artifact)
+
+    def path(self, artifact: str) -> Path:
+        return self.views.path(artifact)
+
+    def relative(self, artifact: str) -> str:
+        return self.views.relative(artifact)
+
+    def shown(self, artifact: str) -> str:
+        """The artifact as messages name it: its file and its stage."""
+        return f"{self.views.relative(artifact)} (from stage {self.name})"
+
+    def _sources(self, files: list[Path]) -> list[Path]:
+        """Where each image file came from: a calibrate stage's report lists the scene images it
+        linked its own from."""
+        written = {}
+        if self.views.declares("report") and self.views.has("report"):
+            report = self.views.read("report")
+            written = {w["image"]: w["source"] for w in report.get("written", [])} if isinstance(report, dict) else {}
+        folder = self.views.folder
+        out = []
+        for f in files:
+            rel = f.relative_to(folder).as_posix() if f.is_relative_to(folder) else None
+            out.append(Path(os.path.realpath(written[rel] if rel in written else f)))
+        return out
+
+    def true_cameras(self, artifact: str) -> list:
+        """The true camera of each view of the artifact `artifact` (a transforms file), or None
+        for a view the truth does not know (every view, without a scene input)."""
+        from pipeline.formats.transforms import cameras_by_image, read_transforms
+
+        _, files, _ = read_transforms(self.path(artifact))
+        if self.truth is None:
+            return [None] * len(files)
+        truth = {Path(os.path.realpath(k)): v for k, v in cameras_by_image(self.truth.path("true_cameras")).items()}
+        return [truth.get(src) for src in self._sources(files)]
+
+    def test_depths(self) -> dict:
+        """Held-out view k -> (first-surface depth, opaque depth) where the scene input holds its
+        true depth (by the stem of the image it came from)."""
+        if self.truth is None or not self.has("test_views"):
+            return {}
+        from pipeline.formats.transforms import read_transforms
+
+        _, files, _ = read_transforms(self.path("test_views"))
+        found = {}
+        for k, src in enumerate(self._sources(files)):
+            view = src.stem
+            if self.truth.has("view_depth", view=view) and self.truth.has("view_depth_opaque", view=view):
+                found[k] = (self.truth.read("view_depth", view=view), self.truth.read("view_depth_opaque", view=view))
+        return found
 
 
 def _subset(views, n: int):
@@ -707,30 +778,29 @@ def _subset(views, n: int):
                  None if views.alpha is None else views.alpha[:n])
 
 
-def _test_alignment(given_cams, aligned_cams, data: Path, metres_per_unit: float) -> dict:
+def _test_alignment(given_cams, aligned_cams, data: _Dataset, metres_per_unit: float) -> dict:
     """How far test-time alignment moved the held-out views, and their errors against the scene's
     truth before and after where it is known."""
     given = [c.c2w for c in given_cams]
     aligned = [c.c2w for c in aligned_cams]
     out = {"moved": _pose_differences(aligned, given, metres_per_unit)}
-    out.update(_errors_against_truth(data, "transforms_test.json", given, aligned, metres_per_unit))
+    out.update(_errors_against_truth(data, "test_views", given, aligned, metres_per_unit))
     return out
 
 
-def _evaluate(ctx, trainer, test, cams, data: Path, write: bool = True) -> dict:
+def _evaluate(ctx, trainer, test, cams, data: _Dataset, write: bool = True) -> dict:
     """PSNR and SSIM on held-out views (the cameras `cams`, the first of `test`'s views), and
-    expected-depth error on opaque surfaces when the views are a synthetic scene's (gt/ beside
-    the images, found through the images' hard links); the renders go to test/ unless not
-    `write`."""
+    expected-depth error on opaque surfaces where a scene input holds the views' true depths;
+    the renders go to test/ unless not `write`."""
     import cv2
 
     from pipeline.nerf.evaluation import expected_z_depth, opaque_depth_errors, psnr, ssim
 
-    out = ctx.out / "test"
+    out = OUTPUTS.path(ctx.out, "test_renders")
     if write:
         out.mkdir()
     psnrs, ssims, depth_errors = [], [], []
-    gt = _ground_truth_index(data) if write else {}
+    gt = data.test_depths() if write else {}
     for k in range(len(cams)):
         cam = cams[k]
         intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy])
@@ -759,23 +829,3 @@ def _evaluate(ctx, trainer, test, cams, data: Path, write: bool = True) -> dict:
     return metrics
 
 
-def _ground_truth_index(data: Path) -> dict:
-    """Test view k -> (first-surface depth, opaque depth) from the synthetic scene behind these
-    images: our own folder's gt/, or the scene a calibrate stage hard-linked them from."""
-    from pipeline.formats.transforms import read_transforms
-
-    _, files, _ = read_transforms(data / "transforms_test.json")
-    report = data / "report.json"
-    written = ({w["image"]: w["source"] for w in json.loads(report.read_text()).get("written", [])}
-               if report.exists() else {})
-    found = {}
-    for k, f in enumerate(files):
-        src = Path(os.path.realpath(f))
-        if not (src.parent.parent / "gt").is_dir():
-            rel = f.relative_to(data).as_posix() if f.is_relative_to(data) else None
-            if rel in written:
-                src = Path(os.path.realpath(written[rel]))
-        gt = src.parent.parent / "gt"
-        if (gt / "depth" / f"{src.stem}.npy").exists():
-            found[k] = (np.load(gt / "depth" / f"{src.stem}.npy"), np.load(gt / "depth_opaque" / f"{src.stem}.npy"))
-    return found
