@@ -27,7 +27,7 @@ benchmark runs change nothing). Then:
    while the cache link, the pointer and the state are swapped in);
 4. after every kill, the integrity of the outputs folder: every cache/<key> symlink resolves to
    an objects/ folder whose manifest reads, names <key>, lists files that all exist with the
-   listed size and digest (each re-hashed with pipeline.hashing.file_digest), combine to its
+   listed size and digest (each re-hashed with pipeline.engine.hashing.file_digest), combine to its
    "output", and no file it does not list; every pointer of the pipeline folder names a
    complete entry of its own stage; a stage state that says ok names a complete entry;
 5. then (every round, or every `--resume-every` rounds) the run again to completion: it must
@@ -68,8 +68,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from pipeline.cache import MANIFEST, OBJECT_NAME, KEY_NAME, POINTER_TARGET, TMP_NAME, instance_file  # noqa: E402
-from pipeline.hashing import combine, file_digest  # noqa: E402
+from pipeline.engine.cache import MANIFEST, OBJECT_NAME, KEY_NAME, POINTER_TARGET, TMP_NAME, instance_file  # noqa: E402
+from pipeline.engine.hashing import combine, file_digest  # noqa: E402
 
 PIPELINE = "crash"
 

@@ -7,7 +7,7 @@
 #                  the files gpu.py needs of a revision (about 200 KiB):
 #                  mkdir -p .gpudata/baseREV && git archive REV benchmarks/gpu.py benchmarks/depth_render.py \
 #                    kernels/__init__.py kernels/launch.py kernels/taichi_frontend.py kernels/nerf \
-#                    pipeline/__init__.py pipeline/cameras.py pipeline/errors.py pipeline/nerf | tar -x -C .gpudata/baseREV
+#                    pipeline/__init__.py pipeline/cameras.py pipeline/engine/__init__.py pipeline/engine/errors.py pipeline/nerf | tar -x -C .gpudata/baseREV
 # Usage: bash benchmarks/gpu_call.sh [quick|least|launch]   (quick: the layer and per-sample networks only;
 #   least: this tree's step, start-up and depth after 5 s, the older trees' steps, in about 100 s;
 #   launch: this tree, the older ones, the card's own times and Taichi's launch path, about 200 s)

@@ -29,15 +29,15 @@ import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))  # the engine's own selector and labels (pipeline.graph), installed or not
+sys.path.insert(0, str(REPO))  # the engine's own selector and labels (pipeline.engine.graph), installed or not
 
 COPY_KIND = '''
 """The depth map of a GPU run and the scene's depth camera, as an artifact a grasp stage reads."""
 import shutil
 from dataclasses import dataclass
 
-from pipeline.errors import UserError
-from pipeline.params import InputPath
+from pipeline.engine.errors import UserError
+from pipeline.engine.params import InputPath
 
 
 @dataclass
@@ -156,7 +156,7 @@ def _scene_stage(doc: dict, name: str, source: Path) -> dict:
     """The scene stage's table; for one instance of a matrix (`scene@object=wineglass`, as the
     engine names it) the table with its matrix cut down to that instance's values, so that the
     instance keeps its name (a scene's layout seed comes from it) and its cache entry."""
-    from pipeline.graph import _label, _parse_selector
+    from pipeline.engine.graph import _label, _parse_selector
 
     base, _, selector = name.partition("@")
     if base not in doc["stages"]:

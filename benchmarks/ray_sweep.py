@@ -74,7 +74,7 @@ def stages(instances: int, seconds: float) -> str:
 
 
 def timed_run(root: Path, *args: str) -> float:
-    from pipeline import cli
+    from pipeline.engine import cli
 
     shutil.rmtree(root / "outputs", ignore_errors=True)
     cwd = os.getcwd()

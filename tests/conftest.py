@@ -60,7 +60,7 @@ def scale(x):
 
 def run_cli(root: Path, *args: str) -> tuple[int, str, str]:
     """`pipeline ARGS` in-process from folder `root`; (exit code, stdout, stderr)."""
-    from pipeline import cli
+    from pipeline.engine import cli
 
     out, err = io.StringIO(), io.StringIO()
     cwd = os.getcwd()
@@ -101,7 +101,7 @@ class Project:
 
     def cli(self, *args: str) -> tuple[int, str, str]:
         """Run `pipeline ARGS` in-process from the project folder; (exit code, stdout, stderr)."""
-        from pipeline import codehash
+        from pipeline.engine import codehash
 
         for name in [m for m in sys.modules if m == "kinds" or m.startswith("kinds.")]:
             del sys.modules[name]

@@ -1,17 +1,17 @@
-"""Each kind declares what it writes (pipeline/artifacts.py): a stage that does not write a
+"""Each kind declares what it writes (pipeline/engine/artifacts.py): a stage that does not write a
 declared output fails naming it, consumers choose inputs by what they declare, and the shipped
 kinds' declarations hold together."""
 
 import pytest
 
-from pipeline.artifacts import Artifact, Outputs
-from pipeline.graph import known_kinds, load_kind
+from pipeline.engine.artifacts import Artifact, Outputs
+from pipeline.engine.graph import known_kinds, load_kind
 
 FORGETFUL = '''
 """Test kind: declares a table (and, with `extra`, a second file) and writes what `write` lists."""
 from dataclasses import dataclass, field
 
-from pipeline.artifacts import Artifact, Outputs
+from pipeline.engine.artifacts import Artifact, Outputs
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """The code part of the cache key: normalized ASTs of a kind and its first-party imports."""
 
-from pipeline import codehash
-from pipeline.hashing import DigestCache
+from pipeline.engine import codehash
+from pipeline.engine.hashing import DigestCache
 
 
 def _digest(tmp_path, src):
@@ -27,4 +27,12 @@ def test_closure_follows_first_party_imports_only(project):
 
 
 def test_engine_modules_are_not_part_of_stage_code():
-    assert "pipeline.viz" in codehash.ENGINE_MODULES and "pipeline.context" in codehash.ENGINE_MODULES
+    """Every module of the pipeline.engine package is engine code, whatever is added to it; a
+    stage kind's own code and the libraries it imports are not."""
+    engine = codehash.PROJECT_ROOT / "pipeline" / "engine"
+    modules = {f"pipeline.engine.{f.stem}" for f in engine.glob("*.py") if f.stem != "__init__"}
+    assert {"pipeline.engine.artifacts", "pipeline.engine.executors", "pipeline.engine.viz"} <= modules
+    assert modules | {"pipeline.engine"} <= codehash.ENGINE_MODULES
+    assert not {"pipeline.stages.train", "pipeline.nerf.trainer", "pipeline.cameras"} & codehash.ENGINE_MODULES
+    digests = codehash.code_digests("pipeline.stages.depth", DigestCache(None))
+    assert "pipeline/stages/depth.py" in digests and not any(d.startswith("pipeline/engine/") for d in digests)

@@ -292,7 +292,7 @@ def test_input_file_dependency_is_hashed(project):
     project.write("kinds/reader.py", '''
         import os
         from dataclasses import dataclass
-        from pipeline.params import InputPath
+        from pipeline.engine.params import InputPath
 
         @dataclass
         class Params:
@@ -330,7 +330,7 @@ def test_manifest_records_the_key_components(project):
 def test_matrix_sweeps_a_nested_parameter(project):
     """TOML's dotted keys nest: `matrix = { cameras.grid_n = [2, 3] }` sweeps the scene's
     [cameras] grid_n, keeping the table's other camera settings."""
-    from pipeline import graph
+    from pipeline.engine import graph
 
     project.stages("""
 [pipeline]

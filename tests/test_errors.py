@@ -71,7 +71,7 @@ KINDS = {
     "kinds/explodes.py": "class Params:\n    pass\n\ndef run(ctx, p):\n    pass\n\nraise RuntimeError('boom')\n",
     "kinds/needs.py": (
         "from dataclasses import dataclass\n"
-        "from pipeline.params import InputPath\n\n"
+        "from pipeline.engine.params import InputPath\n\n"
         "@dataclass\nclass Params:\n    data: InputPath\n    \"\"\"A file.\"\"\"\n\n"
         "def run(ctx, p):\n    pass\n"
     ),

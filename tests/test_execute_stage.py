@@ -29,7 +29,7 @@ top = 3
 BROKEN_GRASPS = '''
 from dataclasses import dataclass
 
-from pipeline.artifacts import Artifact, Outputs, read_json
+from pipeline.engine.artifacts import Artifact, Outputs, read_json
 
 
 @dataclass

@@ -120,14 +120,14 @@ KINDS = {
     "kinds/text.py": TEXT_KIND,
     "kinds/needs.py": (
         "from dataclasses import dataclass\n"
-        "from pipeline.params import InputPath\n\n"
+        "from pipeline.engine.params import InputPath\n\n"
         "@dataclass\nclass Params:\n    data: InputPath\n    \"\"\"A file.\"\"\"\n\n"
         "def run(ctx, p):\n    pass\n"
     ),
     "kinds/real.py": (
         "from dataclasses import dataclass, field\n"
         "from typing import Annotated\n"
-        "from pipeline.params import PositiveInt, Range\n\n"
+        "from pipeline.engine.params import PositiveInt, Range\n\n"
         "@dataclass\nclass Inner:\n    factors: list[float] = field(default_factory=list)\n\n"
         "@dataclass\nclass Params:\n    scale: float = 1.0\n    count: PositiveInt = 1\n"
         "    step: Annotated[float, Range(0, 0.002, lo_open=True)] = 0.001\n"
@@ -301,7 +301,7 @@ def _random_labels(rng, n: int) -> list[str]:
 def test_any_matrix_label_runs_inside_outputs_or_is_refused_at_load(hostile, seed):
     """Random labels (any unicode, slashes, dots, control characters): the file either runs
     with every artifact, pointer and state inside outputs/, or is refused at load."""
-    from pipeline.graph import unprintable
+    from pipeline.engine.graph import unprintable
 
     labels = _random_labels(seed, 60)
     runnable = [t for t in labels if not unprintable(t)]
@@ -320,8 +320,8 @@ def test_any_matrix_label_runs_inside_outputs_or_is_refused_at_load(hostile, see
     assert snapshot(top, skip=hostile.root / "outputs") == before
 
     outputs = hostile.root / "outputs"
-    from pipeline import graph as G
-    from pipeline.cache import Store
+    from pipeline.engine import graph as G
+    from pipeline.engine.cache import Store
 
     graph = G.load(hostile.root / "stages.toml")
     store = Store(graph.outputs)
@@ -396,7 +396,7 @@ def test_clean_keeps_both_instances_of_a_swept_path_parameter(hostile):
     for read in ("sensor/gt_depth.npy", "sensor/depth.npy"):
         code, out, _ = hostile.cli("show", f"grasp@read={read}")
         assert code == 0 and "never built" not in out, out
-        from pipeline.cache import Store
+        from pipeline.engine.cache import Store
 
         link = Store(outputs).pointer_path("stages", f"grasp@read={read}")
         assert (link / "read.txt").read_text() == read + "x"
@@ -407,7 +407,7 @@ def test_clean_keeps_both_instances_of_a_swept_path_parameter(hostile):
 def test_hashing_a_large_input_reports_its_progress(tmp_path, monkeypatch):
     """A digest that takes more than two seconds says how far it has got, every few seconds;
     a quick one says nothing."""
-    from pipeline import hashing
+    from pipeline.engine import hashing
 
     clock = iter(range(0, 10_000, 1))  # each reading of the clock one second later
     monkeypatch.setattr(hashing.time, "monotonic", lambda: float(next(clock)))

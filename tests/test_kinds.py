@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from pipeline import graph, params
+from pipeline.engine import graph, params
 
 
 def _fields_without_docs(cls, prefix=""):

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from pipeline import graph, params as P
+from pipeline.engine import graph, params as P
 
 
 def _table(value):

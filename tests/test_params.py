@@ -6,7 +6,7 @@ from typing import Literal
 
 import pytest
 
-from pipeline import params as P
+from pipeline.engine import params as P
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 import io
 
-from pipeline.progress import RunProgress
+from pipeline.engine.progress import RunProgress
 
 
 def test_live_display_tracks_stages_and_inner_loops():
@@ -27,7 +27,7 @@ def test_plain_mode_prints_one_line_per_stage_event(capsys):
 
 
 def test_plain_mode_reports_a_long_inner_loop_now_and_then(capsys, monkeypatch):
-    import pipeline.progress as P
+    import pipeline.engine.progress as P
 
     clock = iter(range(0, 1000, 10))  # each call to the clock: 10 s later
     monkeypatch.setattr(P.time, "monotonic", lambda: next(clock))

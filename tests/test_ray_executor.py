@@ -10,7 +10,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from pipeline.cache import MANIFEST  # noqa: E402
+from pipeline.engine.cache import MANIFEST  # noqa: E402
 from test_engine import MATRIX  # noqa: E402
 
 DIES = '''
@@ -41,7 +41,7 @@ RAISES = '''
 """Test kind: fails with a UserError."""
 from dataclasses import dataclass
 
-from pipeline.errors import UserError
+from pipeline.engine.errors import UserError
 
 
 @dataclass
@@ -187,8 +187,8 @@ def test_tasks_log_into_the_runs_one_recording(project, local_ray):
 
 
 def test_train_and_depth_ask_for_a_gpu_only_on_cuda():
-    from pipeline.graph import load_kind
-    from pipeline.runner import stage_resources
+    from pipeline.engine.graph import load_kind
+    from pipeline.engine.runner import stage_resources
 
     class Stage:  # what stage_resources reads of a graph's stage
         def __init__(self, kind):

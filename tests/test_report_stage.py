@@ -11,7 +11,7 @@ from test_depth_stage import STAGES as DEPTH_STAGES
 
 def _entry(name, kind, folder, metrics, manifest):
     """A report entry for a stage of `kind` whose artifacts lie in `folder`."""
-    from pipeline.artifacts import Input, outputs_of
+    from pipeline.engine.artifacts import Input, outputs_of
     from pipeline.stages.report import Entry
 
     return Entry(name, kind, Input(name, kind, folder, manifest.get("labels", {}),
@@ -214,7 +214,7 @@ def test_success_grid_sets_the_papers_numbers_beside_ours_with_a_verdict_each(tm
     assert "- object=lion, threshold: 7/10 against the paper's 10/10: does not agree." in text
     assert "- object=bottle, sensor: no grasp against the paper's 0/10: agrees." in text
     assert "3 of 4 agree." in text and summary["against_paper"]["object=lion, threshold"] is False
-    from pipeline.errors import UserError
+    from pipeline.engine.errors import UserError
 
     for typo, what in (({"object=botle": {"threshold": "10/10"}}, "instance 'object=botle'"),
                        ({"object=bottle": {"treshold": "10/10"}}, "method 'treshold'"),
@@ -224,7 +224,7 @@ def test_success_grid_sets_the_papers_numbers_beside_ours_with_a_verdict_each(tm
 
 
 def test_a_paper_number_that_is_not_a_fraction_is_refused(tmp_path):
-    from pipeline.errors import UserError
+    from pipeline.engine.errors import UserError
     from pipeline.stages.report import _parse_fraction
 
     assert _parse_fraction("9/10") == (9, 10)

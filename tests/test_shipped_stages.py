@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import graph as G
+from pipeline.engine import graph as G
 
 ROOT = Path(__file__).resolve().parents[1]
 FILES = sorted([ROOT / "stages.toml", *(ROOT / "experiments").glob("*.toml"), *(ROOT / "benchmarks").glob("*.toml")])

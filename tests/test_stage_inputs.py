@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pipeline.cameras import Camera, look_at
-from pipeline.errors import UserError
+from pipeline.engine.errors import UserError
 from pipeline.formats.transforms import read_transforms, write_transforms
 
 BOX = [[-0.2, -0.2, -0.01], [0.2, 0.2, 0.2]]
@@ -24,7 +24,7 @@ write a dataset (no checks of its own), and declares its views."""
 import shutil
 from dataclasses import dataclass
 
-from pipeline.artifacts import Artifact, Outputs
+from pipeline.engine.artifacts import Artifact, Outputs
 
 
 @dataclass

@@ -17,7 +17,7 @@ def test_auto_device_starts_without_crashing():
 
 
 def test_unknown_device_is_a_clear_error():
-    from pipeline.errors import UserError
+    from pipeline.engine.errors import UserError
     from pipeline.nerf.taichi_device import init_taichi
 
     with pytest.raises(UserError, match="expected auto, cpu or cuda"):

@@ -178,7 +178,7 @@ def test_the_distortion_term_streams_to_rerun_beside_the_loss(project):
 def test_the_train_stage_itself_refuses_images_that_do_not_match_their_cameras(tmp_path):
     """Its own check, for input stages that do not check (calibrate's is tested above)."""
     from pipeline.cameras import Camera, look_at
-    from pipeline.errors import UserError
+    from pipeline.engine.errors import UserError
     from pipeline.formats.transforms import write_transforms
     from pipeline.stages.train import _load_views
 
@@ -397,7 +397,7 @@ def test_left_out_views_are_placed_by_the_frozen_field_or_listed(project, tmp_pa
     (data / UNPLACED_FILE).write_text(json.dumps({k: doc[k] for k in doc if k != "frames"} | {"frames": frames}))
     reference = _training_view_psnrs(trainer, views)
     ctx = _QuietContext()
-    from pipeline.artifacts import Input, outputs_of
+    from pipeline.engine.artifacts import Input, outputs_of
     from pipeline.stages.train import _Dataset
 
     dataset = _Dataset(Input("calibrate", "calibrate", data, {}, outputs_of("pipeline.stages.calibrate")),

@@ -19,7 +19,7 @@ from pipeline.calibration.rigid import similarity
 from pipeline.cameras import rigid_problem
 from pipeline.calibration.views import View, resolve_image
 from pipeline.cameras import OPENGL_TO_OPENCV, Camera
-from pipeline.errors import UserError
+from pipeline.engine.errors import UserError
 
 
 @dataclass

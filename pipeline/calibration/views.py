@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.cameras import Camera
-from pipeline.errors import UserError
+from pipeline.engine.errors import UserError
 from pipeline.formats.transforms import camera_problem, frame_label, read_transforms
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")

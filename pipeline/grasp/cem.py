@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.cameras import Camera
 from pipeline.grasp.sampler import ImageGrasps
-from pipeline.params import PositiveFloat, Range
+from pipeline.engine.params import PositiveFloat, Range
 
 GraspCount = Annotated[int, Range(1, 100_000)]
 """A number of grasps."""

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.cameras import pixel_directions
-from pipeline.params import NonNegativeFloat, PositiveFloat
+from pipeline.engine.params import NonNegativeFloat, PositiveFloat
 
 
 @dataclass

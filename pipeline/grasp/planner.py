@@ -22,7 +22,7 @@ from pipeline.grasp.collision import CollisionResult, GripperGeometry, check_gra
 from pipeline.grasp.inpaint import inpaint_depth
 from pipeline.grasp.sampler import (Contacts, ImageGrasps, SamplerConfig, depth_gradient,
                                     image_directions_to_world, jaw_contacts, sample_antipodal)
-from pipeline.params import NonNegativeFloat, NonNegativeInt, PositiveFloat, Range
+from pipeline.engine.params import NonNegativeFloat, NonNegativeInt, PositiveFloat, Range
 
 
 @dataclass

@@ -17,7 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.cameras import Camera
-from pipeline.params import NonNegativeFloat, ParamError, PositiveFloat, Range
+from pipeline.engine.params import NonNegativeFloat, ParamError, PositiveFloat, Range
 
 
 @dataclass

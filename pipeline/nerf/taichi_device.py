@@ -8,7 +8,7 @@ fault on the dev VM, Taichi 1.7.4). Our kernels are written for CUDA and the CPU
 
 from __future__ import annotations
 
-from pipeline.errors import UserError
+from pipeline.engine.errors import UserError
 
 _program = None
 """Taichi's program as the last start here left it (None: not started here)."""

@@ -17,7 +17,7 @@ from typing import Annotated
 import numpy as np
 
 from pipeline.calibration.rigid import rotation_error_deg
-from pipeline.params import PositiveFloat, Range
+from pipeline.engine.params import PositiveFloat, Range
 from pipeline.robots.kinematics import matrix_to_quat
 from pipeline.robots.yumi import arm as yumi_arm
 from pipeline.robots.yumi import tables as T

@@ -28,7 +28,7 @@ from typing import Annotated
 
 import numpy as np
 
-from pipeline.params import NonNegativeFloat, ParamError, PositiveFloat, Range
+from pipeline.engine.params import NonNegativeFloat, ParamError, PositiveFloat, Range
 from pipeline.robots.yumi import tables as T
 from pipeline.sim.ik import IkSolver
 from pipeline.sim.world import SceneObject, SimConfig, World

@@ -18,8 +18,8 @@ from typing import Annotated
 import numpy as np
 import trimesh
 
-from pipeline.errors import UserError
-from pipeline.params import Fraction, NonNegativeFloat, ParamError, PositiveFloat, Range
+from pipeline.engine.errors import UserError
+from pipeline.engine.params import Fraction, NonNegativeFloat, ParamError, PositiveFloat, Range
 from pipeline.scenes.placement import TABLE_FRICTION
 
 

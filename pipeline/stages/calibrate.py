@@ -27,10 +27,10 @@ from typing import Annotated, Literal
 
 import numpy as np
 
-from pipeline.artifacts import Artifact, Outputs, read_json
-from pipeline.errors import UserError
+from pipeline.engine.artifacts import Artifact, Outputs, read_json
+from pipeline.engine.errors import UserError
 from pipeline.formats.transforms import UNPLACED_FILE
-from pipeline.params import InputPath, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, PositiveInt, Range
+from pipeline.engine.params import InputPath, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, PositiveInt, Range
 
 
 @dataclass

@@ -21,9 +21,9 @@ from typing import Annotated, Literal
 
 import numpy as np
 
-from pipeline.artifacts import Artifact, Input, Outputs, read_json, read_npy
-from pipeline.errors import UserError
-from pipeline.params import NonNegativeFloat, ParamError, PositiveFloat, Range
+from pipeline.engine.artifacts import Artifact, Input, Outputs, read_json, read_npy
+from pipeline.engine.errors import UserError
+from pipeline.engine.params import NonNegativeFloat, ParamError, PositiveFloat, Range
 
 METHODS = ("vanilla", "threshold", "median")
 
@@ -116,7 +116,7 @@ def check_inputs(p: Params, upstream) -> None:
     """A NeRF among the inputs, and the threshold m above every input train stage's occupancy
     threshold: the grid it trains with skips space of density under that, where the threshold
     depth would find nothing."""
-    from pipeline.artifacts import declaring, listed
+    from pipeline.engine.artifacts import declaring, listed
 
     if not declaring(upstream, "model"):
         raise ParamError("inputs", f"expected a train stage among the inputs; got {listed(upstream)}")

@@ -24,9 +24,9 @@ from typing import Annotated
 
 import numpy as np
 
-from pipeline.artifacts import Artifact, Outputs, read_json
-from pipeline.errors import UserError
-from pipeline.params import NonNegativeInt, ParamError, PositiveInt, Range
+from pipeline.engine.artifacts import Artifact, Outputs, read_json
+from pipeline.engine.errors import UserError
+from pipeline.engine.params import NonNegativeInt, ParamError, PositiveInt, Range
 from pipeline.sim.ik import IkConfig
 from pipeline.sim.trial import OUTCOMES, TrialConfig
 from pipeline.sim.world import SimConfig
@@ -65,7 +65,7 @@ OUTPUTS = Outputs(
 
 def check_inputs(p: Params, upstream) -> None:
     """A scene and at least one stage of grasps among the inputs."""
-    from pipeline.artifacts import declaring, listed
+    from pipeline.engine.artifacts import declaring, listed
 
     if not declaring(upstream, "scene"):
         raise ParamError("inputs", f"expected the scene stage among the inputs (for the objects the robot meets); "

@@ -20,12 +20,12 @@ from typing import Annotated, Literal
 
 import numpy as np
 
-from pipeline.artifacts import Artifact, Outputs, read_json
-from pipeline.errors import UserError
+from pipeline.engine.artifacts import Artifact, Outputs, read_json
+from pipeline.engine.errors import UserError
 from pipeline.grasp.cem import CemConfig
 from pipeline.grasp.planner import CollisionConfig, QualityConfig
 from pipeline.grasp.sampler import SamplerConfig
-from pipeline.params import NonNegativeInt, ParamError, Range
+from pipeline.engine.params import NonNegativeInt, ParamError, Range
 
 
 @dataclass
@@ -78,7 +78,7 @@ OUTPUTS = Outputs(
 
 def check_inputs(p: Params, upstream) -> None:
     """`depth` names a depth image the input's kind declares (any file, for a kind that declares none)."""
-    from pipeline.artifacts import outputs_of
+    from pipeline.engine.artifacts import outputs_of
 
     if not upstream:
         return

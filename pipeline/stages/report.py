@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.artifacts import Artifact, Input, Outputs, read_json
-from pipeline.cache import MANIFEST
-from pipeline.errors import UserError
-from pipeline.params import ParamError
+from pipeline.engine.artifacts import Artifact, Input, Outputs, read_json
+from pipeline.engine.cache import MANIFEST
+from pipeline.engine.errors import UserError
+from pipeline.engine.params import ParamError
 
 PAPER = ("Dex-NeRF (Ichnowski et al., CoRL 2021), Table 1, six transparent objects, 10 grasps each on "
          "a physical YuMi: Dex-NeRF threshold depth 9-10/10 per object, the PhoXi depth camera 0/10 "

@@ -18,9 +18,9 @@ from typing import Annotated, Literal
 
 import numpy as np
 
-from pipeline.artifacts import Artifact, Outputs, read_json, read_npy
-from pipeline.errors import UserError
-from pipeline.params import (Fraction, InputPath, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat,
+from pipeline.engine.artifacts import Artifact, Outputs, read_json, read_npy
+from pipeline.engine.errors import UserError
+from pipeline.engine.params import (Fraction, InputPath, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat,
                              Range)
 
 ImageSide = Annotated[int, Range(8, 8192)]

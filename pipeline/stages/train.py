@@ -21,10 +21,10 @@ from typing import Annotated
 
 import numpy as np
 
-from pipeline.artifacts import Artifact, Outputs, read_json
-from pipeline.errors import UserError
+from pipeline.engine.artifacts import Artifact, Outputs, read_json
+from pipeline.engine.errors import UserError
 from pipeline.formats.transforms import usable_box
-from pipeline.params import Fraction, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, Range
+from pipeline.engine.params import Fraction, NonNegativeFloat, NonNegativeInt, ParamError, PositiveFloat, Range
 
 Steps = Annotated[int, Range(1, 10_000_000)]
 """A count of training steps."""
@@ -235,7 +235,7 @@ OUTPUTS = Outputs(
 
 def check_inputs(p: Params, upstream) -> None:
     """An input that declares training views."""
-    from pipeline.artifacts import declaring, listed
+    from pipeline.engine.artifacts import declaring, listed
 
     if not declaring(upstream, "train_views"):
         raise ParamError("inputs", f"expected a stage that declares training views (a scene or calibrate stage) "

@@ -13,18 +13,18 @@ from __future__ import annotations
 import ast
 import hashlib
 import importlib.util
+import pkgutil
 import sys
 from functools import lru_cache
 from pathlib import Path
 
-from pipeline.hashing import DigestCache
+from pipeline.engine.hashing import DigestCache
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 ENGINE_MODULES = frozenset(
-    "pipeline." + m for m in
-    ("cli", "graph", "cache", "codehash", "context", "errors", "hashing", "lock", "params",
-     "plan", "progress", "runner", "viz", "dagview", "__main__")
-) | {"pipeline"}
+    {"pipeline", "pipeline.__main__", "pipeline.engine"}
+    | {f"pipeline.engine.{m.name}" for m in pkgutil.iter_modules([str(Path(__file__).resolve().parent)])})
+"""Every module of the pipeline.engine package, the package itself, and `python -m pipeline`."""
 
 
 def normalized_digest(path: Path) -> str:

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from pipeline.errors import LockTimeout, UserError
+from pipeline.engine.errors import LockTimeout, UserError
 
 
 def _alive(pid: int) -> bool:

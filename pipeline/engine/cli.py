@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from pipeline.errors import LockTimeout, UserError
+from pipeline.engine.errors import LockTimeout, UserError
 
 DEFAULT_FILE = "stages.toml"
 
@@ -88,10 +88,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _open(file: str):
-    from pipeline import graph as G
-    from pipeline.cache import Store
-    from pipeline.hashing import DigestCache
-    from pipeline.plan import Planner
+    from pipeline.engine import graph as G
+    from pipeline.engine.cache import Store
+    from pipeline.engine.hashing import DigestCache
+    from pipeline.engine.plan import Planner
 
     graph = G.load(file)
     store = Store(graph.outputs)
@@ -107,10 +107,10 @@ def _rel(path: Path) -> str:
 
 
 def cmd_run(args) -> int:
-    from pipeline.lock import OutputsLock
-    from pipeline.progress import RunProgress
-    from pipeline.runner import Runner, Selection
-    from pipeline.viz import Recording, RerunMode
+    from pipeline.engine.lock import OutputsLock
+    from pipeline.engine.progress import RunProgress
+    from pipeline.engine.runner import Runner, Selection
+    from pipeline.engine.viz import Recording, RerunMode
 
     mode = RerunMode.parse(args.rerun)
     graph, store, digests, planner = _open(args.file)
@@ -134,7 +134,7 @@ def cmd_run(args) -> int:
         started = time.monotonic()
         executor = None
         if args.executor == "ray":
-            from pipeline.ray_executor import RayExecutor
+            from pipeline.engine.ray_executor import RayExecutor
 
             executor = RayExecutor(args.address, recording)
         store.claim(graph.name, graph.file)
@@ -213,7 +213,7 @@ def cmd_status(args) -> int:
 
 
 def cmd_dag(args) -> int:
-    from pipeline import dagview, graph as G
+    from pipeline.engine import dagview, graph as G
 
     graph = G.load(args.file)
     print(dagview.mermaid(graph) if args.mermaid else dagview.dot(graph) if args.dot else dagview.text(graph))
@@ -270,9 +270,9 @@ def _size(n: float) -> str:
 
 
 def cmd_clean(args) -> int:
-    from pipeline import graph as G
-    from pipeline.cache import MARKER, Store
-    from pipeline.lock import OutputsLock
+    from pipeline.engine import graph as G
+    from pipeline.engine.cache import MARKER, Store
+    from pipeline.engine.lock import OutputsLock
 
     graph = G.load(args.file)
     store = Store(graph.outputs)
@@ -290,7 +290,7 @@ def cmd_clean(args) -> int:
 
 
 def cmd_kinds(args) -> int:
-    from pipeline import graph as G
+    from pipeline.engine import graph as G
 
     names = [args.kind] if args.kind else G.known_kinds()
     if not names:
@@ -307,7 +307,7 @@ def _print_params(cls, indent: str, prefix: str = "") -> None:
     """Each field as `key = default  [type]` with its docstring; sub-tables field by field."""
     import dataclasses
 
-    from pipeline import params as P
+    from pipeline.engine import params as P
 
     docs = P.field_docs(cls)
     hints = P.hints(cls)

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import UserError
+from pipeline.engine.errors import UserError
 
 MODES = ("save", "spawn", "connect", "off")
 

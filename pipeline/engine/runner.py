@@ -4,29 +4,26 @@ promoted into the cache only when the stage returns.
 A failing stage is recorded as failed and its dependants are skipped; independent branches
 go on, and everything that succeeded stays cached.
 
-Where a stage runs is the executor's business: `LocalExecutor` (the default) runs each in this
-process as soon as it is reached; `pipeline.ray_executor.RayExecutor` runs every stage whose
-inputs are ready as a Ray task, side by side. Either way this process decides what is stale,
+Where a stage runs is its Executor's business (pipeline/engine/executors.py): `LocalExecutor`
+(the default) runs each in this process as soon as it is reached; `RayExecutor`
+(pipeline/engine/ray_executor.py) runs every stage whose inputs are ready as a Ray task, side by
+side. Either way this process decides what is stale,
 promotes the finished folders and keeps the cache's pointers.
 """
 
 from __future__ import annotations
 
-import importlib
 import socket
 import time
-import traceback
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from pipeline.artifacts import outputs_of
-from pipeline.cache import MANIFEST, Store
-from pipeline.errors import UserError
-from pipeline.graph import Graph
-from pipeline.plan import Assessment, Planner
-from pipeline.progress import RunProgress
-from pipeline.viz import Recording
+from pipeline.engine.cache import Store
+from pipeline.engine.executors import Executor, LocalExecutor, Outcome, StageTask
+from pipeline.engine.graph import Graph
+from pipeline.engine.plan import Assessment, Planner
+from pipeline.engine.progress import RunProgress
+from pipeline.engine.viz import Recording
 
 
 @dataclass
@@ -55,10 +52,6 @@ class Selection:
         return selected, forced
 
 
-class MissingOutput(Exception):
-    """A stage returned without writing an output its kind declares (a bug in the kind)."""
-
-
 @dataclass
 class RunReport:
     ran: list[str] = field(default_factory=list)
@@ -70,87 +63,6 @@ class RunReport:
     skipped: list[str] = field(default_factory=list)
 
 
-@dataclass
-class StageTask:
-    """What one stage instance needs to run in any process: picklable (a Ray task's argument)."""
-
-    name: str
-    kind: str
-    module: str
-    """The kind's module name, imported where the stage runs."""
-    params: Any
-    root: Path
-    seed: int
-    device: str
-    labels: dict[str, Any]
-    inputs: dict[str, list[Any]]
-    """ref -> [InputArtifact]"""
-
-
-def run_stage(task: StageTask, out: Path, log, progress) -> dict[str, float]:
-    """Run one stage into the folder `out`; its timings. Raises whatever the stage raises."""
-    from pipeline.context import StageContext
-
-    module = importlib.import_module(task.module)
-    ctx = StageContext(name=task.name, kind=task.kind, out=out, root=task.root, seed=task.seed, device=task.device,
-                       log=log, labels=task.labels, _inputs=task.inputs, _progress=progress)
-    module.run(ctx, task.params)
-    if (out / MANIFEST).exists():
-        raise UserError(f"a stage may not write {MANIFEST} into its artifact folder; the engine owns that name")
-    missing = outputs_of(task.module).missing(out, task.params)
-    if missing:
-        raise MissingOutput(f"stage {task.name} (kind {task.kind}) did not write its declared output "
-                            + ", ".join(f"{rel} ({name})" for name, rel in missing))
-    return ctx.timings
-
-
-@dataclass
-class Outcome:
-    """How a stage's run ended."""
-
-    out: Path | None
-    """The finished artifact folder to promote; None if the stage failed."""
-    timings: dict[str, float] = field(default_factory=dict)
-    error: str | None = None
-    """The failure in a line or a few (a UserError's message, else 'Type: message')."""
-    trace: str | None = None
-    """The traceback to print with it (none for a UserError)."""
-    note: str | None = None
-    """Said when the stage ends (e.g. that it was retried)."""
-    scratch: Path | None = None
-    """A folder to remove once `out` is promoted (a Ray task's attempts)."""
-    refused: bool = False
-    """The stage refused what it was given (a UserError), as opposed to crashing."""
-
-
-def failure(e: BaseException) -> Outcome:
-    if isinstance(e, UserError):  # the stage found a problem with what it was given
-        return Outcome(None, error=str(e), refused=True)
-    if isinstance(e, MissingOutput):  # the kind's bug, but its line says all there is
-        return Outcome(None, error=str(e))
-    return Outcome(None, error=f"{type(e).__name__}: {e}".strip(), trace=traceback.format_exc().rstrip())
-
-
-class LocalExecutor:
-    """Each stage in this process, one after another, as soon as it is reached (the default)."""
-
-    def start(self, task: StageTask, resources: dict[str, float], store: Store, recording: Recording,
-              progress: RunProgress) -> Outcome:
-        log = recording.stage(task.name)
-        tmp = store.new_tmp(task.name)
-        try:
-            return Outcome(tmp, run_stage(task, tmp, log, progress))
-        except KeyboardInterrupt:
-            store.discard(tmp)
-            raise
-        except BaseException as e:  # noqa: BLE001 - a stage's failure is reported, not fatal
-            store.discard(tmp)
-            return failure(e)
-
-    def close(self) -> None:
-        pass
-
-
 def stage_resources(stage, device: str) -> dict[str, float]:
     """What a stage asks of the machine it runs on: its kind's `resources(params, device)` if it
     has one, else one CPU."""
@@ -160,7 +72,7 @@ def stage_resources(stage, device: str) -> dict[str, float]:
 
 class Runner:
     def __init__(self, graph: Graph, store: Store, planner: Planner, progress: RunProgress,
-                 recording: Recording, executor=None):
+                 recording: Recording, executor: Executor | None = None):
         self.graph = graph
         self.store = store
         self.planner = planner
@@ -226,7 +138,7 @@ class Runner:
         return report
 
     def _task(self, a: Assessment) -> StageTask:
-        from pipeline.context import InputArtifact
+        from pipeline.engine.context import InputArtifact
 
         stage = a.stage
         inputs = {}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from pipeline.graph import Graph
+from pipeline.engine.graph import Graph
 
 
 def levels(graph: Graph) -> dict[str, int]:

@@ -33,7 +33,7 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-from pipeline.hashing import combine, file_digest, walk_files
+from pipeline.engine.hashing import combine, file_digest, walk_files
 
 SCHEMA_VERSION = 1
 """Bump when the engine changes what a key means or how artifacts are laid out."""

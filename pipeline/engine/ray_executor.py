@@ -27,8 +27,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import UserError
-from pipeline.runner import Outcome, StageTask, failure, run_stage
+from pipeline.engine.errors import UserError
+from pipeline.engine.executors import Executor, Outcome, StageTask, failure, run_stage
 
 ATTEMPT = "attempt-"
 
@@ -50,7 +50,7 @@ def _run_task(root: str, payload: bytes, scratch: str, rerun: dict | None) -> di
     stage's exception is returned, not raised (Ray retries only a dead worker). The StageTask
     comes pickled, to be unpickled once the stages file's folder is importable: its parameters
     may be a dataclass of the stages file's own kinds (`kind = "kinds.x"`)."""
-    from pipeline.viz import Recording, RerunMode
+    from pipeline.engine.viz import Recording, RerunMode
 
     if root not in sys.path:
         sys.path.insert(0, root)
@@ -64,7 +64,7 @@ def _run_task(root: str, payload: bytes, scratch: str, rerun: dict | None) -> di
                                   rerun["recording_id"])
             log = recording.stage(task.name)
         else:
-            from pipeline.viz import StageLog
+            from pipeline.engine.viz import StageLog
 
             log = StageLog(None, task.name)
         timings = run_stage(task, out, log, None)
@@ -78,7 +78,7 @@ def _run_task(root: str, payload: bytes, scratch: str, rerun: dict | None) -> di
             recording.close()
 
 
-class RayExecutor:
+class RayExecutor(Executor):
     def __init__(self, address: str | None = None, recording=None):
         try:
             import ray

@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
-from pipeline import params as P
-from pipeline.cache import SCHEMA_VERSION, Store
-from pipeline.codehash import code_digests
-from pipeline.graph import Graph, Stage
-from pipeline.hashing import DigestCache, json_digest
+from pipeline.engine import params as P
+from pipeline.engine.cache import SCHEMA_VERSION, Store
+from pipeline.engine.codehash import code_digests
+from pipeline.engine.graph import Graph, Stage
+from pipeline.engine.hashing import DigestCache, json_digest
 
 LIBRARIES = ("numpy", "taichi", "warp-lang", "pybullet", "rerun-sdk")
 

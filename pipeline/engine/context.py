@@ -11,10 +11,10 @@ from typing import Any, Iterable, Iterator, TypeVar
 
 import numpy as np
 
-from pipeline.artifacts import NONE, Input, outputs_of
-from pipeline.errors import UserError
-from pipeline.progress import RunProgress, Task
-from pipeline.viz import StageLog
+from pipeline.engine.artifacts import NONE, Input, outputs_of
+from pipeline.engine.errors import UserError
+from pipeline.engine.progress import RunProgress, Task
+from pipeline.engine.viz import StageLog
 
 T = TypeVar("T")
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from pipeline.errors import UserError
+from pipeline.engine.errors import UserError
 
 
 def read_json(path: Path) -> Any:
@@ -101,7 +101,7 @@ def outputs_of(module_name: str) -> Outputs:
     module = importlib.import_module(module_name)
     declared = getattr(module, "OUTPUTS", NONE)
     if not isinstance(declared, Outputs):
-        raise TypeError(f"{module_name}.OUTPUTS is a {type(declared).__name__}, not pipeline.artifacts.Outputs")
+        raise TypeError(f"{module_name}.OUTPUTS is a {type(declared).__name__}, not pipeline.engine.artifacts.Outputs")
     return declared
 
 

@@ -31,10 +31,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline import params as P
-from pipeline.cache import Store
-from pipeline.errors import UserError
-from pipeline.hashing import input_problem
+from pipeline.engine import params as P
+from pipeline.engine.cache import Store
+from pipeline.engine.errors import UserError
+from pipeline.engine.hashing import input_problem
 
 STAGE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
 KIND_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
