@@ -355,3 +355,82 @@ width = 64
                    .replace("cameras.grid_n = [2, 3]", "cameras.grid_m = [2, 3]"))
     code, _, err = project.cli("dag")
     assert code == 2 and "grid_m" in err
+
+
+def test_matrix_sweeps_arrays_and_tables_by_name(project, tmp_path):
+    """A parameter that is an array of tables (the scene's objects) or a table is swept by named
+    values: each name labels its instances, and a downstream stage selects by it."""
+    from pipeline.engine import graph
+
+    mesh = tmp_path / "part.obj"
+    mesh.write_text("v 0 0 0\nv 0.05 0 0\nv 0 0.05 0\nv 0 0 0.05\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    stages = f"""
+[pipeline]
+name = "t"
+
+[stages.scene]
+kind = "scene"
+[stages.scene.matrix.objects]
+flask = [{{ shape = "flask" }}]
+part = [{{ shape = "file", file = "{mesh}", scale = 2.0 }}]
+pair = [{{ shape = "flask" }}, {{ shape = "bottle" }}]
+
+[stages.train]
+kind = "train"
+inputs = ["scene@objects=pair"]
+"""
+    project.stages(stages)
+    g = graph.load(project.root / "stages.toml")
+    assert g.bases["scene"] == ["scene@objects=flask", "scene@objects=part", "scene@objects=pair"]
+    part = g.stages["scene@objects=part"].params.objects
+    assert [(o.shape, o.file, o.scale) for o in part] == [("file", mesh, 2.0)]
+    assert [o.shape for o in g.stages["scene@objects=pair"].params.objects] == ["flask", "bottle"]
+    assert g.stages["scene@objects=pair"].labels == {"objects": "pair"}
+    assert g.stages["train"].upstream == ["scene@objects=pair"]
+
+    # A named value's own mistake is named with its matrix key and instance.
+    project.stages(stages.replace(f'file = "{mesh}", ', ""))
+    code, _, err = project.cli("dag")
+    assert code == 2 and "[stages.scene] matrix.objects[0].file:" in err and "(in instance scene@objects=part)" in err
+    # An array of tables cannot name its instances: the message says how to name them.
+    project.stages('[pipeline]\nname = "t"\n[stages.scene]\nkind = "scene"\n'
+                   'matrix = { objects = [[{ shape = "flask" }], [{ shape = "bottle" }]] }\n')
+    code, _, err = project.cli("dag")
+    assert code == 2 and "give arrays and tables by name instead: matrix.objects = { NAME = VALUE, ... }" in err
+
+
+def test_a_stages_file_includes_another_files_tables(project):
+    """`include` takes stage tables from another stages file (all, or those named), with their
+    relative paths taken from that file's folder and mistakes named in it; its [pipeline] is not
+    taken, and a table defined twice is refused."""
+    from pipeline.engine import graph
+
+    project.write("base/stages.toml", '[pipeline]\nname = "base"\nseed = 7\n'
+                  '[stages.a]\nkind = "kinds.counter"\nvalue = 3\n'
+                  '[stages.b]\nkind = "kinds.counter"\ninputs = ["a"]\n'
+                  '[stages.c]\nkind = "kinds.counter"\nvalue = 9\n')
+    project.stages('include = [{ file = "base/stages.toml", stages = ["a", "b"] }]\n'
+                   '[pipeline]\nname = "t"\n[stages.d]\nkind = "kinds.counter"\ninputs = ["b"]\n')
+    g = graph.load(project.root / "stages.toml")
+    assert list(g.stages) == ["a", "b", "d"] and g.name == "t" and g.seed == 0
+    assert g.stages["a"].params.value == 3
+    code, _, err = project.cli("run", "--rerun", "off")
+    assert code == 0, err
+    assert (project.root / "outputs" / "t" / "d" / "value.txt").read_text() == str(3 * 2 + 1 * 2 + 1 * 2)
+
+    project.stages('include = ["base/stages.toml"]\n[pipeline]\nname = "t"\n[stages.a]\nkind = "kinds.counter"\n')
+    code, _, err = project.cli("status")
+    assert code == 2 and "[stages.a]: is also defined in" in err and "base/stages.toml" in err, err
+    project.stages('include = [{ file = "base/stages.toml", stages = ["z"] }]\n[pipeline]\nname = "t"\n')
+    code, _, err = project.cli("status")
+    assert code == 2 and "include: base/stages.toml has no stage 'z'" in err, err
+    project.write("base/stages.toml", '[stages.a]\nkind = "kinds.counter"\nvalue = -x\n')
+    project.stages('include = "base/stages.toml"\n[pipeline]\nname = "t"\n')
+    code, _, err = project.cli("status")
+    assert code == 2 and "base/stages.toml:3:" in err and "invalid TOML" in err, err
+    project.write("base/stages.toml", '[stages.a]\nkind = "kinds.counter"\nvalu = 3\n')
+    code, _, err = project.cli("status")
+    assert code == 2 and "base/stages.toml:3: [stages.a] valu: unknown parameter" in err, err
+    project.write("base/stages.toml", 'include = "../stages.toml"\n')
+    code, _, err = project.cli("status")
+    assert code == 2 and "includes this file again (a cycle)" in err, err

@@ -1,7 +1,9 @@
 """stages.toml -> a validated DAG of stage instances, and the selections the CLI makes on it.
 
-A `[stages.NAME]` table names a `kind`, its `inputs` and the kind's parameters. `matrix`
-expands one table into an instance per combination of values (`depth@threshold=15`);
+A `[stages.NAME]` table names a `kind`, its `inputs` and the kind's parameters; `include`
+takes stage tables from other stages files. `matrix` expands one table into an instance per
+combination of values (`depth@threshold=15`; a parameter that is an array or a table is swept by
+named values, `matrix.objects = { mine = [...] }` giving `scene@objects=mine`);
 `foreach = "UP"` makes one instance per instance of the upstream stage UP. An input that
 names a matrix stage by its base name receives all of its instances, except those whose matrix
 values disagree with the receiving instance's own: `execute@object=flask` gets only the
@@ -123,8 +125,46 @@ class Graph:
 
 
 def load(path: str | Path) -> Graph:
-    """Read, validate and expand a stages file."""
+    """Read, validate and expand a stages file (with the stage tables it includes)."""
     file = Path(path)
+    doc, where = _parse(file)
+    root = file.resolve().parent
+    settings = _pipeline_settings(doc.get("pipeline", {}), file, where)
+    tables, origin = _stage_tables(file, doc, where, frozenset({file.resolve()}))
+    for name, table in tables.items():
+        w = origin[name][0]
+        if not STAGE_NAME.fullmatch(name):
+            raise w.error(name, None, "stage names are letters, digits, '_' and '-', starting with a letter")
+        if not isinstance(table, dict):
+            raise w.error(name, None, f"expected a table, got {P.describe(table)}")
+
+    matrix_keys = {n: _matrix_keys(t) for n, t in tables.items()}
+    outputs = _outputs_folder(settings, root, file, where)
+    specs = {name: _read_table(name, table, origin[name][0], matrix_keys, origin[name][1])
+             for name, table in tables.items()}
+    order = _dependency_order(specs)
+    stages: dict[str, Stage] = {}
+    bases: dict[str, list[str]] = {}
+    for base in order:
+        spec = specs[base]
+        count = math.prod(len(v) for v in spec.matrix.values()) * (len(bases[spec.foreach]) if spec.foreach else 1)
+        if len(stages) + count > MAX_INSTANCES:
+            raise spec.where.error(base, "matrix" if spec.matrix else "foreach",
+                                   f"expands the stages file to {len(stages) + count} stage instances; "
+                                   f"at most {MAX_INSTANCES} are allowed")
+        for stage in _expand(spec, stages, bases, root, outputs):
+            stages[stage.name] = stage
+            bases.setdefault(base, []).append(stage.name)
+    _check_inputs(stages, specs)
+    return Graph(file=file, root=root, stages=stages, bases=bases, outputs=outputs,
+                 **{k: settings[k] for k in ("name", "device", "seed")})
+
+
+TOP_LEVEL_KEYS = ("pipeline", "stages", "include")
+
+
+def _parse(file: Path) -> tuple[dict[str, Any], _Where]:
+    """A stages file parsed, and the _Where that names its lines in messages."""
     where = _Where(file)
     try:
         text = file.read_text(encoding="utf-8")
@@ -146,44 +186,66 @@ def load(path: str | Path) -> Graph:
         raise UserError(f"{file}: invalid TOML: {msg}") from None
     if _nested_deeper_than(doc, MAX_NESTING):
         raise UserError(f"{file}: tables or arrays nested more than {MAX_NESTING} deep")
-
     for key in doc:
-        if key not in ("pipeline", "stages"):
-            raise where.error(None, key, "unknown top-level key (expected [pipeline] and [stages.NAME] tables)")
-    root = file.resolve().parent
-    settings = _pipeline_settings(doc.get("pipeline", {}), file, where)
-    tables = doc.get("stages", {})
-    if not isinstance(tables, dict):
+        if key not in TOP_LEVEL_KEYS:
+            raise where.error(None, key, "unknown top-level key (expected [pipeline], [stages.NAME] tables and "
+                                         "include)")
+    return doc, where
+
+
+def _stage_tables(file: Path, doc: dict[str, Any], where: _Where, chain: frozenset[Path]
+                  ) -> tuple[dict[str, Any], dict[str, tuple[_Where, Path]]]:
+    """The [stages.NAME] tables of a parsed stages file, those it includes first:
+    `include = ["FILE", { file = "FILE", stages = ["NAME", ...] }]` takes every stage table of
+    FILE (and of what it includes), or those named; its [pipeline] settings are not taken.
+    Returns the tables by name and, for each, the _Where of its file and the folder its relative
+    paths are taken from. A table defined twice is refused, naming both files."""
+    tables: dict[str, Any] = {}
+    origin: dict[str, tuple[_Where, Path]] = {}
+    includes = doc.get("include", [])
+    if isinstance(includes, (str, dict)):
+        includes = [includes]
+    if not isinstance(includes, list):
+        raise where.error(None, "include", f"expected an array of stages files, got {P.describe(includes)}")
+    for entry in includes:
+        spec = {"file": entry} if isinstance(entry, str) else entry
+        if (not isinstance(spec, dict) or not isinstance(spec.get("file"), str) or not spec["file"]
+                or set(spec) - {"file", "stages"}):
+            raise where.error(None, "include", 'expected "FILE" or { file = "FILE", stages = ["NAME", ...] }, got '
+                              + P.describe(entry))
+        target = (file.resolve().parent / Path(spec["file"]).expanduser()).resolve()
+        if target in chain:
+            raise where.error(None, "include", f"{spec['file']} includes this file again (a cycle)")
+        if not target.is_file():
+            raise where.error(None, "include", f"{spec['file']}: no such stages file ({target})")
+        sub_doc, sub_where = _parse(target)
+        sub_tables, sub_origin = _stage_tables(target, sub_doc, sub_where, chain | {target})
+        wanted = spec.get("stages")
+        if wanted is not None:
+            if not isinstance(wanted, list) or not all(isinstance(n, str) for n in wanted):
+                raise where.error(None, "include", f"stages: expected an array of stage names, got {P.describe(wanted)}")
+            for n in wanted:
+                if n not in sub_tables:
+                    raise where.error(None, "include", f"{spec['file']} has no stage {n!r}"
+                                      + P.did_you_mean(n, sub_tables))
+            sub_tables = {n: sub_tables[n] for n in wanted}
+        for n, t in sub_tables.items():
+            if n in tables:
+                raise where.error(None, "include", f"stage {n!r} comes from {origin[n][0].file} and from "
+                                  f"{sub_origin[n][0].file}; include it once")
+            tables[n], origin[n] = t, sub_origin[n]
+    own = doc.get("stages", {})
+    if not isinstance(own, dict):
         raise where.error(None, "stages", "expected [stages.NAME] tables")
-    for name, table in tables.items():
-        if not STAGE_NAME.fullmatch(name):
-            raise where.error(name, None, "stage names are letters, digits, '_' and '-', starting with a letter")
-        if not isinstance(table, dict):
-            raise where.error(name, None, f"expected a table, got {P.describe(table)}")
-
-    matrix_keys = {n: set(_flatten(t["matrix"])) if isinstance(t.get("matrix"), dict) else set()
-                   for n, t in tables.items()}
-    outputs = _outputs_folder(settings, root, file, where)
-    specs = {name: _read_table(name, table, where, matrix_keys) for name, table in tables.items()}
-    order = _dependency_order(specs, where)
-    stages: dict[str, Stage] = {}
-    bases: dict[str, list[str]] = {}
-    for base in order:
-        spec = specs[base]
-        count = math.prod(len(v) for v in spec.matrix.values()) * (len(bases[spec.foreach]) if spec.foreach else 1)
-        if len(stages) + count > MAX_INSTANCES:
-            raise where.error(base, "matrix" if spec.matrix else "foreach",
-                              f"expands the stages file to {len(stages) + count} stage instances; "
-                              f"at most {MAX_INSTANCES} are allowed")
-        for stage in _expand(spec, stages, bases, root, outputs, where):
-            stages[stage.name] = stage
-            bases.setdefault(base, []).append(stage.name)
-    _check_inputs(stages, where)
-    return Graph(file=file, root=root, stages=stages, bases=bases, outputs=outputs,
-                 **{k: settings[k] for k in ("name", "device", "seed")})
+    for n, t in own.items():
+        if n in tables:
+            raise where.error(n, None, f"is also defined in {origin[n][0].file}, which this file includes; define "
+                                       f"it in one place (or leave it out of the include's `stages`)")
+        tables[n], origin[n] = t, (where, file.resolve().parent)
+    return tables, origin
 
 
-def _check_inputs(stages: dict[str, Stage], where: _Where) -> None:
+def _check_inputs(stages: dict[str, Stage], specs: dict[str, _Table]) -> None:
     """Each kind's checks of its parameters against its inputs' (a kind's optional
     `check_inputs(params, upstream)`, upstream being the input instances' Stage objects, raising
     ParamError): a depth stage's m against its train stage's occupancy threshold, a grasp
@@ -196,7 +258,7 @@ def _check_inputs(stages: dict[str, Stage], where: _Where) -> None:
             check(stage.params, [stages[u] for u in stage.upstream])
         except P.ParamError as e:
             key = f"matrix.{e.key}" if e.key in stage.labels else e.key
-            raise where.error(stage.base, key, e.message + (f" (in instance {stage.name})" if stage.labels else "")
+            raise specs[stage.base].where.error(stage.base, key, e.message + (f" (in instance {stage.name})" if stage.labels else "")
                               ) from None
 
 
@@ -239,9 +301,14 @@ class _Table:
     kind: str
     module: types.ModuleType
     inputs: list[str]
-    matrix: dict[str, list[Any]]
+    matrix: dict[str, Any]
+    """Dotted key -> an array of values, or a table of named values (name -> value)."""
     foreach: str | None
     params: dict[str, Any]
+    where: _Where
+    """Names lines of the file the table is written in (an included one's own)."""
+    root: Path
+    """The folder of that file: the table's relative paths are taken from it."""
 
 
 class _Where:
@@ -385,7 +452,7 @@ def load_kind(kind: str) -> types.ModuleType:
 
 
 def _read_table(name: str, table: dict[str, Any], where: _Where,
-                tables_matrix_keys: dict[str, set[str]]) -> _Table:
+                tables_matrix_keys: dict[str, set[str]], root: Path) -> _Table:
     kind = table.get("kind")
     if kind is None:
         raise where.error(name, None, "missing key 'kind' (the stage kind, a module in pipeline/stages/)")
@@ -406,22 +473,33 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
     matrix = table.get("matrix", {})
     if not isinstance(matrix, dict):
         raise where.error(name, "matrix", f"expected a table of arrays, got {P.describe(matrix)}")
-    matrix = _flatten(matrix)  # { cameras.grid_n = [...] } sweeps a nested parameter
+    # { cameras.grid_n = [...] } sweeps a nested parameter; { objects = { a = [...], b = [...] } }
+    # sweeps a parameter that is itself an array or a table, each value named.
+    matrix = _matrix_entries(matrix, module.Params)
     for key, values in matrix.items():
         head = key.split(".")[0]
         if head not in fields:
             raise where.error(name, f"matrix.{key}", f"not a parameter of kind {kind!r}" + P.did_you_mean(head, fields))
         if _nested_get(table, key) is not None:
             raise where.error(name, f"matrix.{key}", "is also set as a plain parameter; set it in one place")
-        if not isinstance(values, list) or not values:
+        if isinstance(values, dict):  # named values: the names label the instances
+            if not values:
+                raise where.error(name, f"matrix.{key}", "expected at least one named value, got an empty table")
+            labels = list(values)
+        elif not isinstance(values, list) or not values:
             raise where.error(name, f"matrix.{key}", f"expected a non-empty array, got {P.describe(values)}")
-        for v in values:
-            if not isinstance(v, (str, int, float, bool)):
-                raise where.error(name, f"matrix.{key}", f"values must be strings, numbers or booleans, got {P.describe(v)}")
-            if isinstance(v, str) and unprintable(v):
-                raise where.error(name, f"matrix.{key}", f"{v!r}: a matrix value names stage instances and may "
-                                  f"not hold unprintable characters (control, format or unassigned)")
-        if len({_label(v) for v in values}) != len(values):
+        else:
+            for v in values:
+                if not isinstance(v, (str, int, float, bool)):
+                    raise where.error(name, f"matrix.{key}", f"an array's values must be strings, numbers or booleans "
+                                      f"(they name the instances), got {P.describe(v)}; give arrays and tables by "
+                                      f"name instead: matrix.{key} = {{ NAME = VALUE, ... }}")
+            labels = [_label(v) for v in values]
+        for text in labels:
+            if unprintable(text) or not text:
+                raise where.error(name, f"matrix.{key}", f"{text!r}: a matrix value names stage instances and may "
+                                  f"not be empty or hold unprintable characters (control, format or unassigned)")
+        if len(set(labels)) != len(labels):
             raise where.error(name, f"matrix.{key}", "lists a value twice")
 
     foreach = table.get("foreach")
@@ -438,12 +516,13 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
                               f"whose instances this stage runs once each; rename one")
 
     params = {k: v for k, v in table.items() if k not in STAGE_KEYS}
-    return _Table(name, kind, module, inputs, matrix, foreach, params)
+    return _Table(name, kind, module, inputs, matrix, foreach, params, where, root)
 
 
-def _dependency_order(specs: dict[str, _Table], where: _Where) -> list[str]:
+def _dependency_order(specs: dict[str, _Table]) -> list[str]:
     deps: dict[str, list[str]] = {}
     for name, spec in specs.items():
+        where = spec.where
         deps[name] = []
         for ref in spec.inputs:
             base = ref.partition("@")[0]
@@ -461,7 +540,7 @@ def _dependency_order(specs: dict[str, _Table], where: _Where) -> list[str]:
             return
         if state.get(name) == 1:
             cycle = path[path.index(name):] + [name]
-            raise where.error(cycle[0], "inputs", "dependency cycle: " + " -> ".join(cycle))
+            raise specs[cycle[0]].where.error(cycle[0], "inputs", "dependency cycle: " + " -> ".join(cycle))
         state[name] = 1
         for up in deps[name]:
             visit(up, path + [name])
@@ -473,26 +552,31 @@ def _dependency_order(specs: dict[str, _Table], where: _Where) -> list[str]:
     return order
 
 
-def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], root: Path, outputs: Path,
-            where: _Where):
+def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], root: Path, outputs: Path):
+    """The instances of one table. `root` is the stages file's folder (the cache key's paths are
+    relative to it); the table's own relative paths are taken from its file's (spec.root)."""
+    where = spec.where
     upstream_choices: list[list[tuple[str | None, dict[str, Any]]]] = [[(None, {})]]
     if spec.foreach:
         upstream_choices = [[(n, done[n].labels) for n in bases[spec.foreach]]]
     keys = list(spec.matrix)
-    combos = list(itertools.product(*(spec.matrix[k] for k in keys)))
+    choices = [list(v.items()) if isinstance(v, dict) else [(_label(x), x) for x in v]
+               for v in (spec.matrix[k] for k in keys)]
+    combos = list(itertools.product(*choices))
     for (fe_instance, fe_labels), combo in itertools.product(upstream_choices[0], combos):
-        own = dict(zip(keys, combo))
-        labels = {**fe_labels, **own}
+        own = {k: value for k, (_, value) in zip(keys, combo)}
+        named = {k: label if isinstance(spec.matrix[k], dict) else value for k, (label, value) in zip(keys, combo)}
+        labels = {**fe_labels, **named}
         name = spec.name + ("@" + ",".join(f"{k}={_label(v)}" for k, v in labels.items()) if labels else "")
         try:
-            params = P.build(spec.module.Params, _with_values(spec.params, own), root)
+            params = P.build(spec.module.Params, _with_values(spec.params, own), spec.root)
         except P.ParamError as e:
-            key = e.key if e.key not in own else f"matrix.{e.key}"
-            raise where.error(spec.name, key, e.message + (f" (in instance {name})" if labels else "")) from None
+            raise where.error(spec.name, _matrix_key(e.key, own), e.message + (f" (in instance {name})" if labels else "")
+                              ) from None
         for key, path in P.input_paths(params).items():
             problem = input_problem(path, outputs)
             if problem:
-                raise where.error(spec.name, key if key not in own else f"matrix.{key}", problem)
+                raise where.error(spec.name, _matrix_key(key, own), problem + (f" (in instance {name})" if labels else ""))
         slots = []
         for ref in spec.inputs:
             if ref == spec.foreach:
@@ -518,15 +602,55 @@ def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], r
                     params_json=P.to_json(params, root), inputs=slots, labels=labels)
 
 
-def _flatten(matrix: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """{'cameras': {'grid_n': [2, 3]}} -> {'cameras.grid_n': [2, 3]} (TOML's dotted keys nest)."""
+def _matrix_entries(matrix: dict[str, Any], cls: type | None, prefix: str = "") -> dict[str, Any]:
+    """A matrix table as {dotted key: array of values, or table of named values}: a table goes
+    one level down where its key names a nested dataclass of `cls` (or a key `cls` does not
+    know, for the caller to refuse), and is a table of named values where the parameter is
+    anything else (an array of objects, a table)."""
     out = {}
+    types_ = P.hints(cls) if cls is not None and dataclasses.is_dataclass(cls) else {}
     for key, value in matrix.items():
-        if isinstance(value, dict):
-            out.update(_flatten(value, f"{prefix}{key}."))
+        tp = types_.get(key)
+        inner = _dataclass_of(tp) if tp is not None else None
+        if isinstance(value, dict) and (inner is not None or tp is None):
+            out.update(_matrix_entries(value, inner, f"{prefix}{key}."))
         else:
             out[f"{prefix}{key}"] = value
     return out
+
+
+def _dataclass_of(tp: Any) -> type | None:
+    """The dataclass a parameter's type is (or is optionally), else None."""
+    import typing
+
+    if dataclasses.is_dataclass(tp):
+        return tp
+    if typing.get_origin(tp) is typing.Annotated:
+        return _dataclass_of(typing.get_args(tp)[0])
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        found = [_dataclass_of(a) for a in typing.get_args(tp) if a is not type(None)]
+        return found[0] if len(found) == 1 else None
+    return None
+
+
+def _matrix_keys(table: Any) -> set[str]:
+    """The dotted keys a table's matrix sweeps, read with its kind's types where the kind loads."""
+    matrix = table.get("matrix") if isinstance(table, dict) else None
+    if not isinstance(matrix, dict):
+        return set()
+    try:
+        cls = load_kind(table["kind"]).Params if isinstance(table.get("kind"), str) else None
+    except UserError:
+        cls = None
+    return set(_matrix_entries(matrix, cls))
+
+
+def _matrix_key(key: str, own: dict[str, Any]) -> str:
+    """A parameter's key as the stages file gives it: under `matrix.` when a matrix value holds it."""
+    for k in own:
+        if key == k or key.startswith(k + ".") or key.startswith(k + "["):
+            return f"matrix.{key}"
+    return key
 
 
 def _nested_get(table: dict[str, Any], dotted: str) -> Any:
