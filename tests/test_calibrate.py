@@ -72,6 +72,7 @@ def _pose_errors(art, scene):
     return np.median(rot), np.median(trans), cams[0]
 
 
+@pytest.mark.slow
 def test_aruco_poses_match_ground_truth(project, scene):
     code, err, art = _calibrate(project, scene, images=str(scene / "images"), refine_focal=False, fx=scene_fx(scene))
     assert code == 0, err
@@ -85,6 +86,7 @@ def scene_fx(scene) -> float:
     return read_transforms(scene / "transforms.json")[0][0].fx
 
 
+@pytest.mark.slow
 def test_aruco_recovers_a_focal_length_3_percent_off(project, scene):
     code, err, art = _calibrate(project, scene, images=str(scene / "images"), fx=scene_fx(scene), focal_scale=1.03)
     assert code == 0, err
@@ -93,6 +95,7 @@ def test_aruco_recovers_a_focal_length_3_percent_off(project, scene):
     assert rot < 0.2 and trans < 2.0
 
 
+@pytest.mark.slow
 def test_calibrate_from_an_input_stage_reports_errors_against_truth(project, scene):
     project.stages(f'[pipeline]\nname = "t"\ndevice = "cpu"\n[stages.calibrate]\nkind = "calibrate"\n'
                    f'dataset = "{scene}"\nmethod = "known"\n')
@@ -105,6 +108,7 @@ def test_calibrate_from_an_input_stage_reports_errors_against_truth(project, sce
     assert os.stat(paths[0]).st_nlink >= 2  # hard-linked, not copied
 
 
+@pytest.mark.slow
 def test_bad_views_are_excluded_and_listed(project, scene):
     photos = project.root / "photos"
     photos.mkdir()
@@ -127,6 +131,7 @@ def test_bad_views_are_excluded_and_listed(project, scene):
     assert len(read_transforms(art / "transforms.json")[0]) == len(used)
 
 
+@pytest.mark.slow
 def test_too_few_usable_views_fails_clearly(project, scene):
     photos = project.root / "photos"
     photos.mkdir()
@@ -137,6 +142,7 @@ def test_too_few_usable_views_fails_clearly(project, scene):
     assert "fewer than min_views = 3" in err and "0 board marker(s) found" in err
 
 
+@pytest.mark.slow
 def test_pose_that_is_not_rigid_is_a_one_line_error(project, scene):
     cams, paths, _ = read_transforms(scene / "transforms.json")
     bad = cams[2].c2w.copy()
@@ -165,6 +171,7 @@ def test_transforms_round_trip_is_exact(tmp_path):
     assert (tmp_path / "a.json").read_bytes() == (tmp_path / "b.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_transforms_import_with_camera_angle_only_and_no_extensions(project, scene):
     src = project.root / "blender"
     (src / "train").mkdir(parents=True)
@@ -182,6 +189,7 @@ def test_transforms_import_with_camera_angle_only_and_no_extensions(project, sce
     np.testing.assert_allclose(got[1].position, 2.0 * cams[1].position)
 
 
+@pytest.mark.slow
 def test_colmap_model_round_trips_to_the_same_poses(project, scene):
     cams, paths, _ = read_transforms(scene / "transforms.json")
     model = project.root / "sparse"
@@ -236,6 +244,7 @@ def _board_view(scene):
     return board, gray, detect(gray, board, detector), w2c, Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2])
 
 
+@pytest.mark.slow
 def test_board_search_finds_the_markers_one_decoded_marker_leads_to(scene):
     from pipeline.calibration.board_search import pose_from_board
     from pipeline.calibration.markers import Detection
@@ -251,6 +260,7 @@ def test_board_search_finds_the_markers_one_decoded_marker_leads_to(scene):
     assert 1000 * np.linalg.norm(centre(pose) - centre(w2c)) < 5.0
 
 
+@pytest.mark.slow
 def test_board_search_refuses_a_marker_where_none_is(scene):
     """A marker 'decoded' on a blank image leads to markers whose bits are not there."""
     from pipeline.calibration.board_search import pose_from_board

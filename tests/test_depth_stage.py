@@ -63,6 +63,7 @@ target = [0.0, 0.0, 0.02]
 """
 
 
+@pytest.mark.slow
 def test_depth_stage_writes_every_method_and_scores_it(project):
     project.stages(STAGES + OWN_CAMERA)
     code, _, err = project.cli("run")
@@ -118,6 +119,7 @@ def test_depth_stage_writes_every_method_and_scores_it(project):
     assert metrics["model"] == "checkpoints/model_00100.npz"
 
 
+@pytest.mark.slow
 def test_bad_depth_settings_are_refused_by_name(project):
     project.stages(STAGES.replace("iterations = 300", "iterations = 20"))
     assert project.cli("run", "--rerun", "off", "--until", "train")[0] == 0

@@ -4,6 +4,8 @@ of bad input."""
 
 import json
 
+import pytest
+
 from bottle_scene import BOTTLE_SCENE
 
 STAGES = BOTTLE_SCENE + """
@@ -45,6 +47,7 @@ def run(ctx, p):
 '''
 
 
+@pytest.mark.slow
 def test_planned_grasps_on_true_depth_lift_the_bottle(project):
     project.stages(STAGES)
     code, _, err = project.cli("run")  # with the Rerun recording, as a user runs it
@@ -74,6 +77,7 @@ def test_planned_grasps_on_true_depth_lift_the_bottle(project):
     assert json.loads((out / "trials.json").read_text())["trials"] == trials
 
 
+@pytest.mark.slow
 def test_inputs_without_a_scene_or_grasps_are_refused(project):
     # Refused when the stages file loads, before anything runs.
     project.stages(STAGES.replace('inputs = ["scene", "truth", "sensor"]', 'inputs = ["truth"]'))

@@ -45,6 +45,7 @@ def _trial(world, centre, closing=(0.0, 1.0, 0.0), approach=DOWN, seed=0, object
     return run_trial(objs, table_friction, urdf, sim, ik, grasp, nearest_object(objs, contacts), seed)
 
 
+@pytest.mark.slow
 def test_grasp_through_the_centre_lifts_the_cylinder_nine_times_in_ten(world):
     centre = [*CYLINDER, 0.05]
     results = [_trial(world, centre, seed=s) for s in range(10)]
@@ -56,6 +57,7 @@ def test_grasp_through_the_centre_lifts_the_cylinder_nine_times_in_ten(world):
         assert 0.03 < r.opening_after_close < 0.04  # closed on 36 mm of glass
 
 
+@pytest.mark.slow
 def test_the_jaws_open_to_the_grasps_opening(world):
     # 36 mm of glass: jaws opened to 46 mm pass beside it and lift it; opened to 30 mm the fingers
     # come down on its rim and nothing is lifted.
@@ -89,6 +91,7 @@ def test_approach_through_another_object_collides(world):
     assert r.outcome == "collided" and r.collided_with == "block", (r.outcome, r.detail)
 
 
+@pytest.mark.slow
 def test_a_seed_fixes_the_trial(world):
     centre = [*CYLINDER, 0.05]
     a, b = (_trial(world, centre, seed=3).to_json() for _ in range(2))

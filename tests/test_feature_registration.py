@@ -58,6 +58,7 @@ def board_photos(tmp_path_factory):
     return photos, root / "board.json", poses
 
 
+@pytest.mark.slow
 def test_a_view_is_placed_by_its_features_against_the_known_ones(board_photos):
     from pipeline.calibration import feature_registration as fr
 
@@ -74,6 +75,7 @@ def test_a_view_is_placed_by_its_features_against_the_known_ones(board_photos):
         assert 1000 * np.linalg.norm(centre(found.w2c) - centre(poses[target])) < 2.0
 
 
+@pytest.mark.slow
 def test_featureless_views_are_not_placed(board_photos):
     """A uniform image and one of another board's speckle have nothing that triangulates."""
     from pipeline.calibration import feature_registration as fr
@@ -119,6 +121,7 @@ def _calibrated(tmp_path, method: str, images, board_file, min_views: int):
     return run_cli(project, "run", "--rerun", "off"), project / "outputs" / "t" / "calibrate"
 
 
+@pytest.mark.slow
 def test_the_calibrate_stage_places_a_view_whose_markers_are_covered(board_photos, tmp_path):
     """method aruco_features (the default): every marker of one photo painted over, the view is
     placed by its features; method aruco leaves it out, saying why."""
@@ -146,6 +149,7 @@ def test_the_calibrate_stage_places_a_view_whose_markers_are_covered(board_photo
     assert 1000 * np.linalg.norm(cam.position - truth.position) < 3.0
 
 
+@pytest.mark.slow
 def test_views_placed_by_features_count_towards_min_views(board_photos, tmp_path):
     """Seven of the twelve photos with every marker painted over, min_views = 7: aruco stops with
     one line (5 views); aruco_features starts from those 5 and places the rest by their
@@ -164,6 +168,7 @@ def test_views_placed_by_features_count_towards_min_views(board_photos, tmp_path
         [(os.path.basename(v["file"]), v.get("reason")) for v in report["views"]]
 
 
+@pytest.mark.slow
 def test_a_view_left_out_is_handed_on_with_first_guesses_of_its_pose(board_photos, tmp_path):
     """One photo with all but one marker painted over and its work area blanked: neither the
     board nor its features place it, so calibrate leaves it out and hands it on in

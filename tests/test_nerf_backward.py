@@ -233,7 +233,8 @@ def test_a_level_too_fine_for_a_dense_table_is_hashed_even_past_int32_vertex_cou
 # tiles at the edges of 18, 17, 5 and 3), the input-major weights (`major`), and 8-sample tiles
 # of the layers (n = 7 is all tail, n = 19 two tiles and a tail).
 @pytest.mark.parametrize("tiled,major,rows", [(False, False, 4), (True, True, 4), (True, True, 8)])
-@pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17), (24, 20, 8), (40, 36, 4)])
+@pytest.mark.parametrize("k,m,j", [(5, 4, 3), (20, 18, 17), pytest.param(24, 20, 8, marks=pytest.mark.slow),
+                                   pytest.param(40, 36, 4, marks=pytest.mark.slow)])
 def test_two_layer_mlp_backward(k, m, j, tiled, major, rows, monkeypatch):
     """y = W2 relu(W1 x): the input gradient with the ReLU's backward fused in, and both weight
     gradients."""
@@ -497,8 +498,9 @@ def test_opacity_prior_backward(t_stop):
 
 
 @pytest.mark.parametrize("hidden,major,fused,levels_scaled", [
-    (4, False, False, False), (20, False, False, False), (20, True, False, False), (4, False, True, False),
-    (20, False, True, False), (4, False, False, True), (4, False, True, True)])
+    (4, False, False, False), pytest.param(20, False, False, False, marks=pytest.mark.slow), (20, True, False, False),
+    (4, False, True, False), pytest.param(20, False, True, False, marks=pytest.mark.slow), (4, False, False, True),
+    (4, False, True, True)])
 def test_full_loss_backward_through_field_and_renderer(hidden, major, fused, levels_scaled):
     # narrow and wide layers; both layouts; layer by layer and per sample (mlp_fused); with the
     # coarse-to-fine level weights (kernels/nerf/level_weights.py)

@@ -166,6 +166,7 @@ def test_eight_bit_images_stay_on_the_device_as_bytes():
     assert floats.images.dtype == ti.f32
 
 
+@pytest.mark.slow
 def test_a_near_plane_keeps_every_training_sample_that_far_from_its_camera():
     from pipeline.nerf.field import FieldConfig
     from pipeline.nerf.trainer import TrainConfig, Trainer, Views

@@ -13,6 +13,8 @@ ray = pytest.importorskip("ray")
 from pipeline.engine.cache import MANIFEST  # noqa: E402
 from test_engine import MATRIX  # noqa: E402
 
+pytestmark = pytest.mark.slow  # each test starts a Ray instance
+
 DIES = '''
 """Test kind: writes a partial file, then its worker is killed unless DIED_ONCE exists (always,
 with always = true)."""

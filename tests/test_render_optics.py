@@ -125,6 +125,7 @@ def test_ground_truth_depth_of_the_table_plane_is_exact(tilt_deg):
     assert (ids == 0).all()
 
 
+@pytest.mark.slow
 def test_the_same_kernels_compile_for_cuda(wp, tmp_path):
     """No GPU here, but Warp's NVRTC builds the very kernels the CPU runs for an H100 (sm_90)."""
     import kernels.render.pathtrace

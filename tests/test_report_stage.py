@@ -38,6 +38,7 @@ inputs = ["scene", "train", "depth", "grasp_threshold", "grasp_truth", "execute"
 """
 
 
+@pytest.mark.slow
 def test_report_gathers_the_pipeline(project):
     project.stages(STAGES)
     code, _, err = project.cli("run")
@@ -83,6 +84,7 @@ def test_report_needs_inputs(project):
     assert code == 2 and "report: needs input stages" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_report_of_a_sweep_has_grids_and_a_picture_per_instance(project):
     project.stages(DEPTH_STAGES.replace('inputs = ["train", "scene"]',
                                         'inputs = ["train", "scene"]\nmatrix = { threshold = [10.0, 15.0] }') + """

@@ -4,6 +4,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 import trimesh
 
 from pipeline.formats.transforms import read_transforms
@@ -38,6 +39,7 @@ def _project(project, seed=0):
     return project.root / "outputs" / "t" / "scene"
 
 
+@pytest.mark.slow
 def test_scene_writes_a_nerf_dataset_with_ground_truth(project):
     out = _project(project)
     code, _, err = project.cli("run")

@@ -380,6 +380,7 @@ inputs = ["cal"]
 """ + TINY_TRAIN
 
 
+@pytest.mark.slow
 def test_a_dataset_without_test_views_trains_and_the_report_says_no_held_out_views(project):
     """The scene's `cameras.test_every = 0` is "no test split", and so is a calibrate stage's
     import of it: both train, with no held-out scores, and the report says why."""
@@ -406,6 +407,7 @@ def _files(folder: Path) -> dict[str, bytes]:
             if p.is_file() and p.name != ".pipeline.json"}
 
 
+@pytest.mark.slow
 def test_a_retrained_model_of_the_same_bytes_leaves_depth_fresh(project):
     """CPU training is deterministic: trained again (a parameter that changes the key but not
     the model), train writes the same bytes, and depth is cut off instead of rerun."""

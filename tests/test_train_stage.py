@@ -50,6 +50,7 @@ def _rerun_entities(project) -> set[str]:
     return {line.split()[0] for line in summary.splitlines()}
 
 
+@pytest.mark.slow
 def test_train_learns_and_writes_model_and_metrics(project):
     project.stages(STAGES)
     code, _, err = project.cli("run")
@@ -99,6 +100,7 @@ def test_images_that_do_not_match_their_cameras_are_refused(project):
     assert len(kept) == len(doc["frames"]) - 1
 
 
+@pytest.mark.slow
 def test_cut_out_rgba_images_train_on_random_backgrounds(project):
     """A dataset of RGBA cut-outs (Blender's NeRF format): the object on a transparent
     background. Each ray gets a random background colour, so the field learns nothing where
@@ -135,6 +137,7 @@ def test_cut_out_rgba_images_train_on_random_backgrounds(project):
     assert render[background].mean() > 0.9  # white: no geometry painted where alpha was 0
 
 
+@pytest.mark.slow
 def test_divergence_stops_training_naming_the_step(project):
     """A learning rate that blows the parameters up: training stops with a clear error that
     names the step, and leaves no model behind."""
@@ -166,6 +169,7 @@ def test_a_negative_distortion_weight_is_refused(project):
     assert "[stages.train] distortion: expected number >= 0, got number -0.1" in err
 
 
+@pytest.mark.slow
 def test_the_distortion_term_streams_to_rerun_beside_the_loss(project):
     project.stages(STAGES.replace("iterations = 300", "iterations = 20\ndistortion = 0.05")
                    .replace("checkpoints = [50]", "checkpoints = []"))
@@ -191,6 +195,7 @@ def test_the_train_stage_itself_refuses_images_that_do_not_match_their_cameras(t
         _load_views(tmp_path / "transforms_train.json")
 
 
+@pytest.mark.slow
 def test_early_stop_makes_no_check_while_the_occupancy_grid_is_rewarmed(project):
     # 300 steps, rewarms of 32 steps from 60, 120, 180 and 240 (the default fifth): the check at
     # 80 falls in one (its bitfield holds every cell) and is not made.
@@ -202,6 +207,7 @@ def test_early_stop_makes_no_check_while_the_occupancy_grid_is_rewarmed(project)
     assert metrics["early_stop"]["stopped_at"] == 160
 
 
+@pytest.mark.slow
 def test_early_stop_ends_training_once_the_overhead_depth_has_settled(project):
     # A change share of 1 counts every check as settled: the first check has nothing to compare
     # with, the next two settle, so training stops at the third check. No rewarm of the occupancy
@@ -219,6 +225,7 @@ def test_early_stop_ends_training_once_the_overhead_depth_has_settled(project):
     assert metrics["loss_curve"][-1][0] <= 120
 
 
+@pytest.mark.slow
 def test_metrics_carry_the_failure_signals(project):
     project.stages(STAGES)
     code, _, err = project.cli("run")
@@ -292,6 +299,7 @@ def _trained_on(views, box, field, cfg, truth, c2w, intrinsics=None):
     return trainer
 
 
+@pytest.mark.slow
 def test_pose_refinement_walks_perturbed_cameras_back(project):
     """A field trained on the true poses, then trained on with every view's camera turned by 2
     degrees about its centre and moved by 2 cm: the refinement brings the cameras back, as the
@@ -311,6 +319,7 @@ def test_pose_refinement_walks_perturbed_cameras_back(project):
     assert after < 0.75 * before, (before, after)
 
 
+@pytest.mark.slow
 def test_focal_refinement_corrects_a_wrong_focal_length(project):
     """Focal lengths guessed 6 % long on every view, poses true: the shared focal correction
     takes at least half the error away in 400 steps (a move along the optical axis looks much
@@ -326,6 +335,7 @@ def test_focal_refinement_corrects_a_wrong_focal_length(project):
     assert np.allclose(error, error[0]) and abs(error[0]) < 0.03, error[0]
 
 
+@pytest.mark.slow
 def test_test_time_alignment_fits_held_out_poses_to_the_field(project):
     """align_views moves held-out cameras, turned 1.5 degrees and moved 1.5 cm, towards the
     poses the field was trained in, with the field left as it was."""
@@ -367,6 +377,7 @@ class _QuietContext:
         self.warnings.append(message)
 
 
+@pytest.mark.slow
 def test_left_out_views_are_placed_by_the_frozen_field_or_listed(project, tmp_path, monkeypatch):
     """transforms_unplaced.json with two views: a training image whose only guess is 1.5 degrees
     and 1.5 cm off, and an image of noise guessed at a training view's pose. The field places the
@@ -416,6 +427,7 @@ def test_left_out_views_are_placed_by_the_frozen_field_or_listed(project, tmp_pa
     assert before > 1.0 and after < 0.75 * before, (before, after)
 
 
+@pytest.mark.slow
 def test_refined_poses_are_written_and_scored(project):
     """With refine_poses the stage writes transforms.json of the refined training poses and
     scores them against the scene's truth; given true poses, refinement keeps them close."""
