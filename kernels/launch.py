@@ -4,9 +4,9 @@ A training step launches about forty small kernels, and Taichi 1.7's Python laun
 more than most of them run: each call re-derives the kernel's instance from every argument
 (type checks, a key tuple, a dictionary lookup), asks the compilation manager for the compiled
 kernel, and sets the arguments through nested closures. On the dev VM that is 45 of the 60 us
-of a one-scalar kernel and 120 of the 180 us of a six-ndarray one (benchmarks/RESULTS.md,
-"GPU speed (issue 10, session 12)"). A step of 2^18 samples on an H200 waited on those
-launches, not on the card (session 11, same file).
+of a one-scalar kernel and 120 of the 180 us of a six-ndarray one (benchmarks/history/
+gpu_speed.md, "Fewer and cheaper launches"). A step of 2^18 samples on an H200 waited on those
+launches, not on the card (the same file, "What bounds the step: the host's kernel launches").
 
 The short path keeps, per kernel, the compiled kernel of each instance it has launched, keyed
 by what decides the instance here: the template arguments' values and each ndarray's type,

@@ -10,7 +10,8 @@ cache), it
   kept for error messages and debug info. A body unrolled by ti.static is visited once per
   iteration, so a training step's kernels ask for 19 000 messages of which 4 000 differ.
 On the dev VM the two cost a warm start about 0.6 and 0.7 s of its 4.4 s first step
-(benchmarks/RESULTS.md, "GPU speed (issue 10, session 13)").
+(benchmarks/history/gpu_speed.md, "More threads for the march and the render, fewer host draws,
+a faster frontend").
 
 `install()` keeps each function's source by its code object, and each message by what decides
 it (the function's file, first line, name and indent; the node's kind and its start and end

@@ -23,7 +23,8 @@ Every result is the z-depth along the optical axis, NaN where the method found n
 stops at its first crossing instead of marching on until it is opaque. Steps lie at
 t0 + i step, every one looked up in the occupancy grid: jumping over empty cells to the same
 steps (march.next_step, as training marches) made this kernel 30-45 % slower on an H200
-(benchmarks/RESULTS.md), its steps being few and its density evaluations most of the work.
+(benchmarks/history/gpu_speed.md: the H200's depth timings with and without the jumps), its
+steps being few and its density evaluations most of the work.
 Shapes: table (L, T, F), resolution (L, 3), w1 (H, L*F), w2 (>=1, H), occupancy (gx, gy, gz) uint8
 over the box; out (4, h*w): vanilla, median, threshold, opacity.
 """

@@ -4,8 +4,8 @@ samples: on a GPU one kernel in which each ray, marched in pieces by a thread ea
 samples, reserves their places with one atomic add and writes them (march_samples); on a CPU in
 ray order, by count, a serial scan and a write (march_count, exclusive_scan, march_write). The
 atomic packing trained the CPU's default scene to 0.2-0.4 dB less held-out PSNR in four runs out
-of four, the ordered one not (see benchmarks/RESULTS.md): the cause is not understood, so the CPU
-keeps the order.
+of four, the ordered one not (benchmarks/history/gpu_speed.md, "The CPU path after these
+changes"): the cause is not understood, so the CPU keeps the order.
 
 Box: [box_min, box_max] in world units; samples carry box-normalised positions in [0, 1]^3 (the
 field's input), the world-space step `delta` and distance `t`. occupancy (gx, gy, gz) uint8 over

@@ -32,13 +32,14 @@ def frame_similarity(src: np.ndarray, dst: np.ndarray, iterations: int = 100) ->
     tail (on the default scene's board poses: median 1.1 mm, a few of 4-6 mm), and equal weights
     let those few set the frame: the true cameras, mapped by the inverse of the least-squares
     fit to their board poses, kept 0.54-0.61 mm of frame error on three arrangements, by this
-    fit's 0.27-0.41 mm (benchmarks/RESULTS.md, "A robust frame").
+    fit's 0.27-0.41 mm (benchmarks/history/calibration_and_poses.md, "A robust frame").
 
     A board's cameras are better turned than placed: a pose from a few markers trades a turn of
     its centre about the markers against its orientation, and on the grid's arrangements the
     calibrated centres were turned 0.07-0.08 degrees about the scene all together while the
-    orientations' mean was 0.02-0.03 degrees off (benchmarks/RESULTS.md, "The held frame turned
-    by the cameras' orientations"). `similarity` of the centres alone takes the first."""
+    orientations' mean was 0.02-0.03 degrees off (benchmarks/history/calibration_and_poses.md,
+    "The held frame turned by the cameras' orientations"). `similarity` of the centres alone
+    takes the first."""
     from scipy.spatial.transform import Rotation
 
     src, dst = np.asarray(src, float), np.asarray(dst, float)

@@ -5,7 +5,7 @@ Needs only numpy.
 The failure they were made for: a field that leaves part of the table out, making it clear
 enough to show what lies under it, and explains those pixels by a haze above the table that
 only the views close to it reveal (one training seed in four before the box's floor was made
-opaque; benchmarks/RESULTS.md, "Training over seeds").
+opaque; benchmarks/history/training.md, "Training over seeds").
 """
 
 from __future__ import annotations

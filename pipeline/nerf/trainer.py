@@ -79,7 +79,7 @@ class TrainConfig:
     """Weight of the sparsity prior on the samples' opacity (kernels/nerf/opacity_prior.py): a
     haze that only some views' pixels pay for costs what it covers (0: off). At 0.001-0.003 it
     took the skirts round the glass away but thinned the glass and the table's dark squares
-    (benchmarks/RESULTS.md, "What the false surfaces on glass are made of")."""
+    (benchmarks/history/training.md, "What the false surfaces on glass are made of")."""
     near_plane: float = 0.0
     """A near plane for every training camera, as a fraction of the cameras' median distance to the
     box's centre: a ray's samples start that far from its camera, so that no view can paint the

@@ -36,7 +36,8 @@ class Params:
     """Training steps (about 3.7 minutes for the default scene on 2 CPU cores)."""
     target_samples: Annotated[int, Range(1, 1 << 22)] | None = None
     """Samples per step; the rays per step adapt to it. Unset: 16384 on the CPU (on 2 cores many
-    small steps learn faster than few large ones, see benchmarks/RESULTS.md), 2^18 on CUDA."""
+    small steps learn faster than few large ones: benchmarks/history/training.md, "Train: NeRF on
+    the CPU"), 2^18 on CUDA."""
     lr: PositiveFloat = 0.01
     """Adam learning rate (decayed by 3x at 60 % and 10x at 85 % of training)."""
     step_size: Annotated[float, Range(1e-5, 0.1)] = 0.0015
@@ -69,8 +70,8 @@ class Params:
     no gradient, and the distortion loss thins a clear wall below the occupancy threshold on its
     way: a singulated beaker's and tumbler's walls read see-through on 38-39 % of their glass and
     no grasp held. Rewarmed every fifth of the training, under 1 %, and the beaker lifts 10/10;
-    once, half-way, the beaker's wall stayed out (benchmarks/RESULTS.md, "Walls culled for
-    good")."""
+    once, half-way, the beaker's wall stayed out (benchmarks/history/training.md,
+    "Walls culled for good")."""
     checkpoints: list[Steps] = field(default_factory=list)
     """Iterations at which to save checkpoints/model_NNNNN.npz as well."""
     preview_every: NonNegativeInt = 100
@@ -89,30 +90,31 @@ class Params:
     no cap; nothing when `distortion` is 0). Uncapped, a glass pays for the whole distance to the
     table it shows, so a weight that clears a small object's halo pushes a tall vessel's walls out
     of the field (58 % of the default clutter's glass see-through at 0.05); capped at 3 cm it pays
-    no more than a small object's haze does (benchmarks/RESULTS.md, "Cubic cells and the capped
-    distortion loss")."""
+    no more than a small object's haze does (benchmarks/history/training.md, "Cubic cells
+    and the capped distortion loss")."""
     distortion_ramp: Fraction = 0.5
     """Fraction of the training over which the distortion weight rises linearly from 0 to
     `distortion` (0: the full weight from the first step). Ramped in over the first half, ten runs
     (five seeds on two layouts) each lifted 9-10/10, where with the full weight from the start one
     of them lifted 8/10, and the tape dispenser's top and the safety glasses' lenses read
-    see-through less often (benchmarks/RESULTS.md, "The train stage's defaults over seeds")."""
+    see-through less often (benchmarks/history/training.md, "The train stage's defaults over
+    seeds")."""
     opaque_floor: bool = True
     """Nothing is seen through the scene box's floor: rays that leave the box through it see
     black, not the learned environment map. Right for a tabletop capture whose box floor lies in
     or just under the table. Without it the environment's lower half, seen through a half-clear
     table, let a field leave the table's plain margin out and float a haze 4-11 cm above it
     instead: one training seed in four scored 23 dB held out against 26.9 so, and vanilla depth
-    lost the table's dark squares (benchmarks/RESULTS.md, "Training over seeds"). Turn it off for
-    a capture of objects in the air."""
+    lost the table's dark squares (benchmarks/history/training.md, "Training over seeds"). Turn it
+    off for a capture of objects in the air."""
     near_plane: Annotated[float, Range(0, 0.9)] = 0.5
     """Every camera's rays start this fraction of the cameras' median distance to the scene box's
     centre in front of it (0: at the camera), held-out views alike. Nothing a single view
     crosses just in front of itself is trained, so no view can paint floaters there for itself.
     On `experiments/seeds.toml`'s layout 1, whose box top passes a few cm from the 40-degree
     ring, the grasps had closed on such floaters (2/10, 7/10 and 0/10 lifted under three seeds);
-    at 0.5 five seeds lift 6-10/10 there and 9-10/10 on the default scene (benchmarks/RESULTS.md,
-    "The near plane over five seeds"). Keep it short of the nearest object: a capture whose
+    at 0.5 five seeds lift 6-10/10 there and 9-10/10 on the default scene (benchmarks/history/
+    training.md, "The near plane over five seeds"). Keep it short of the nearest object: a capture whose
     cameras come closer to the objects than half their median distance to the box wants less."""
     view_ramp: Fraction = 0.0
     """Fraction of the training over which the colour network's view dependence fades in (0:
@@ -136,8 +138,8 @@ class Params:
     step, the default scene's true poses wandered to 0.12 degrees and 2.4 mm (medians) within 500
     steps, and were built into the field; held for the first tenth, they stayed within 0.04
     degrees and 0.8 mm, and poses perturbed by up to 1 degree and 1 cm came back to 0.11 degrees
-    and 1.5 mm instead of 0.13 degrees and 3.6 mm (benchmarks/RESULTS.md, "Camera refinement in
-    training")."""
+    and 1.5 mm instead of 0.13 degrees and 3.6 mm (benchmarks/history/calibration_and_poses.md, "Camera
+    refinement in training")."""
     pose_pivot: Annotated[float, Range(0, 2)] = 0.0
     """Where a view's correction turns its camera: about the point on its optical axis this
     fraction of its distance to the scene box's centre in front of it (0: about its own centre;
@@ -156,8 +158,8 @@ class Params:
     hold_pose_frame = false each camera moves back along its axis with it, so that the scene keeps
     its size in the image: 5000 steps bring a guess 10 % short to within 0.04 % and one 10 % long
     to within 0.5-1.1 %. A held frame would take that move back out: there the focal length
-    changes alone and recovers slowly (benchmarks/RESULTS.md, "The focal length refined as a
-    dolly zoom")."""
+    changes alone and recovers slowly (benchmarks/history/calibration_and_poses.md, "The
+    focal length refined as a dolly zoom")."""
     align_test_steps: NonNegativeInt = 300
     """With refine_poses: the field trains in the frame of its refined cameras, so each held-out
     view's pose is first fitted to its image with the field frozen (BARF's test-time alignment:
@@ -170,8 +172,8 @@ class Params:
     PLACE_MARGIN_DB of the held-out views (of the training views where none are held out) joins
     transforms.json, marked `"placed": "by the field"`, and the others are listed with their
     reasons. It does not train on them. A field frozen after 5000 steps placed views up to 2
-    degrees and 2.5 cm off to within 0.05 degrees and 0.3 mm (benchmarks/RESULTS.md, "How far off a
-    view may start")."""
+    degrees and 2.5 cm off to within 0.05 degrees and 0.3 mm (benchmarks/history/
+    calibration_and_poses.md, "How far off a view may start")."""
     early_stop_every: NonNegativeInt = 0
     """Every this many steps, render the threshold depth (m = 15 per metre) of a view straight
     down on the scene box and stop once it has settled: at two checks in a row, at most
@@ -200,14 +202,15 @@ class Params:
 
 
 DEVICE_DEFAULTS = {
-    # Measured on 2 CPU cores (benchmarks/RESULTS.md). CUDA takes the same field with 16 times
-    # the samples a step: Instant-NGP's sizes (16 levels of 2^19 entries, up to 2048 cells,
+    # Measured on 2 CPU cores (benchmarks/history/training.md). CUDA takes the same field with 16
+    # times the samples a step: Instant-NGP's sizes (16 levels of 2^19 entries, up to 2048 cells,
     # hidden 64: 16.8 M parameters against the default capture's 3.2 M pixels) overfit it, held-out
     # PSNR falling from 24.1 dB after 3 s to 22.7 dB after 20 s on an H200 while the training
     # views reached 29.3 dB; this field at 2^18 samples a step (the same steps, run on the CPU) held
     # 26.1 dB held-out and on the training views after 1527 steps, and its threshold depth gave
-    # 10/10 lifts after 477 (RESULTS.md, "GPU speed (issue 10, session 11)"). A capture of many
-    # more pixels can ask for the larger sizes through the parameters above.
+    # 10/10 lifts after 477 (benchmarks/history/gpu_speed.md, "Which field the train stage takes
+    # on CUDA"). A capture of many more pixels can ask for the larger sizes through the parameters
+    # above.
     "cpu": {"target_samples": 16384, "levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32},
     "cuda": {"target_samples": 1 << 18, "levels": 8, "log2_table": 16, "max_resolution": 1024, "hidden": 32},
 }
@@ -278,7 +281,7 @@ def run(ctx, p: Params) -> None:
              for k, v in (DEVICE_DEFAULTS["cuda" if arch == "cuda" else "cpu"]).items()}
     # Cubic hash-grid cells: a tabletop box is a fraction as tall as it is wide, and cells as flat
     # as the box put many times the cells (and hash collisions) into each level that its contents
-    # need (benchmarks/RESULTS.md, "Cubic cells and the capped distortion loss").
+    # need (benchmarks/history/training.md, "Cubic cells and the capped distortion loss").
     fcfg = FieldConfig(sizes["levels"], 2, sizes["log2_table"], p.base_resolution, sizes["max_resolution"],
                        sizes["hidden"], aspect=box_aspect(box))
     tcfg = TrainConfig(iterations=p.iterations, target_samples=sizes["target_samples"],
@@ -535,7 +538,7 @@ SPREAD_WARNING = 5.0
 """Held-out PSNR of the worst view this many dB or more under the median view's: part of the
 scene is wrong from some directions. The failing seed's lowest views score 15.7-18.0 dB against
 26.4 (10.6 dB under); the defaults' good runs on two layouts stay within 0.2-3.5 dB, a hard
-view of a tall clutter included (benchmarks/RESULTS.md, "Training over seeds")."""
+view of a tall clutter included (benchmarks/history/training.md, "Training over seeds")."""
 
 
 def _health(trainer, metrics: dict, metres_per_unit: float) -> dict:
