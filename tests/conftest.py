@@ -16,6 +16,11 @@ sys.dont_write_bytecode = True  # tests edit kind sources within the same second
 
 REPO = Path(__file__).resolve().parent.parent
 
+PLAIN_TRAINING = dict(occupancy_warmup=256, occupancy_rewarm=0.0, distortion=0.0, distortion_cap=0.0,
+                      distortion_ramp=0.0, near_plane=0.0)
+"""TrainConfig without the train stage's tuned extras (its defaults): no distortion loss, no
+near plane, no occupancy rewarm, a long warm-up; what the trainer's own tests are written for."""
+
 
 @pytest.fixture(scope="session", autouse=True)
 def shared_hull_cache(tmp_path_factory):

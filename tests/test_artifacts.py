@@ -115,3 +115,39 @@ def test_every_shipped_kind_declares_its_outputs_consistently(kind):
             assert a.camera in outputs, f"{kind}.{name}'s camera {a.camera!r} is not declared"
         if a.when is not None:
             assert isinstance(a.when(defaults), bool)
+
+
+def _string_constants(source: str) -> list[str]:
+    """Every string constant of a module's code, docstrings left out."""
+    import ast
+
+    tree = ast.parse(source)
+    docstrings = set()
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(body, list):
+            for stmt in body:
+                if isinstance(stmt, ast.Expr) and isinstance(stmt.value, ast.Constant) and isinstance(stmt.value.value, str):
+                    docstrings.add(id(stmt.value))
+    return [n.value for n in ast.walk(tree)
+            if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in docstrings]
+
+
+def test_no_stage_module_spells_another_kinds_file_names():
+    """Consumers read other kinds' outputs through their declarations: no string in a stage
+    module's code holds a file name that another kind declares and its own kind does not."""
+    from pathlib import Path
+
+    kinds = known_kinds()
+    declared = {k: {a.path.split("{")[0] for _, a in load_kind(k).OUTPUTS.items()} for k in kinds}
+
+    def file_names(paths):  # names with an extension, and their last parts ("sensor/depth.npy" -> "depth.npy")
+        return {p for path in paths if "." in path for p in (path, path.rsplit("/", 1)[-1])}
+
+    found = []
+    for k in kinds:
+        strings = _string_constants(Path(load_kind(k).__file__).read_text())
+        own = file_names(declared[k])
+        theirs = set().union(*(file_names(declared[o]) for o in kinds if o != k)) - own
+        found += [(k, name, s) for s in strings for name in theirs if name in s]
+    assert not found, found

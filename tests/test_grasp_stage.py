@@ -63,7 +63,7 @@ def test_bad_depth_input_is_refused_with_its_name(project):
             f"sensor, truth, truth_opaque; got {value!r}" in err, err
     # A camera file that is missing or not a camera: named, no traceback.
     for key, value, words in (("camera", "sensor/nothing.json", "not found"),
-                              ("camera", "sensor/depth.npy", "is not a camera.json")):
+                              ("camera", "sensor/depth.npy", "is not a camera file")):
         project.stages(STAGES.replace('candidates = 400', f'{key} = "{value}"'))
         code, _, err = project.cli("run", "--rerun", "off")
         assert code != 0 and value.split("/")[-1] in err and words in err and "Traceback" not in err, err

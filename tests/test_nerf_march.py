@@ -4,6 +4,7 @@ buffers are full; pixels taken from the device's order; the jitter hash uniform 
 
 import numpy as np
 import pytest
+from conftest import PLAIN_TRAINING
 
 ti = pytest.importorskip("taichi")
 
@@ -158,7 +159,7 @@ def test_eight_bit_images_stay_on_the_device_as_bytes():
     c2w = np.tile(np.eye(4, dtype=np.float32), (2, 1, 1))
     intr = np.tile(np.float32([8.0, 8.0, 4.0, 3.0]), (2, 1))
     box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
-    cfg, field = TrainConfig(target_samples=1024, max_rays=512), FieldConfig(levels=2, log2_table=8, max_resolution=32)
+    cfg, field = TrainConfig(target_samples=1024, max_rays=512, **PLAIN_TRAINING), FieldConfig(levels=2, log2_table=8, max_resolution=32)
     codes = rng.integers(0, 256, (2, 6, 8, 3))
     eight_bit = Trainer(field, cfg, Views((codes / 255).astype(np.float32), c2w, intr), box)
     assert eight_bit.images.dtype == ti.u8 and np.array_equal(eight_bit.images.to_numpy(), codes)
@@ -182,7 +183,7 @@ def test_a_near_plane_keeps_every_training_sample_that_far_from_its_camera():
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32)
     views = Views(rng.uniform(size=(2, 6, 8, 3)).astype(np.float32), c2w, intr)
     for near, nearest in ((0.0, 2.0), (0.8, 2.4)):  # the box's near face; 0.8 of the cameras' distance
-        trainer = Trainer(field, TrainConfig(target_samples=4096, max_rays=512, near_plane=near), views, box)
+        trainer = Trainer(field, TrainConfig(target_samples=4096, max_rays=512, **dict(PLAIN_TRAINING, near_plane=near)), views, box)
         k = trainer.n_rays  # this step's rays (the next step's count adapts)
         trainer.step()
         starts, counts = trainer.starts.to_numpy()[:k], trainer.counts.to_numpy()[:k]
@@ -209,7 +210,8 @@ def test_a_rendered_distance_is_from_the_camera_whatever_the_near_plane():
     views = Views(rng.uniform(size=(1, 6, 8, 3)).astype(np.float32), c2w, intr)
     rendered = []
     for near in (0.0, 0.5):  # 1.5 units: short of the box, so both march the same space
-        trainer = Trainer(field, TrainConfig(target_samples=4096, max_rays=512, near_plane=near, step_size=0.01),
+        trainer = Trainer(field, TrainConfig(target_samples=4096, max_rays=512, step_size=0.01,
+                                                       **dict(PLAIN_TRAINING, near_plane=near)),
                           views, box)
         rendered.append(trainer.render_view(c2w[0], intr[0], 8, 6))
     (_, far_dist, far_opacity), (_, near_dist, near_opacity) = rendered
@@ -258,7 +260,7 @@ def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch, whole):
     images = rng.uniform(size=(n, 12, 16, 3)).astype(np.float32)
     box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
     cfg = TrainConfig(target_samples=4096, max_rays=256, step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
-                      occupancy_warmup=4)
+                      **dict(PLAIN_TRAINING, occupancy_warmup=4))
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
     runs = {}
     for gpu in (False, True):
@@ -293,7 +295,7 @@ def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
 
     views, box = _three_random_views(np.random.default_rng(6), 32, 24)
     cfg = TrainConfig(target_samples=8192, max_rays=2048, step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
-                      occupancy_warmup=4)
+                      **dict(PLAIN_TRAINING, occupancy_warmup=4))
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
     states = []
     for _ in range(2):
@@ -317,7 +319,8 @@ def test_a_rewarm_marches_every_cell_again_and_then_culls_anew():
     occupied = {}
     for rewarm in (0, 10):
         cfg = TrainConfig(iterations=22, target_samples=4096, max_rays=256, step_size=0.02, occupancy_cell=0.1,
-                          occupancy_every=2, occupancy_warmup=4, occupancy_rewarm=rewarm / 22)  # every 10 steps
+                          occupancy_every=2, **dict(PLAIN_TRAINING, occupancy_warmup=4,
+                                                    occupancy_rewarm=rewarm / 22))  # every 10 steps
         t = Trainer(field, cfg, views, box)
         occupied[rewarm] = []
         for _ in range(22):

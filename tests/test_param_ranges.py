@@ -154,6 +154,7 @@ OUT_OF_RANGE = [
     # report
     ("report", {"paper_lifted": {"object=flask": {"threshold": "11/10"}}}, "paper_lifted.object=flask.threshold"),
     ("report", {"paper_lifted": {"object=flask": {"threshold": "nine of ten"}}}, "paper_lifted.object=flask.threshold"),
+    ("report", {"paper_lifted": {"object=flask": {"threshold": "3/0"}}}, "paper_lifted.object=flask.threshold"),
 ]
 
 

@@ -7,6 +7,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
+from conftest import PLAIN_TRAINING
 
 STAGES = """
 [pipeline]
@@ -252,7 +253,8 @@ def _field_on_true_poses(project, **settings):
     views, doc, _ = _load_views(project.root / "outputs" / "t" / "scene" / "transforms_train.json", need_box=True)
     box = usable_box(doc)
     field = FieldConfig(4, 2, 12, 16, 128, 16, aspect=box_aspect(box))
-    cfg = TrainConfig(iterations=600, target_samples=8192, max_rays=8192, occupancy_cell=0.02, occupancy_warmup=32)
+    cfg = TrainConfig(iterations=600, target_samples=8192, max_rays=8192, occupancy_cell=0.02,
+                      **dict(PLAIN_TRAINING, occupancy_warmup=32))
     truth = Trainer(field, replace(cfg, **settings), views, box)
     for _ in range(600):
         truth.step(want_loss=False)

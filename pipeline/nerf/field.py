@@ -32,11 +32,11 @@ class FieldConfig:
     """Hash-grid levels."""
     features: int = 2
     """Features per level."""
-    log2_table: int = 15
+    log2_table: int = 16
     """log2 of the entries per level."""
     base_resolution: int = 16
     """Cells per side at the coarsest level."""
-    max_resolution: int = 512
+    max_resolution: int = 1024
     """Cells per side at the finest level."""
     hidden: int = 32
     """Width of the hidden layers."""

@@ -37,9 +37,10 @@ far below what it corrects."""
 
 @dataclass
 class TrainConfig:
-    iterations: int = 1000
-    target_samples: int = 1 << 16
-    """Samples per step; the number of rays adapts to keep it."""
+    iterations: int = 5000
+    target_samples: int = 16384
+    """Samples per step; the number of rays adapts to keep it (the train stage's CPU default;
+    on CUDA it takes 2^18)."""
     max_rays: int = 8192
     lr: float = 1e-2
     step_size: float = 0.0015
@@ -48,13 +49,13 @@ class TrainConfig:
     """Edge of an occupancy cell, world units; each axis of the box gets as many cells as fit
     (at most 512)."""
     occupancy_every: int = 16
-    occupancy_warmup: int = 256
+    occupancy_warmup: int = 64
     occupancy_decay: float = 0.95
     occupancy_uniform: float = 0.125
     """Chance of each empty cell being sampled in a refresh after warm-up (every occupied cell is)."""
     occupancy_threshold: float = 5.0
     """A cell is occupied when its density exceeds this (per world unit); keep it below m."""
-    occupancy_rewarm: float = 0.0
+    occupancy_rewarm: float = 0.2
     """Every this fraction of the training, every cell is marched again for `occupancy_warmup`
     steps, as at the start, so that a thin wall whose density once fell under the threshold (a
     culled cell gets no gradient) can grow back where the images want it (0: culled for good).
@@ -65,14 +66,14 @@ class TrainConfig:
     shuffle: bool = True
     """Draw pixels without replacement, epoch by epoch, instead of independently each step."""
     density_clamp: float = 15.0
-    distortion: float = 0.0
+    distortion: float = 0.05
     """Weight of Mip-NeRF 360's distortion loss (kernels/nerf/render.py), which gathers each
     ray's weight into one place: a haze of low density around glass becomes empty space."""
-    distortion_cap: float = 0.0
+    distortion_cap: float = 0.03
     """Longest distance (world units) the distortion loss charges a pair of samples for
     (kernels/nerf/capped_distortion.py): a tall glass pays for the table behind it no more than
     a small object's haze pays for the table under it (0: no cap, Mip-NeRF 360's)."""
-    distortion_ramp: float = 0.0
+    distortion_ramp: float = 0.5
     """Fraction of the training over which the distortion weight rises linearly from 0 to
     `distortion` (0: the full weight from the first step)."""
     opacity_prior: float = 0.0
@@ -80,7 +81,7 @@ class TrainConfig:
     haze that only some views' pixels pay for costs what it covers (0: off). At 0.001-0.003 it
     took the skirts round the glass away but thinned the glass and the table's dark squares
     (benchmarks/history/training.md, "What the false surfaces on glass are made of")."""
-    near_plane: float = 0.0
+    near_plane: float = 0.5
     """A near plane for every training camera, as a fraction of the cameras' median distance to the
     box's centre: a ray's samples start that far from its camera, so that no view can paint the
     space just in front of it, which the other views cross at a distance (0: from the camera).

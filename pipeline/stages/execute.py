@@ -125,7 +125,7 @@ def _inputs(ctx, p: Params):
             try:
                 grasps = inp.read("grasps")["grasps"]
             except (KeyError, TypeError) as e:
-                raise UserError(f"execute: {shown} is not a grasps.json ({e.__class__.__name__}: {e})") from None
+                raise UserError(f"execute: {shown} is not a grasps file ({e.__class__.__name__}: {e})") from None
             for k, g in enumerate(grasps):
                 if not all(len(np.ravel(g.get(key, []))) == 3 for key in ("centre", "closing_axis", "approach")):
                     raise UserError(f"execute: {shown}: grasp {k} needs `centre`, `closing_axis` and `approach`, "

@@ -110,7 +110,7 @@ def run(ctx, p: Params) -> None:
     try:
         camera = Camera.from_json(json.loads(camera_file.read_text()))
     except (ValueError, KeyError, TypeError, OverflowError) as e:
-        raise UserError(f"grasp: camera {shown['camera']} is not a camera.json ({e.__class__.__name__}: {e})") from None
+        raise UserError(f"grasp: camera {shown['camera']} is not a camera file ({e.__class__.__name__}: {e})") from None
     from pipeline.formats.transforms import camera_problem
 
     problem = camera_problem(camera)

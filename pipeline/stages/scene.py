@@ -326,10 +326,10 @@ def run(ctx, p: Params) -> None:
     files = [f"images/{i:04d}.png" for i in range(len(cameras))]
     aabb = _scene_aabb(objects, p.table_half)
     extra = {"aabb": aabb, "world": "z up, metres, table top at z = 0", "aabb_scale": 1}
-    write_transforms(out / "transforms.json", [cameras[i] for i in train], [files[i] for i in train], extra)
-    write_transforms(out / "transforms_train.json", [cameras[i] for i in train], [files[i] for i in train], extra)
-    write_transforms(out / "transforms_test.json", [cameras[i] for i in test], [files[i] for i in test], extra)
-    write_transforms(out / "gt" / "transforms.json", cameras, [f"../{f}" for f in files], extra,
+    write_transforms(OUTPUTS.path(out, "views"), [cameras[i] for i in train], [files[i] for i in train], extra)
+    write_transforms(OUTPUTS.path(out, "train_views"), [cameras[i] for i in train], [files[i] for i in train], extra)
+    write_transforms(OUTPUTS.path(out, "test_views"), [cameras[i] for i in test], [files[i] for i in test], extra)
+    write_transforms(OUTPUTS.path(out, "true_cameras"), cameras, [f"../{f}" for f in files], extra,
                      [{"split": "test" if i in test else "train"} for i in range(len(cameras))])
 
     sheet = list(thumbs)
@@ -342,12 +342,12 @@ def run(ctx, p: Params) -> None:
         first, opaque, ids = renderer.ground_truth(cam)
         rgb = srgb8(renderer.render(cam, p.spp, p.max_bounces, light_samples=p.light_samples,
                                     seed=_view_seed(ctx.seed, 10**6 + 1)), p.exposure)
-        np.save(out / "sensor" / "depth.npy", depth)
-        np.save(out / "sensor" / "gt_depth.npy", first)
-        np.save(out / "sensor" / "gt_depth_opaque.npy", opaque)
-        cv2.imwrite(str(out / "sensor" / "mask.png"), ids.astype(np.uint8))
-        cv2.imwrite(str(out / "sensor" / "image.png"), rgb[..., ::-1])
-        (out / "sensor" / "camera.json").write_text(json.dumps(cam.to_json(), indent=1))
+        np.save(OUTPUTS.path(out, "sensor"), depth)
+        np.save(OUTPUTS.path(out, "truth"), first)
+        np.save(OUTPUTS.path(out, "truth_opaque"), opaque)
+        cv2.imwrite(str(OUTPUTS.path(out, "sensor_mask")), ids.astype(np.uint8))
+        cv2.imwrite(str(OUTPUTS.path(out, "sensor_image")), rgb[..., ::-1])
+        OUTPUTS.path(out, "sensor_camera").write_text(json.dumps(cam.to_json(), indent=1))
         ctx.log.camera("world/sensor", cam, image=rgb, depth=depth, static=True)
         lo, hi = float(np.nanmin(first)), float(np.nanmax(first))
         sheet += [(rgb, "sensor camera"), (colorize_depth(first, lo, hi), "true depth (first surface)"),
@@ -355,7 +355,7 @@ def run(ctx, p: Params) -> None:
         sensor_holes = float(np.isnan(depth[ids > 0]).mean()) if (ids > 0).any() else 0.0
     else:
         sensor_holes = None
-    cv2.imwrite(str(out / "contact_sheet.png"), contact_sheet([a for a, _ in sheet], [b for _, b in sheet])[..., ::-1])
+    cv2.imwrite(str(OUTPUTS.path(out, "contact_sheet")), contact_sheet([a for a, _ in sheet], [b for _, b in sheet])[..., ::-1])
     ctx.timings["render views"] = render_seconds
     ctx.timings["per view"] = render_seconds / max(len(cameras), 1)
     ctx.write_metrics({"views": len(cameras), "train_views": len(train), "test_views": len(test),
@@ -370,8 +370,8 @@ def _write_view(ctx, i: int, cam, rgb: np.ndarray, renderer, is_test: bool, thum
     out = ctx.out
     first, opaque, ids = renderer.ground_truth(cam)
     cv2.imwrite(str(out / "images" / f"{i:04d}.png"), rgb[..., ::-1])
-    np.save(out / "gt" / "depth" / f"{i:04d}.npy", first)
-    np.save(out / "gt" / "depth_opaque" / f"{i:04d}.npy", opaque)
+    np.save(OUTPUTS.path(out, "view_depth", view=f"{i:04d}"), first)
+    np.save(OUTPUTS.path(out, "view_depth_opaque", view=f"{i:04d}"), opaque)
     cv2.imwrite(str(out / "gt" / "mask" / f"{i:04d}.png"), ids.astype(np.uint8))
     ctx.log.set_time("view", i)
     ctx.log.camera(f"world/cameras/{i:04d}", cam, image=rgb, depth=first)

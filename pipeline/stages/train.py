@@ -715,8 +715,8 @@ class _Dataset:
         views = ctx.providers("train_views")
         if not views:
             given = ", ".join(f"{i.name} ({i.kind})" for i in ctx.upstream())
-            raise UserError(f"train: no input declares training views (transforms_train.json); list a scene or "
-                            f"calibrate stage (inputs: {given})")
+            raise UserError(f"train: no input declares training views; list a scene or calibrate stage "
+                            f"(inputs: {given})")
         truth = ctx.providers("true_cameras")
         return _Dataset(views[0], truth[0] if truth else None)
 
