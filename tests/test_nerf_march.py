@@ -287,14 +287,17 @@ def _three_random_views(rng, w, h):
     return Views(images, c2w, intr), np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
 
 
-def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
+@pytest.mark.parametrize("refine_poses", [False, True])
+def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run(refine_poses):
     """Two trainings of one seed give the same field bit for bit: on a CPU the steps that add
-    many rays into one place (the environment's gradient, the grid's mean density) go in order."""
+    many rays into one place (the environment's gradient, the grid's mean density, the pose
+    corrections' gradients) go in order."""
     from pipeline.nerf.field import FieldConfig
     from pipeline.nerf.trainer import TrainConfig, Trainer
 
     views, box = _three_random_views(np.random.default_rng(6), 32, 24)
     cfg = TrainConfig(target_samples=8192, max_rays=2048, step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
+                      refine_poses=refine_poses, pose_delay=0.0, pose_lr=1e-3,
                       **dict(PLAIN_TRAINING, occupancy_warmup=4))
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
     states = []
@@ -302,7 +305,8 @@ def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run():
         t = Trainer(field, cfg, views, box)
         for _ in range(12):
             t.step(want_loss=False)
-        states.append({**t.field.state(), "env": t.params["env"].to_numpy(), "grid": t.density_grid.to_numpy()})
+        states.append({**t.field.state(), "env": t.params["env"].to_numpy(), "grid": t.density_grid.to_numpy(),
+                       "poses": t.refined_c2w()})
     for name in states[0]:
         assert np.array_equal(states[0][name], states[1][name]), name
 

@@ -28,22 +28,33 @@ which adds s z . G_o a ray.
 import taichi as ti
 
 from kernels.launch import kernel
+from kernels.nerf.device import on_cpu
 
 
-@kernel
-def twist_backward(dirs: ti.types.ndarray(), ts: ti.types.ndarray(),
-                   ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), grad_unit: ti.types.ndarray(),
-                   grad_dirs: ti.types.ndarray(), inv_extent: ti.math.vec3, near: ti.f32,
-                   ray_view: ti.types.ndarray(), c2w: ti.types.ndarray(), pivot: ti.types.ndarray(),
-                   dolly: ti.types.ndarray(), grad_twist: ti.types.ndarray(), grad_focal: ti.types.ndarray(),
-                   n_rays: ti.i32):
+def twist_backward(dirs, ts, ray_start, ray_count, grad_unit, grad_dirs, inv_extent, near: float, ray_view, c2w, pivot,
+                   dolly, grad_twist, grad_focal, n_rays: int) -> None:
     """grad_twist (views, 6) += each ray's share (omega, v), ray r belonging to view ray_view[r],
     and grad_focal[0] += its share of the shared focal correction's gradient (c2w (views, 4, 4)
     the poses the rays came from, pivot (views,) each view's pivot distance).
     grad_unit (n, 3) is the gradient at the samples in box-normalised coordinates
     (hashgrid.encode_input_backward), turned into world units by inv_extent (1 / the box's
     extent per axis); grad_dirs (n, 3) the gradient at the samples' view directions
-    (sh.sh_input_backward); `near` the origins' distance from their camera's centre."""
+    (sh.sh_input_backward); `near` the origins' distance from their camera's centre.
+    Thousands of rays add into each view's six numbers: atomically on a GPU; on a CPU the rays
+    go in order, so the sums (and a seeded training that refines poses) come out the same every
+    run."""
+    _twist_backward(dirs, ts, ray_start, ray_count, grad_unit, grad_dirs, inv_extent, near, ray_view, c2w, pivot,
+                    dolly, grad_twist, grad_focal, n_rays, on_cpu())
+
+
+@kernel
+def _twist_backward(dirs: ti.types.ndarray(), ts: ti.types.ndarray(),
+                    ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(), grad_unit: ti.types.ndarray(),
+                    grad_dirs: ti.types.ndarray(), inv_extent: ti.math.vec3, near: ti.f32,
+                    ray_view: ti.types.ndarray(), c2w: ti.types.ndarray(), pivot: ti.types.ndarray(),
+                    dolly: ti.types.ndarray(), grad_twist: ti.types.ndarray(), grad_focal: ti.types.ndarray(),
+                    n_rays: ti.i32, serial: ti.template()):
+    ti.loop_config(serialize=serial)
     for r in range(n_rays):
         d = ti.math.vec3(dirs[r, 0], dirs[r, 1], dirs[r, 2])
         g_o = ti.math.vec3(0.0)
