@@ -2,6 +2,7 @@
 defaults pass their checks, out-of-range values are refused with the dotted key, and the CLI
 refuses them (exit 2, one line naming file, line, table and key) before any stage runs."""
 
+import json
 import math
 
 import pytest
@@ -252,3 +253,39 @@ def test_a_depth_threshold_at_or_under_its_trainings_occupancy_threshold_is_refu
             f'\n[stages.depth]\nkind = "depth"\ninputs = ["train", "scene"]\n{matrix}')
     err, _ = _refused(project, text, "[stages.depth]", command="run")
     assert "[stages.depth] " + needle in err, err
+
+
+def _toml(value) -> str:
+    """A parsed TOML value written back (the few shapes OUT_OF_RANGE uses)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return {math.inf: "inf", -math.inf: "-inf"}.get(value, "nan" if math.isnan(value) else repr(value))
+    if isinstance(value, (int, str)):
+        return json.dumps(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return "{ " + ", ".join(f"{json.dumps(k)} = {_toml(v)}" for k, v in value.items()) + " }"
+
+
+BY_KIND = {}
+for _kind, _table, _key in OUT_OF_RANGE:
+    if len(BY_KIND.setdefault(_kind, [])) < 3:
+        BY_KIND[_kind].append((_table, _key))
+
+
+@pytest.mark.parametrize("kind, table, key", [(k, t, key) for k, cases in BY_KIND.items() for t, key in cases],
+                         ids=[f"{k}-{key}-{i}" for k, cases in BY_KIND.items() for i, (_, key) in enumerate(cases)])
+def test_the_cli_refuses_three_bad_values_of_every_kind_at_load(project, kind, table, key):
+    """Each value out of its range: `pipeline status` and `pipeline run` exit 2 with one line
+    naming the file, table and key, before anything runs."""
+    text = '[pipeline]\nname = "t"\n\n[stages.x]\nkind = "%s"\n' % kind + "".join(
+        f"{k} = {_toml(v)}\n" for k, v in table.items())
+    for command in ("status", "run"):
+        project.stages(text)
+        code, out, err = project.cli(command)
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("error: stages.toml:"), (out, err)
+        head = key.split(".")[0].split("[")[0]
+        assert "[stages.x" in lines[0] and head in lines[0], lines[0]
+        assert not (project.root / "outputs").exists()
