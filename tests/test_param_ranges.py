@@ -268,10 +268,10 @@ def _toml(value) -> str:
     return "{ " + ", ".join(f"{json.dumps(k)} = {_toml(v)}" for k, v in value.items()) + " }"
 
 
-BY_KIND = {}
-for _kind, _table, _key in OUT_OF_RANGE:
-    if len(BY_KIND.setdefault(_kind, [])) < 3:
-        BY_KIND[_kind].append((_table, _key))
+BY_KIND: dict[str, list] = {}
+for case in OUT_OF_RANGE:
+    if len(BY_KIND.setdefault(case[0], [])) < 3:
+        BY_KIND[case[0]].append(case[1:])
 
 
 @pytest.mark.parametrize("kind, table, key", [(k, t, key) for k, cases in BY_KIND.items() for t, key in cases],
