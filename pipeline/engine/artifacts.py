@@ -74,6 +74,10 @@ class Outputs:
     def items(self):
         return self._artifacts.items()
 
+    def depth_images(self) -> list[str]:
+        """The names of the declared depth images (those that declare their camera)."""
+        return [n for n, a in self._artifacts.items() if a.camera]
+
     def path(self, folder: Path, name: str, **fields: Any) -> Path:
         """Where artifact `name` lives in `folder` (a stage writes its own through this)."""
         return folder / self._artifacts[name].resolve(**fields)
@@ -111,6 +115,7 @@ def declaring(upstream, artifact: str) -> list:
 
 
 def listed(upstream) -> str:
+    """Stages or inputs (anything with a name and a kind) as a message lists them: 'a (scene), b (train)'."""
     return ", ".join(f"{s.name} ({s.kind})" for s in upstream) or "none"
 
 

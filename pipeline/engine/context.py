@@ -11,7 +11,7 @@ from typing import Any, Iterable, Iterator, TypeVar
 
 import numpy as np
 
-from pipeline.engine.artifacts import NONE, Input, outputs_of
+from pipeline.engine.artifacts import NONE, Input, listed, outputs_of
 from pipeline.engine.errors import UserError
 from pipeline.engine.progress import RunProgress, Task
 from pipeline.engine.viz import StageLog
@@ -95,7 +95,7 @@ class StageContext:
         found = self.providers(artifact)
         if len(found) == 1:
             return found[0]
-        given = ", ".join(f"{i.name} ({i.kind})" for i in self.upstream()) or "none"
+        given = listed(self.upstream())
         if not found:
             raise UserError(f"{self.kind}: no input declares {artifact!r}; {hint} (inputs: {given})")
         raise UserError(f"{self.kind}: {len(found)} inputs declare {artifact!r} ({', '.join(i.name for i in found)}); "

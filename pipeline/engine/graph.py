@@ -138,10 +138,14 @@ def load(path: str | Path) -> Graph:
         if not isinstance(table, dict):
             raise w.error(name, None, f"expected a table, got {P.describe(table)}")
 
-    matrix_keys = {n: _matrix_keys(t) for n, t in tables.items()}
     outputs = _outputs_folder(settings, root, file, where)
-    specs = {name: _read_table(name, table, origin[name][0], matrix_keys, origin[name][1])
-             for name, table in tables.items()}
+    specs = {name: _read_table(name, table, origin[name][0], origin[name][1]) for name, table in tables.items()}
+    for spec in specs.values():
+        up = specs.get(spec.foreach) if spec.foreach else None
+        clash = sorted(set(spec.matrix) & set(up.matrix)) if up is not None else []
+        if clash:
+            raise spec.where.error(spec.name, f"matrix.{clash[0]}", f"is also a matrix key of {spec.foreach!r}, "
+                                   f"whose instances this stage runs once each; rename one")
     order = _dependency_order(specs)
     stages: dict[str, Stage] = {}
     bases: dict[str, list[str]] = {}
@@ -257,8 +261,7 @@ def _check_inputs(stages: dict[str, Stage], specs: dict[str, _Table]) -> None:
         try:
             check(stage.params, [stages[u] for u in stage.upstream])
         except P.ParamError as e:
-            key = f"matrix.{e.key}" if e.key in stage.labels else e.key
-            raise specs[stage.base].where.error(stage.base, key, e.message + (f" (in instance {stage.name})" if stage.labels else "")
+            raise specs[stage.base].where.error(stage.base, _matrix_key(e.key, stage.labels), e.message + (f" (in instance {stage.name})" if stage.labels else "")
                               ) from None
 
 
@@ -452,7 +455,7 @@ def load_kind(kind: str) -> types.ModuleType:
 
 
 def _read_table(name: str, table: dict[str, Any], where: _Where,
-                tables_matrix_keys: dict[str, set[str]], root: Path) -> _Table:
+                root: Path) -> _Table:
     kind = table.get("kind")
     if kind is None:
         raise where.error(name, None, "missing key 'kind' (the stage kind, a module in pipeline/stages/)")
@@ -510,10 +513,6 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
             raise where.error(name, "foreach", f"{foreach!r} must also be listed in inputs")
         if "@" in foreach:
             raise where.error(name, "foreach", "takes a stage's table name, without '@'")
-        if foreach in tables_matrix_keys and set(matrix) & tables_matrix_keys[foreach]:
-            clash = sorted(set(matrix) & tables_matrix_keys[foreach])[0]
-            raise where.error(name, f"matrix.{clash}", f"is also a matrix key of {foreach!r}, "
-                              f"whose instances this stage runs once each; rename one")
 
     params = {k: v for k, v in table.items() if k not in STAGE_KEYS}
     return _Table(name, kind, module, inputs, matrix, foreach, params, where, root)
@@ -631,18 +630,6 @@ def _dataclass_of(tp: Any) -> type | None:
         found = [_dataclass_of(a) for a in typing.get_args(tp) if a is not type(None)]
         return found[0] if len(found) == 1 else None
     return None
-
-
-def _matrix_keys(table: Any) -> set[str]:
-    """The dotted keys a table's matrix sweeps, read with its kind's types where the kind loads."""
-    matrix = table.get("matrix") if isinstance(table, dict) else None
-    if not isinstance(matrix, dict):
-        return set()
-    try:
-        cls = load_kind(table["kind"]).Params if isinstance(table.get("kind"), str) else None
-    except UserError:
-        cls = None
-    return set(_matrix_entries(matrix, cls))
 
 
 def _matrix_key(key: str, own: dict[str, Any]) -> str:

@@ -82,7 +82,7 @@ def check_inputs(p: Params, upstream) -> None:
 
     if not upstream:
         return
-    declared = [n for n, a in outputs_of(upstream[0].module.__name__).items() if a.camera]
+    declared = outputs_of(upstream[0].module.__name__).depth_images()
     if declared and p.depth not in declared:
         raise ParamError("depth", f"expected one of the depth images {upstream[0].name} ({upstream[0].kind}) "
                                   f"declares: {', '.join(declared)}; got {p.depth!r}")
@@ -164,7 +164,7 @@ def _depth_and_camera(source, p: Params) -> tuple:
     """(depth file, its name in the input, camera file, its name) of the grasp input `source`:
     the depth image its kind declares by the name `depth`, with the camera declared with it;
     else the files of those names in its folder."""
-    declared = [n for n, a in source.outputs.items() if a.camera]
+    declared = source.outputs.depth_images()
     if p.depth in declared:
         camera = p.camera or source.outputs[p.depth].camera
         depth_rel = source.relative(p.depth)

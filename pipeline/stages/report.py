@@ -387,9 +387,11 @@ def _instance(e: Entry) -> str:
 def _columns(methods: dict[str, dict]) -> dict[str, str]:
     """Each method's column: the depth image its grasps were planned on ('threshold'), as the
     trials record it, or its grasp stage's table name where two share a depth or none is known."""
+    from collections import Counter
+
     depth = {name: m.get("depth") or name.split("@")[0] for name, m in methods.items()}
-    shared = [d for d in depth.values() if list(depth.values()).count(d) > 1]
-    return {name: name.split("@")[0] if d in shared else d for name, d in depth.items()}
+    uses = Counter(depth.values())
+    return {name: name.split("@")[0] if uses[d] > 1 else d for name, d in depth.items()}
 
 
 def _fraction(m: dict | None) -> str:

@@ -714,9 +714,10 @@ class _Dataset:
             raise UserError("train: needs an input stage that declares training views (a scene or calibrate stage)")
         views = ctx.providers("train_views")
         if not views:
-            given = ", ".join(f"{i.name} ({i.kind})" for i in ctx.upstream())
+            from pipeline.engine.artifacts import listed
+
             raise UserError(f"train: no input declares training views; list a scene or calibrate stage "
-                            f"(inputs: {given})")
+                            f"(inputs: {listed(ctx.upstream())})")
         truth = ctx.providers("true_cameras")
         return _Dataset(views[0], truth[0] if truth else None)
 
