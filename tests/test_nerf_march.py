@@ -295,15 +295,19 @@ def test_a_seeded_training_on_the_cpu_comes_out_the_same_every_run(refine_poses)
     from pipeline.nerf.field import FieldConfig
     from pipeline.nerf.trainer import TrainConfig, Trainer
 
-    views, box = _three_random_views(np.random.default_rng(6), 32, 24)
-    cfg = TrainConfig(target_samples=8192, max_rays=2048, step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
+    # With poses refined: rays enough a step (16 384 of 20 736 pixels), and steps enough, that the
+    # two threads' additions into each view's sums interleave.
+    views, box = _three_random_views(np.random.default_rng(6), 96, 72) if refine_poses else \
+        _three_random_views(np.random.default_rng(6), 32, 24)
+    cfg = TrainConfig(target_samples=8192 * (8 if refine_poses else 1), max_rays=2048 * (8 if refine_poses else 1),
+                      step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
                       refine_poses=refine_poses, pose_delay=0.0, pose_lr=1e-3,
                       **dict(PLAIN_TRAINING, occupancy_warmup=4))
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
     states = []
     for _ in range(2):
         t = Trainer(field, cfg, views, box)
-        for _ in range(12):
+        for _ in range(30 if refine_poses else 12):
             t.step(want_loss=False)
         states.append({**t.field.state(), "env": t.params["env"].to_numpy(), "grid": t.density_grid.to_numpy(),
                        "poses": t.refined_c2w()})
