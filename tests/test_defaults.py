@@ -71,3 +71,14 @@ def test_grasp_and_execute_nest_their_library_configs_whole(kind, nested):
     fields = {f.name: f for f in dataclasses.fields(module.Params)}
     for name, cls in nested.items():
         assert fields[name].default_factory.__name__ == cls, (kind, name)
+
+
+def test_the_grasp_and_declutter_stages_plan_with_one_definition():
+    from pipeline.grasp.policy import PlanConfig
+    from pipeline.stages import declutter, grasp
+
+    assert issubclass(grasp.Params, PlanConfig)
+    fields = {f.name: f for f in dataclasses.fields(declutter.Params)}
+    assert fields["plan"].default_factory is PlanConfig
+    for name, cls in (("trial", "TrialConfig"), ("sim", "SimConfig"), ("ik", "IkConfig")):
+        assert fields[name].default_factory.__name__ == cls

@@ -201,6 +201,39 @@ value = 0
     assert "<- scene@value=1, grasp@value=1\n" in out and "grasp@value=2, grasp@value=1" not in out
 
 
+def test_foreach_over_the_instances_the_inputs_name(project):
+    """foreach over some instances of a sweep: one instance per instance named in inputs, each
+    with its own and with the agreeing instance of another input given whole."""
+    project.stages("""
+[pipeline]
+name = "t"
+
+[stages.scene]
+kind = "kinds.counter"
+matrix = { value = [1, 2, 3] }
+
+[stages.nerf]
+kind = "kinds.counter"
+inputs = ["scene"]
+foreach = "scene"
+value = 0
+
+[stages.some]
+kind = "kinds.counter"
+inputs = ["scene", "nerf@value=1", "nerf@value=3"]
+foreach = "nerf"
+value = 0
+""")
+    project.run()
+    code, out, _ = project.cli("dag")
+    assert "some@value=1 " in out and "some@value=3 " in out and "some@value=2" not in out
+    assert "<- scene@value=3, nerf@value=3\n" in out
+    assert project.value("some@value=3") == 6 + 6
+    project.edit("stages.toml", '"nerf@value=3"]', '"nerf@value=4"]')
+    code, _, err = project.cli("status")
+    assert code == 2 and "'nerf@value=4' matches no instance of 'nerf'" in err and len(err.strip().splitlines()) == 1
+
+
 def test_matrix_in_dag_and_show(project):
     project.stages(MATRIX)
     project.run()

@@ -90,6 +90,27 @@ def test_placement_is_seeded_and_objects_rest_on_the_table():
     assert min(np.linalg.norm(centres[i] - centres[j]) for i in range(3) for j in range(i)) > 0.1
 
 
+def test_a_packed_layout_stands_side_by_side_and_a_pile_lies_together():
+    meshes = [O.build("tumbler"), O.build("bottle"), O.build("beaker"), O.build("flask")]
+    masses = [0.2, 0.3, 0.2, 0.2]
+    packed = placement.drop(meshes, masses, np.random.default_rng(1), "packed")
+    assert all(np.array_equal(x, y) for x, y in
+               zip(packed, placement.drop(meshes, masses, np.random.default_rng(1), "packed")))
+    for mesh, pose in zip(meshes, packed):
+        assert pose[2, 2] > 0.99  # standing
+        world = mesh.vertices @ pose[:3, :3].T + pose[:3, 3]
+        assert abs(world[:, 2].min()) < 2e-3
+    # Footprints apart, but close: each object's nearest neighbour within a few centimetres.
+    radius = [float(np.max(np.linalg.norm(m.vertices[:, :2], axis=1))) for m in meshes]
+    gaps = [[np.linalg.norm(packed[i][:2, 3] - packed[j][:2, 3]) - radius[i] - radius[j]
+             for j in range(4) if j != i] for i in range(4)]
+    assert min(min(g) for g in gaps) > -2e-3 and max(min(g) for g in gaps) < 0.05
+    pile = placement.drop(meshes, masses, np.random.default_rng(1), "pile")
+    assert max(np.linalg.norm(p[:2, 3]) for p in pile) < 0.2
+    with pytest.raises(ValueError, match="layout"):
+        placement.drop(meshes, masses, np.random.default_rng(1), "heap")
+
+
 def test_board_json_corners_are_where_the_markers_are_seen():
     board = B.make_board()
     r = SceneRenderer([], board, L.single(), device="cpu")

@@ -4,7 +4,8 @@ A `[stages.NAME]` table names a `kind`, its `inputs` and the kind's parameters; 
 takes stage tables from other stages files. `matrix` expands one table into an instance per
 combination of values (`depth@threshold=15`; a parameter that is an array or a table is swept by
 named values, `matrix.objects = { mine = [...] }` giving `scene@objects=mine`);
-`foreach = "UP"` makes one instance per instance of the upstream stage UP. An input that
+`foreach = "UP"` makes one instance per instance of the upstream stage UP (of those the inputs
+name, where they name UP's instances one by one: `inputs = ["UP@seed=0", "UP@seed=1"]`). An input that
 names a matrix stage by its base name receives all of its instances, except those whose matrix
 values disagree with the receiving instance's own: `execute@object=flask` gets only the
 `grasp@object=flask` of a sweep over objects.
@@ -509,10 +510,12 @@ def _read_table(name: str, table: dict[str, Any], where: _Where,
     if foreach is not None:
         if not isinstance(foreach, str):
             raise where.error(name, "foreach", f"expected a stage name, got {P.describe(foreach)}")
-        if foreach not in inputs:
-            raise where.error(name, "foreach", f"{foreach!r} must also be listed in inputs")
         if "@" in foreach:
-            raise where.error(name, "foreach", "takes a stage's table name, without '@'")
+            raise where.error(name, "foreach", "takes a stage's table name, without '@' (name its instances in "
+                                               "inputs)")
+        if not any(ref.partition("@")[0] == foreach for ref in inputs):
+            raise where.error(name, "foreach", f"{foreach!r} must also be listed in inputs (whole, or instances of "
+                                               f"it)")
 
     params = {k: v for k, v in table.items() if k not in STAGE_KEYS}
     return _Table(name, kind, module, inputs, matrix, foreach, params, where, root)
@@ -557,7 +560,11 @@ def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], r
     where = spec.where
     upstream_choices: list[list[tuple[str | None, dict[str, Any]]]] = [[(None, {})]]
     if spec.foreach:
-        upstream_choices = [[(n, done[n].labels) for n in bases[spec.foreach]]]
+        chosen: list[str] = []
+        for ref in spec.inputs:
+            if ref.partition("@")[0] == spec.foreach:
+                chosen += [n for n in _instances(ref, spec, done, bases) if n not in chosen]
+        upstream_choices = [[(n, done[n].labels) for n in chosen]]
     keys = list(spec.matrix)
     choices = [list(v.items()) if isinstance(v, dict) else [(_label(x), x) for x in v]
                for v in (spec.matrix[k] for k in keys)]
@@ -578,19 +585,13 @@ def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], r
                 raise where.error(spec.name, _matrix_key(key, own), problem + (f" (in instance {name})" if labels else ""))
         slots = []
         for ref in spec.inputs:
-            if ref == spec.foreach:
-                slots.append(InputSlot(ref, (fe_instance,)))
+            base = ref.partition("@")[0]
+            instances = _instances(ref, spec, done, bases)
+            if base == spec.foreach:
+                # Of the foreach stage, this instance's own, under the ref(s) that name it.
+                if fe_instance in instances:
+                    slots.append(InputSlot(ref, (fe_instance,)))
                 continue
-            base, _, selector = ref.partition("@")
-            instances = bases[base]
-            if selector:
-                wanted = _parse_selector(selector)
-                if wanted is None:
-                    raise where.error(spec.name, "inputs", f"{ref!r}: expected NAME@key=value[,key=value]")
-                instances = [n for n in instances if _matches(done[n].labels, wanted)]
-                if not instances:
-                    raise where.error(spec.name, "inputs", f"{ref!r} matches no instance of {base!r} "
-                                      f"(instances: {', '.join(bases[base])})")
             if labels:
                 instances = [n for n in instances if _agrees(done[n].labels, labels)]
                 if not instances:
@@ -599,6 +600,22 @@ def _expand(spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]], r
             slots.append(InputSlot(ref, tuple(instances)))
         yield Stage(name=name, base=spec.name, kind=spec.kind, module=spec.module, params=params,
                     params_json=P.to_json(params, root), inputs=slots, labels=labels)
+
+
+def _instances(ref: str, spec: _Table, done: dict[str, Stage], bases: dict[str, list[str]]) -> list[str]:
+    """The instances an input ref names: every instance of a table, or those a selector picks."""
+    base, _, selector = ref.partition("@")
+    instances = bases[base]
+    if not selector:
+        return list(instances)
+    wanted = _parse_selector(selector)
+    if wanted is None:
+        raise spec.where.error(spec.name, "inputs", f"{ref!r}: expected NAME@key=value[,key=value]")
+    found = [n for n in instances if _matches(done[n].labels, wanted)]
+    if not found:
+        raise spec.where.error(spec.name, "inputs", f"{ref!r} matches no instance of {base!r} "
+                               f"(instances: {', '.join(bases[base])})")
+    return found
 
 
 def _matrix_entries(matrix: dict[str, Any], cls: type | None, prefix: str = "") -> dict[str, Any]:

@@ -138,6 +138,11 @@ class StageLog:
         if self._stream is not None:
             self._stream.log(self.path(name), archetype, static=static)
 
+    def clear(self, name: str) -> None:
+        """Take an entity and everything under it out of the view from the current time on."""
+        if self._stream is not None:
+            self.log(name, self._rr.Clear(recursive=True))
+
     def scalar(self, name: str, value: float) -> None:
         if self._stream is not None:
             self.log(name, self._rr.Scalars(float(value)))

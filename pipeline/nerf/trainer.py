@@ -602,6 +602,20 @@ class Trainer:
         else:
             self.bg.fill(1.0)
 
+    def warm_start(self, state: dict[str, np.ndarray]) -> None:
+        """Start from another training's field and environment map (its `state()`, of the same
+        field configuration), with fresh Adam moments and the occupancy grid marched through
+        again from the start, as for a new field: the scene may have changed since (objects taken
+        away or moved), and a culled cell would never see them."""
+        field = {k[len("field/"):]: v for k, v in state.items() if k.startswith("field/")}
+        mine = self.field.state()
+        wrong = [k for k in mine if k not in field or np.shape(field[k]) != mine[k].shape]
+        if wrong:
+            raise ValueError(f"the field to start from differs from this one in {', '.join(wrong)}")
+        self.field.load_state(field)
+        if "env" in self.params and "env" in state:
+            self.env.from_numpy(np.asarray(state["env"], np.float32))
+
     def state(self) -> dict[str, np.ndarray]:
         s = {f"field/{k}": v for k, v in self.field.state().items()}
         s["env"] = self.env.to_numpy()

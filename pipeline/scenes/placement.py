@@ -2,9 +2,11 @@
 
 Each object collides as its convex decomposition when one is given (the pieces the execute
 stage's physics uses, so that a clutter resting on itself stays at rest there), else as its
-convex hull. Singulated
-objects fall apart from each other; a clutter falls together into a small area. Everything is
-seeded, and pybullet in DIRECT mode is deterministic, so the same seed gives the same poses.
+convex hull. Singulated objects fall apart from each other; a clutter falls together into a
+small area. The layouts of VGN's clutter-removal benchmark (Breyer et al., CoRL 2020) as well: a
+`pile` falls together in random orientations, a `packed` layout stands upright side by side.
+Everything is seeded, and pybullet in DIRECT mode is deterministic, so the same seed gives the
+same poses.
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ TIME_STEP = 1.0 / 240.0
 TABLE_FRICTION = 0.6
 MAX_PENETRATION = 0.002
 """Objects that end a drop overlapping deeper than this (metres) are dropped again."""
+PACKED_GAP = 0.004
+"""Metres between the footprints of neighbours in a packed layout."""
+LAYOUTS = ("singulated", "clutter", "pile", "packed")
 ROLLING_FRICTION = 0.003
 """Stops bottles on their side from rolling off the board (here and in the execute stage)."""
 SPINNING_FRICTION = 0.003
@@ -53,7 +58,9 @@ def drop(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Gene
     frictions = frictions or [0.6] * len(meshes)
     best: list[np.ndarray] = []
     best_score = (math.inf, math.inf)
-    for _ in range(attempts if layout == "clutter" else 1):
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout {layout!r}: expected one of {', '.join(LAYOUTS)}")
+    for _ in range(attempts if layout in ("clutter", "pile", "packed") else 1):
         poses, penetration = _drop_once(meshes, masses, rng, layout, upright, spacing, clutter_radius, frictions,
                                         collision_files, **kw)
         reach = max(_reach(m, p) for m, p in zip(meshes, poses))
@@ -63,6 +70,21 @@ def drop(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.random.Gene
         if not stuck and reach <= keep_within:
             break
     return best
+
+
+def _packed_spot(footprint: float, placed: list, radius: float, rng: np.random.Generator,
+                 tries: int = 200) -> np.ndarray:
+    """A random (x, y) within `radius` of the centre where a footprint of this radius keeps
+    PACKED_GAP from every one `placed` ((xy, radius) each); the radius grows by a tenth after
+    every `tries` misses, so that a spot is always found."""
+    while True:
+        for _ in range(tries):
+            r = max(radius - footprint, 0.0) * math.sqrt(rng.random())
+            a = 2 * math.pi * rng.random()
+            xy = np.array([r * math.cos(a), r * math.sin(a)])
+            if all(np.linalg.norm(xy - o) >= footprint + f + PACKED_GAP for o, f in placed):
+                return xy
+        radius *= 1.1
 
 
 def _deepest_penetration(pb, cid: int, bodies: list[int]) -> float:
@@ -90,7 +112,10 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
     layout 'singulated': objects on a ring `spacing` apart (one object: at the centre), each
     dropped from just above the table with a random yaw, upright or in a random orientation.
     layout 'clutter': all dropped from staggered heights, random orientations, within
-    `clutter_radius` of the centre.
+    `clutter_radius` of the centre. layout 'pile': as 'clutter', every object in a random
+    orientation. layout 'packed': every object upright with a random yaw, at a random spot within
+    `clutter_radius` (grown where they do not fit) whose footprint keeps PACKED_GAP from the
+    others', dropped from just above the table.
     """
     import pybullet as pb
 
@@ -104,7 +129,7 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
         table = pb.createMultiBody(0, plane, physicsClientId=cid)
         pb.changeDynamics(table, -1, lateralFriction=TABLE_FRICTION, physicsClientId=cid)
         n = len(meshes)
-        bodies, coms, spawned = [], [], []
+        bodies, coms, spawned, placed = [], [], [], []
         for k, (mesh, mass) in enumerate(zip(meshes, masses)):
             hull = mesh.convex_hull
             com = centre_of_mass(mesh)
@@ -114,11 +139,19 @@ def _drop_once(meshes: list[trimesh.Trimesh], masses: list[float], rng: np.rando
             else:
                 shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=(hull.vertices - com).tolist(),
                                                 physicsClientId=cid)
-            if layout == "clutter":
+            if layout == "packed":
+                footprint = float(np.max(np.linalg.norm(hull.vertices[:, :2], axis=1)))
+                xy = _packed_spot(footprint, placed, clutter_radius, rng)
+                placed.append((xy, footprint))
+                yaw = 2 * math.pi * rng.random()
+                quat = np.array([0, 0, math.sin(yaw / 2), math.cos(yaw / 2)])
+                height = 0.002
+            elif layout in ("clutter", "pile"):
                 r = clutter_radius * math.sqrt(rng.random())
                 a = 2 * math.pi * rng.random()
                 xy = np.array([r * math.cos(a), r * math.sin(a)])
-                if upright[k] and rng.random() < 0.6:  # a clutter mixes standing and toppled objects
+                # A clutter mixes standing and toppled objects; a pile is all toppled.
+                if layout == "clutter" and upright[k] and rng.random() < 0.6:
                     yaw = 2 * math.pi * rng.random()
                     quat = np.array([0, 0, math.sin(yaw / 2), math.cos(yaw / 2)])
                 else:

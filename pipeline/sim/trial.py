@@ -239,8 +239,11 @@ def nearest_object(objects: list[SceneObject], points: np.ndarray, within: float
 
 def run_trial(objects: list[SceneObject], table_friction: float, urdf, sim: SimConfig, ik: IkSolver,
               grasp: Grasp, target: int | None, seed: int, config: TrialConfig | None = None,
-              recorder: Recorder | None = None, log_every: int = 8) -> TrialResult:
-    """Execute one grasp from a fresh world. `target` is the index of the object it is meant for."""
+              recorder: Recorder | None = None, log_every: int = 8,
+              after: Callable[[World, TrialResult], None] | None = None) -> TrialResult:
+    """Execute one grasp from a fresh world. `target` is the index of the object it is meant for.
+    `after(world, result)` is called with the world as the trial left it (not for an unreachable
+    grasp, which builds none): what a sequence of grasps in one world needs."""
     from pipeline.sim.robot import YumiInWorld
 
     config = config or TrialConfig()
@@ -307,5 +310,7 @@ def run_trial(objects: list[SceneObject], table_friction: float, urdf, sim: SimC
         if result.outcome in ("missed", "collided") and target is not None:
             result.lift_height = world.com_height(target) - start_height[target]
         result.sim_seconds = world.time
+        if after is not None:
+            after(world, result)
     result.wall_seconds = time.perf_counter() - started
     return result

@@ -15,21 +15,21 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
-from typing import Annotated, Literal
+from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.engine.artifacts import Artifact, Outputs, read_json
 from pipeline.engine.errors import UserError
-from pipeline.grasp.cem import CemConfig
-from pipeline.grasp.planner import CollisionConfig, QualityConfig
-from pipeline.grasp.sampler import SamplerConfig
-from pipeline.engine.params import NonNegativeInt, ParamError, Range
+from pipeline.engine.params import NonNegativeInt, ParamError
+from pipeline.grasp.policy import PlanConfig
 
 
 @dataclass
-class Params:
+class Params(PlanConfig):
+    """The planning settings (speckle_px, policy, candidates, cem, sampler, quality, collision:
+    pipeline/grasp/policy.py), then which depth image to plan on and what to draw."""
+
     depth: str = "truth"
     """The depth image: the name of one the input's kind declares (threshold, vanilla, median,
     sensor, truth), or a file in the input's folder ((h, w) float32 z-depth in metres, NaN holes)
@@ -40,23 +40,6 @@ class Params:
     mask: str = ""
     """Optional segmentation image in the input's folder, or an absolute path (nonzero = an
     object); grasps then start on its edges only."""
-    speckle_px: NonNegativeInt = 150
-    """Patches of depth of at most this many pixels that stand more than 1 cm apart from all
-    around them (a NeRF's floaters, or a small real part such as a pawn's head) are never
-    grasped, but the gripper must still clear them (0: treat them as any other depth)."""
-    policy: Literal["cem", "rank"] = "cem"
-    """cem: Dex-Net 4.0's cross-entropy method (`[cem]`), which refines sampled seeds and ranks
-    its last set; rank: sample `candidates` grasps and rank them all."""
-    candidates: Annotated[int, Range(1, 100_000)] = 1000
-    """Grasps sampled and ranked by the rank policy."""
-    cem: CemConfig = field(default_factory=CemConfig)
-    """The cross-entropy method's seeds, mixture refits and iterations."""
-    sampler: SamplerConfig = field(default_factory=SamplerConfig)
-    """The antipodal sampler on the depth image (Dex-Net 4.0's settings)."""
-    quality: QualityConfig = field(default_factory=QualityConfig)
-    """The grasp-quality metrics and their perturbations."""
-    collision: CollisionConfig = field(default_factory=CollisionConfig)
-    """The approach sweep of the gripper against the point cloud and the table."""
     log_top: NonNegativeInt = 10
     """Grasps drawn in Rerun (the best ones, as gripper boxes coloured by quality)."""
     log_rejected: bool = False
@@ -124,18 +107,14 @@ def run(ctx, p: Params) -> None:
             raise UserError(f"grasp: mask {p.mask!r} is missing or not {camera.width} x {camera.height}")
         mask = (m if m.ndim == 2 else m[..., 0]) > 0
 
-    from pipeline.grasp.speckles import remove_speckles
+    from pipeline.grasp.policy import plan
 
-    if p.speckle_px < 0:
-        raise UserError(f"grasp: speckle_px = {p.speckle_px}; expected a pixel count (0: keep every patch)")
-    seen = depth
-    depth, speckles = remove_speckles(seen, p.speckle_px)
-    if not np.isfinite(depth).any():
-        raise UserError(f"grasp: depth {shown['depth']} holds nothing but speckles of at most {p.speckle_px} pixels")
     device = "cpu" if ctx.device in ("cpu", "auto") else ctx.device
     t = time.perf_counter()
-    planned = plan_grasps(depth, camera, p.candidates, ctx.rng(), p.sampler, p.quality, p.collision, mask, device,
-                          cem=p.cem if p.policy == "cem" else None, obstacles=seen if speckles else None)
+    try:
+        planned, depth, speckles = plan(depth, camera, p, ctx.rng(), mask, device)
+    except ValueError as e:
+        raise UserError(f"grasp: depth {shown['depth']}: {e}") from None
     seconds = time.perf_counter() - t
     grasps = planned.to_json()
     OUTPUTS.path(ctx.out, "grasps").write_text(json.dumps({"camera": camera.to_json(), "depth": depth_rel,

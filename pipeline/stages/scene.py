@@ -155,8 +155,10 @@ class Params:
     """Seed of the objects' placement and drop. Unset: from the pipeline seed and the stage's
     name, so each instance of a sweep drops its own way; set it to keep one arrangement across a
     sweep (one light against an array, camera grids)."""
-    layout: Literal["singulated", "clutter"] = "clutter"
-    """singulated: apart from each other (one object: at the centre); clutter: dropped together."""
+    layout: Literal["singulated", "clutter", "pile", "packed"] = "clutter"
+    """singulated: apart from each other (one object: at the centre); clutter: dropped together,
+    some standing; pile: dropped together, all in random orientations; packed: standing side by
+    side (pile and packed are VGN's clutter-removal layouts)."""
     lights: Literal["single", "array"] = "array"
     """One overhead panel, or light_grid x light_grid panels with the same total power."""
     light_grid: Annotated[int, Range(1, 32)] = 5
@@ -303,7 +305,7 @@ def run(ctx, p: Params) -> None:
     out = ctx.out
     for sub in ("images", "gt/depth", "gt/depth_opaque", "gt/mask", "gt/meshes", "sensor"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    _write_scene(ctx, objects, panels, board)
+    _write_scene(ctx, objects, panels, board, p)
 
     started = time.perf_counter()
     thumbs = []
@@ -454,6 +456,18 @@ def _cameras(c: CameraRig, Camera, intrinsics_from_fov, rigs):
     return [Camera(c.width, c.height, fx, fy, cx, cy, pose) for pose in poses]
 
 
+def _render_record(p: Params) -> dict:
+    """What renders this scene again from its record (pipeline/scenes/recorded.py), the lights,
+    objects and cameras aside."""
+    s = p.sensor
+    return {"spp": p.spp, "test_spp": p.test_spp, "max_bounces": p.max_bounces, "light_samples": p.light_samples,
+            "exposure": p.exposure, "environment": p.environment, "table_half": p.table_half,
+            "board": {"half": p.board_half, "marker": p.board_marker},
+            "sensor": {"enabled": s.enabled, "eye": list(s.eye), "target": list(s.target),
+                       "projector_baseline": s.projector_baseline, "grazing_deg": s.grazing_deg,
+                       "highlight_radiance": s.highlight_radiance, "noise_sigma": s.noise_sigma}}
+
+
 def _view_seed(seed: int, view: int) -> int:
     return (seed * 1_000_003 + view * 7919 + 17) % (2**31 - 1)
 
@@ -464,8 +478,9 @@ def _scene_aabb(objects, table_half: float) -> list[list[float]]:
     return [[-table_half, -table_half, -0.01], [table_half, table_half, top]]
 
 
-def _write_scene(ctx, objects, panels, board) -> None:
-    """gt/scene.json and each object's mesh (its convex pieces are in gt/collision/ already)."""
+def _write_scene(ctx, objects, panels, board, p: Params) -> None:
+    """gt/scene.json (with the settings that render the scene again: pipeline/scenes/recorded.py)
+    and each object's mesh (its convex pieces are in gt/collision/ already)."""
     from pipeline.scenes.placement import TABLE_FRICTION
 
     out = ctx.out / "gt"
@@ -483,6 +498,7 @@ def _write_scene(ctx, objects, panels, board) -> None:
         ctx.log.mesh(f"world/objects/{o.name}", wm.vertices, wm.faces, color)
     doc = {"objects": records, "mask_ids": "0 = table and background, id = objects[k].id",
            "table": {"plane": "z = 0", "board": "board.json", "friction": TABLE_FRICTION},
+           "layout": p.layout, "render": _render_record(p),
            "lights": [{"center": l.center.tolist(), "u": l.u.tolist(), "v": l.v.tolist(),
                        "radiance": l.radiance.tolist()} for l in panels]}
     (out / "scene.json").write_text(json.dumps(doc, indent=1))
