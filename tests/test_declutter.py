@@ -111,7 +111,7 @@ NERF_ROUND = PILE + """
 [stages.nerf]
 kind = "train"
 inputs = ["pile"]
-iterations = 200
+iterations = 120
 target_samples = 4096
 
 [stages.clear]
@@ -128,14 +128,15 @@ candidates = 200
 
 
 @pytest.mark.slow
-def test_the_threshold_method_updates_its_nerf_between_grasps(project, monkeypatch):
+def test_the_threshold_method_updates_its_nerf_between_grasps_and_an_update_repeats_itself(project, monkeypatch):
     """The loop of a NeRF method: after each grasp the rig's views of the pile as it is now, and
-    a warm-started update of the field on them. A 200-step field of 64 x 48 views is a fog no
-    grasp can be planned on, so its depth here is the pile's true depth of the first step."""
+    a warm-started update of the field on them, which repeats itself for a seed; one from scratch
+    trains as long as the first field. A 120-step field of 64 x 48 views is a fog no grasp can be
+    planned on, so its depth in the round is the pile's true depth of the first step."""
     from pipeline.declutter import nerf_update
 
     updates = []
-    original = nerf_update.PileNerf.update
+    original, original_depth = nerf_update.PileNerf.update, nerf_update.PileNerf.depth
 
     def update(self, views, steps, seed, progress=None):
         before = {k: v.copy() for k, v in self.state.items()}
@@ -153,7 +154,7 @@ def test_the_threshold_method_updates_its_nerf_between_grasps(project, monkeypat
     code, _, err = project.cli("run", "--rerun", "off")
     assert code == 0, err
     r = _round(project)
-    assert r["schedule"] == {"first_nerf_steps": 200, "update_steps": 50, "views_per_update": 4}
+    assert r["schedule"] == {"first_nerf_steps": 120, "update_steps": 50, "views_per_update": 4}
     steps = r["steps"]
     assert len(steps) >= 2, [(s["outcome"], s["detail"]) for s in steps]
     assert steps[0]["nerf_steps"] == 0 and steps[0]["views"] == 7
@@ -163,33 +164,24 @@ def test_the_threshold_method_updates_its_nerf_between_grasps(project, monkeypat
     assert all("training" in t for t in times[1:]) and "training" not in times[0]
     assert times[0]["capture"] == 7 * 0.25 and times[1]["capture"] == 4 * 0.25
 
+    import cv2
 
-@pytest.mark.slow
-def test_a_warm_update_repeats_itself_and_one_from_scratch_trains_as_long_as_the_first(project):
-    from pipeline.declutter.nerf_update import PileNerf
     from pipeline.formats.transforms import read_transforms
-    from pipeline.nerf.taichi_device import init_taichi
     from pipeline.nerf.trainer import Views
 
-    project.stages(NERF_ROUND)
-    code, _, err = project.cli("run", "--rerun", "off", "--until", "nerf")
-    assert code == 0, err
     out = project.root / "outputs" / "t"
     with np.load(out / "nerf" / "model.npz") as z:
         first = dict(z)
     cams, files, _ = read_transforms(out / "pile" / "transforms_train.json")
-    import cv2
-
     images = np.stack([cv2.imread(str(f))[..., ::-1] for f in files]).astype(np.float32) / 255
     views = Views(images, np.stack([c.c2w for c in cams]).astype(np.float32),
                   np.array([[c.fx, c.fy, c.cx, c.cy] for c in cams], np.float32))
-    init_taichi("cpu", 0, "test")
-    a, b, c = PileNerf(first), PileNerf(first), PileNerf(first)
-    assert a.update(views, 30, seed=5) == 30 and b.update(views, 30, seed=5) == 30
+    a, b, c = (nerf_update.PileNerf(first) for _ in range(3))
+    assert original(a, views, 30, seed=5) == 30 and original(b, views, 30, seed=5) == 30
     assert all(np.array_equal(a.state[k], b.state[k]) for k in a.state if k != "config")
-    assert c.update(views, None, seed=5) == 200
+    assert original(c, views, None, seed=5) == 120
     assert not np.array_equal(a.state["field/table"], c.state["field/table"])
-    depth = a.depth(cams[0], "threshold", 15.0)
+    depth = original_depth(a, cams[0], "threshold", 15.0)
     assert depth.shape == (48, 64) and depth.dtype == np.float32
 
 

@@ -156,6 +156,18 @@ OUT_OF_RANGE = [
     ("report", {"paper_lifted": {"object=flask": {"threshold": "11/10"}}}, "paper_lifted.object=flask.threshold"),
     ("report", {"paper_lifted": {"object=flask": {"threshold": "nine of ten"}}}, "paper_lifted.object=flask.threshold"),
     ("report", {"paper_lifted": {"object=flask": {"threshold": "3/0"}}}, "paper_lifted.object=flask.threshold"),
+    # declutter
+    ("declutter", {"method": "phoxi"}, "method"),
+    ("declutter", {"update_steps": 0}, "update_steps"),
+    ("declutter", {"max_failures": 0}, "max_failures"),
+    ("declutter", {"capture_seconds_per_view": 0.0}, "capture_seconds_per_view"),
+    ("declutter", {"threshold": -15.0}, "threshold"),
+    ("declutter", {"plan": {"candidates": 0}}, "plan.candidates"),
+    ("declutter", {"trial": {"success_height": 0.5}}, "trial.success_height"),
+    # declutter_report
+    ("declutter_report", {"title": 3}, "title"),
+    ("declutter_report", {"title": ["a"]}, "title"),
+    ("declutter_report", {"title": {"a": 1}}, "title"),
 ]
 
 

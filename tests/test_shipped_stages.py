@@ -15,7 +15,7 @@ FILES = sorted([ROOT / "stages.toml", *(ROOT / "experiments").glob("*.toml"), *(
 def test_the_experiments_are_all_here():
     names = {f.stem for f in FILES if f.parent.name == "experiments"}
     assert names == {"table1", "singulated", "threshold", "camera_grid", "lights", "seeds", "own_meshes", "calibrated",
-                     "calibrated_default"}
+                     "calibrated_default", "declutter"}
 
 
 @pytest.mark.parametrize("path", FILES, ids=lambda f: str(f.relative_to(ROOT)))
@@ -24,10 +24,10 @@ def test_stages_file_loads(path):
     kinds = {s.kind for s in graph.stages.values()}
     assert graph.outputs.is_absolute() and kinds
     if path.parent.name == "experiments" or path.name == "stages.toml":
-        assert "report" in kinds
+        assert "report" in kinds or "declutter_report" in kinds
 
 
-@pytest.mark.parametrize("name", ["table1", "own_meshes", "singulated"])
+@pytest.mark.parametrize("name", ["table1", "own_meshes", "singulated", "declutter"])
 def test_the_singulated_experiments_train_with_the_stage_defaults(name):
     """One set of training defaults serves every object: these experiments set none of their own
     (singulated.toml only its checkpoints, which its protocol asks for)."""

@@ -36,6 +36,8 @@ class RoundSettings:
     update_steps: int | None
     """NeRF steps of a warm-started update after a grasp; None: a new field from scratch each time."""
     max_failures: int
+    min_quality: float
+    """A grasp is executed only if its robust force closure exceeds this."""
     capture_seconds_per_view: float
     plan: object
     """pipeline/grasp/policy.PlanConfig."""
@@ -58,7 +60,8 @@ class Step:
     planned: object | None
     """pipeline/grasp/planner.PlannedGrasps, or None when the depth held nothing to plan on."""
     grasp: dict | None
-    """The executed grasp (grasps.json's form), None when none was collision-free."""
+    """The executed grasp (grasps.json's form), None when no grasp was collision-free with
+    enough quality."""
     result: object | None
     """pipeline/sim/trial.TrialResult."""
     removed: str | None = None
@@ -133,9 +136,10 @@ def run_round(pile: Pile, nerf: PileNerf | None, camera, rig: list, first_views:
         seconds["planning"] = time.perf_counter() - t
         chosen = None
         if planned is not None:
-            free = np.flatnonzero(~planned.colliding)
-            if free.size:
-                chosen = planned.to_json()[int(free[0])]
+            # Ranked collision-free first, then by quality: the first is the best there is.
+            usable = np.flatnonzero(~planned.colliding & (planned.robust_force_closure > s.min_quality))
+            if usable.size:
+                chosen = planned.to_json()[int(usable[0])]
         step = Step(k, pile.names, depth, planned, chosen, None, nerf_steps=nerf_steps, views=views, seconds=seconds)
         if chosen is None:
             steps.append(step)

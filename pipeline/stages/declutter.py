@@ -52,6 +52,10 @@ class Params:
     time for the depth camera's single shot (sensor, truth)."""
     max_failures: Annotated[int, Range(1, 100)] = 2
     """The round ends after this many failed grasps in a row (VGN: 2)."""
+    min_quality: Annotated[float, Range(0, 1, hi_open=True)] = 0.0
+    """A grasp is executed only if its robust force closure (Dex-Net's quality, 0 to 1) exceeds
+    this; when none does, no grasp is found and the round ends. At 0, any grasp with some force
+    closure: one with none is sure to fail in the planner's own model of the contacts."""
     plan: PlanConfig = field(default_factory=PlanConfig)
     """Grasp planning on each step's depth, as the grasp stage plans."""
     trial: TrialConfig = field(default_factory=TrialConfig)
@@ -129,7 +133,7 @@ def run(ctx, p: Params) -> None:
     pile = Pile.of(recorded, workspace=float(recorded.render["board"]["half"]))
     n_objects = len(recorded.objects)
     settings = RoundSettings(p.method, p.threshold, p.update_steps if p.warm_start else None, p.max_failures,
-                             p.capture_seconds_per_view, p.plan, p.trial, p.sim, ctx.seed, device, p.log_every)
+                             p.min_quality, p.capture_seconds_per_view, p.plan, p.trial, p.sim, ctx.seed, device, p.log_every)
     (ctx.out / "steps").mkdir()
     viewer = TrialViewer(ctx, pile.sim_objects(), robot_base_pose(p.sim)) if ctx.log.enabled else None
     base_inv = np.linalg.inv(robot_base_pose(p.sim))

@@ -91,6 +91,14 @@ def run(ctx, p: Params) -> None:
             lines.append(f"| {c['method']} | {c['piles']} | {_pct(c['declutter_rate_warm'])} | "
                          f"{_pct(c['declutter_rate_scratch'])} | {c['training_seconds_warm']:.0f} | "
                          f"{c['training_seconds_scratch']:.0f} | {c['training_ratio']:.2f} |")
+    per_object = _per_object(groups)
+    objects = sorted({o for counts in per_object.values() for o in counts})
+    lines += ["", "## Cleared per object", "", "Rounds in which each object was cleared, of the rounds it was in.", "",
+              "| method | layout | " + " | ".join(objects) + " |", "|---|---|" + "---|" * len(objects)]
+    for key, counts in per_object.items():
+        m, layout = key
+        lines.append(f"| {m} | {layout} | " + " | ".join(
+            f"{counts[o][0]}/{counts[o][1]}" if o in counts else "-" for o in objects) + " |")
     lines += ["", "## Rounds", "", "| method | pile | objects | grasps | lifted | cleared | lost | ended |",
               "|---|---|---|---|---|---|---|---|"]
     for r in sorted(rounds, key=lambda r: (_label(r), r["pile"])):
@@ -99,7 +107,8 @@ def run(ctx, p: Params) -> None:
     text = "\n".join(lines) + "\n"
     OUTPUTS.path(ctx.out, "report").write_text(text)
     ctx.log.document("report", text)
-    ctx.write_metrics({"methods": table, "warm_against_scratch": comparison})
+    ctx.write_metrics({"methods": table, "warm_against_scratch": comparison,
+                       "cleared_per_object": {f"{m} / {layout}": counts for (m, layout), counts in per_object.items()}})
 
 
 def _label(r: dict) -> str:
@@ -121,6 +130,22 @@ def _totals(rounds: list[dict]) -> dict:
             "declutter_rate": sum(r["cleared"] for r in rounds) / objects if objects else None,
             "seconds_per_step": per_step, "seconds_per_round": per_round,
             "training_seconds": sum(s.get("training", 0.0) for s in steps)}
+
+
+def _per_object(groups: dict) -> dict:
+    """{(method, layout): {object: (rounds it was cleared in, rounds it was in)}}, objects named
+    without the scene's index prefix (00_wineglass: wineglass)."""
+    out = {}
+    for key, rounds in sorted(groups.items()):
+        counts: dict[str, list[int]] = {}
+        for r in rounds:
+            cleared = {st["removed"] for st in r["steps"] if st["removed"]}
+            for name in r["object_names"]:
+                c = counts.setdefault(name.split("_", 1)[-1] if name[:2].isdigit() else name, [0, 0])
+                c[0] += name in cleared
+                c[1] += 1
+        out[key] = {k: tuple(v) for k, v in counts.items()}
+    return out
 
 
 def _warm_against_scratch(rounds: list[dict]) -> list[dict]:
@@ -146,8 +171,9 @@ def _protocol(rounds: list[dict]) -> str:
                  for r in rounds if r["schedule"]["first_nerf_steps"]}
     text = ("Each round clears one pile: a step plans on the method's depth of the pile as it is and the YuMi "
             "executes the best collision-free grasp; a lifted object is taken away, the others stay where physics "
-            "left them. A round ends when the table is clear, after failed grasps in a row or when no grasp is "
-            "found. GSR: lifted / grasps tried; DR: objects cleared / objects in the piles.")
+            "left them. A round ends when the table is clear, after `max_failures` (2 unless set) failed grasps in a "
+            "row or when no grasp is found. GSR: lifted / grasps tried; DR: objects cleared / objects in the "
+            "piles.")
     for first, update, views in sorted(schedules, key=str):
         text += (f" NeRF schedule: the first field trained {first} steps on the untouched pile; after each grasp "
                  f"{views} views captured and " + (f"{update} steps from the previous field."
