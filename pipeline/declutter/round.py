@@ -25,7 +25,7 @@ NERF_METHODS = ("threshold", "vanilla")
 CAMERA_METHODS = ("sensor", "truth")
 METHODS = NERF_METHODS + CAMERA_METHODS
 
-ENDS = {"clear": "the table is clear", "failures": "grasps failed in a row", "no_grasp": "no grasp was found"}
+ENDS = {"clear": "the table is clear", "failures": "{} grasps failed in a row", "no_grasp": "no grasp was found"}
 
 
 @dataclass
@@ -171,14 +171,14 @@ def run_round(pile: Pile, nerf: PileNerf | None, camera, rig: list, first_views:
         k += 1
 
 
-def summary(steps: list[Step], objects: int, end: str) -> dict:
+def summary(steps: list[Step], objects: int, end: str, max_failures: int = 2) -> dict:
     """The round's counts as VGN reports them: grasps tried and lifted (GSR = lifted / tried) and
     objects cleared by grasps (DR = cleared / objects in the pile)."""
     tried = [st for st in steps if st.result is not None]
     lifted = sum(st.result.outcome == "lifted" for st in tried)
     cleared = sum(st.removed is not None for st in steps)
     return {"objects": objects, "grasps": len(tried), "lifted": lifted, "cleared": cleared,
-            "lost": sum(len(st.lost) for st in steps), "steps": len(steps), "end": end, "end_reason": ENDS[end],
+            "lost": sum(len(st.lost) for st in steps), "steps": len(steps), "end": end, "end_reason": ENDS[end].format(max_failures),
             "grasp_success_rate": lifted / len(tried) if tried else None, "declutter_rate": cleared / objects}
 
 

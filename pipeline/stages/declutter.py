@@ -16,6 +16,7 @@ and grasp on the `step` timeline, and the robot's trial on `sim_time`.
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
@@ -124,8 +125,12 @@ def run(ctx, p: Params) -> None:
         from pipeline.nerf.taichi_device import init_taichi
 
         trained = ctx.provider("model", "list the train stage of the pile in `inputs`")
-        with np.load(trained.path("model")) as state:
-            nerf = PileNerf(dict(state))
+        try:
+            with np.load(trained.path("model")) as state:
+                nerf = PileNerf(dict(state))
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+            raise UserError(f"declutter: {trained.relative('model')} of stage {trained.name} is not a NeRF model "
+                            f"({type(e).__name__}: {e})") from None
         init_taichi(ctx.device, ctx.seed, "declutter")
     device = "cpu" if ctx.device in ("cpu", "auto") else ctx.device
     urdf = write_urdf(OUTPUTS.path(ctx.out, "robot"))
@@ -133,7 +138,8 @@ def run(ctx, p: Params) -> None:
     pile = Pile.of(recorded, workspace=float(recorded.render["board"]["half"]))
     n_objects = len(recorded.objects)
     settings = RoundSettings(p.method, p.threshold, p.update_steps if p.warm_start else None, p.max_failures,
-                             p.min_quality, p.capture_seconds_per_view, p.plan, p.trial, p.sim, ctx.seed, device, p.log_every)
+                             p.min_quality, p.capture_seconds_per_view, p.plan, p.trial, p.sim, ctx.seed, device,
+                             p.log_every)
     (ctx.out / "steps").mkdir()
     viewer = TrialViewer(ctx, pile.sim_objects(), robot_base_pose(p.sim)) if ctx.log.enabled else None
     base_inv = np.linalg.inv(robot_base_pose(p.sim))
@@ -153,7 +159,7 @@ def run(ctx, p: Params) -> None:
                                    (lambda objects: TrialFrames(objects, base_inv)) if viewer is not None else None)
         finally:
             ik.close()
-    counts = summary(steps, n_objects, end)
+    counts = summary(steps, n_objects, end, p.max_failures)
     OUTPUTS.path(ctx.out, "round").write_text(json.dumps({
         "method": p.method, "warm_start": p.warm_start, "pile": scene_in.name, "layout": recorded.layout,
         "object_names": [o.name for o in recorded.objects],
