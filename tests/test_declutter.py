@@ -47,7 +47,11 @@ def _round(project, stage="clear") -> dict:
 
 @pytest.mark.slow
 def test_a_lifted_object_leaves_the_world_and_the_next_depth(project):
-    project.stages(TRUTH)
+    project.stages(TRUTH + """
+[stages.report]
+kind = "declutter_report"
+inputs = ["clear"]
+""")
     code, _, err = project.cli("run")  # with the Rerun recording, as a user runs it
     assert code == 0, err
     r = _round(project)
@@ -87,6 +91,13 @@ def test_a_lifted_object_leaves_the_world_and_the_next_depth(project):
     assert (ids_before == gone).sum() > 50 and not (ids_after == gone).any()
 
     assert (project.root / "outputs" / "t.rrd").stat().st_size > 0
+    report = (project.root / "outputs" / "t" / "report" / "report.md").read_text()
+    gsr = f"{100 * r['grasp_success_rate']:.1f}" if r["grasp_success_rate"] is not None else "-"
+    assert f"| truth | singulated | 1 | 2 | {r['grasps']} | {r['lifted']} | {gsr} | {100 * r['declutter_rate']:.1f} |" \
+        in report, report
+    assert "| GIGA | opaque | packed | 83.5 | 84.3 |" in report
+    metrics = json.loads((project.root / "outputs" / "t" / "report" / "metrics.json").read_text())
+    assert metrics["methods"]["truth / singulated"]["cleared"] == r["cleared"]
 
     # The same seed gives the same round.
     code, _, err = project.cli("run", "--rerun", "off", "--force", "clear")
@@ -227,3 +238,24 @@ def test_the_pile_takes_the_lifted_object_away_and_settles_the_rest(tmp_path):
     assert sorted(pile.poses) == ["b"] and pile.lost == ["c"]
     assert np.allclose(pile.poses["b"][:3, 3], [0.1, 0.0, 0.0], atol=2e-3)
     assert [o.name for o in pile.placed()] == ["b"]
+
+
+def test_the_report_sums_rounds_as_vgn_and_sets_warm_against_scratch_on_shared_piles():
+    from pipeline.stages.declutter_report import _per_object, _totals, _warm_against_scratch
+
+    def round_(pile, warm, cleared, grasps, lifted, training):
+        steps = [{"removed": f"0{k}_glass{k}"} for k in range(cleared)] + [{"removed": None}]
+        return {"method": "threshold", "warm_start": warm, "pile": pile, "objects": 5, "grasps": grasps,
+                "lifted": lifted, "cleared": cleared, "lost": 0, "steps": steps,
+                "object_names": [f"0{k}_glass{k}" for k in range(5)],
+                "seconds": [{"training": training, "capture": 10.0}] * len(steps)}
+
+    rounds = [round_("p0", True, 4, 5, 4, 30.0), round_("p1", True, 5, 5, 5, 30.0), round_("p0", False, 5, 6, 5, 300.0)]
+    t = _totals(rounds[:2])
+    assert t["grasp_success_rate"] == 9 / 10 and t["declutter_rate"] == 9 / 10 and t["steps"] == 11
+    assert t["seconds_per_step"]["capture"] == 10.0 and t["training_seconds"] == 330.0
+    (c,) = _warm_against_scratch(rounds)
+    assert c["piles"] == 1 and c["declutter_rate_warm"] == 0.8 and c["declutter_rate_scratch"] == 1.0
+    assert c["training_ratio"] == pytest.approx(150.0 / 1800.0)
+    counts = _per_object({("threshold", "packed"): rounds[:2]})[("threshold", "packed")]
+    assert counts["glass0"] == (2, 2) and counts["glass4"] == (1, 2)
