@@ -135,6 +135,10 @@ views = 4
 [stages.clear.plan]
 policy = "rank"
 candidates = 200
+
+[stages.report]
+kind = "declutter_report"
+inputs = ["clear", "nerf"]
 """
 
 
@@ -174,6 +178,11 @@ def test_the_threshold_method_updates_its_nerf_between_grasps_and_an_update_repe
     times = json.loads((project.root / "outputs" / "t" / "clear" / "times.json").read_text())["steps"]
     assert all("training" in t for t in times[1:]) and "training" not in times[0]
     assert times[0]["capture"] == 7 * 0.25 and times[1]["capture"] == 4 * 0.25
+    # The report counts the first NeRF's training in the round's time.
+    first = json.loads((project.root / "outputs" / "t" / "nerf" / ".pipeline.json").read_text())["timings"]["training"]
+    metrics = json.loads((project.root / "outputs" / "t" / "report" / "metrics.json").read_text())
+    counted = metrics["methods"]["threshold / singulated"]["training_seconds"]
+    assert counted == pytest.approx(first + sum(t.get("training", 0.0) for t in times))
 
     import cv2
 

@@ -3,7 +3,9 @@ and layout, as VGN and GIGA report them, with the published anchors beside them,
 step by phase, the warm-started NeRF against one trained from scratch on the same piles, and
 every round.
 
-Inputs: declutter stages (one round each). Writes report.md and metrics.json (the same numbers).
+Inputs: declutter stages (one round each) and, optionally, the train stages of their piles' first
+NeRFs, whose training time (their manifests') then counts in the first step of each round that
+starts from them. Writes report.md and metrics.json (the same numbers).
 """
 
 from __future__ import annotations
@@ -11,7 +13,10 @@ from __future__ import annotations
 from collections import defaultdict
 from dataclasses import dataclass
 
+import json
+
 from pipeline.engine.artifacts import Artifact, Outputs, read_json
+from pipeline.engine.cache import MANIFEST
 from pipeline.engine.errors import UserError
 from pipeline.engine.params import ParamError
 
@@ -50,13 +55,30 @@ def check_inputs(p: Params, upstream) -> None:
 
 
 def run(ctx, p: Params) -> None:
-    rounds = []
-    for inp in ctx.upstream():
+    rounds, first_nerfs = [], []
+    inputs = ctx.upstream()
+    for inp in inputs:
+        if inp.declares("model"):
+            try:
+                seconds = json.loads((inp.folder / MANIFEST).read_text())["timings"]["training"]
+            except (OSError, ValueError, KeyError, TypeError):
+                raise UserError(f"declutter_report: train stage {inp.name} has no training time in its "
+                                f"manifest") from None
+            first_nerfs.append((inp.labels, float(seconds)))
+        elif not inp.declares("round"):
+            raise UserError(f"declutter_report: input {inp.name} (kind {inp.kind}) is neither a declutter round nor "
+                            "a train stage")
+    for inp in inputs:
         if not inp.declares("round"):
-            raise UserError(f"declutter_report: input {inp.name} (kind {inp.kind}) is not a declutter round")
+            continue
         r = inp.read("round")
         r["stage"] = inp.name
-        r["seconds"] = inp.read("times")["steps"]
+        r["seconds"] = [dict(st) for st in inp.read("times")["steps"]]
+        if r["schedule"]["first_nerf_steps"] and r["seconds"]:
+            # The first NeRF of this round's pile: the train input whose matrix values agree.
+            same = [t for labels, t in first_nerfs if all(inp.labels.get(k) == v for k, v in labels.items())]
+            if len(same) == 1:
+                r["seconds"][0]["training"] = r["seconds"][0].get("training", 0.0) + same[0]
         rounds.append(r)
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in rounds:
@@ -74,7 +96,9 @@ def run(ctx, p: Params) -> None:
     lines += [f"| {s} | {o} | {lay} | {'-' if g is None else g} | {d} | {src} |" for s, o, lay, g, d, src in ANCHORS]
     lines += ["", "## Time per step", "",
               "Capture is the real rig's time (views x the stated seconds per view); training, depth and "
-              "planning are this machine's wall time; execution is the trial's simulated time, the robot's.", "",
+              "planning are this machine's wall time (the first step's training is the pile's first NeRF's, where "
+              "its train stage is an input of the report); execution is the trial's simulated time, the robot's.",
+              "",
               "| method | layout | steps | " + " | ".join(f"{ph} s" for ph in PHASES) + " | s per round |",
               "|---|---|---|" + "---|" * (len(PHASES) + 1)]
     for (m, layout), rs in sorted(groups.items()):
