@@ -70,7 +70,8 @@ inputs = ["clear"]
     if r["end"] == "clear":
         assert r["cleared"] + r["lost"] == 2
     out = project.root / "outputs" / "t" / "clear"
-    assert sorted(p.name for p in (out / "steps").iterdir()) == [f"{s['step']:02d}.png" for s in steps]
+    assert sorted(p.name for p in (out / "steps").iterdir()) == sorted(
+        f"{s['step']:02d}{end}" for s in steps for end in (".png", "_depth.npy"))
     times = json.loads((out / "times.json").read_text())["steps"]
     assert len(times) == len(steps) and all({"capture", "planning"} <= t.keys() for t in times)
 
@@ -89,6 +90,13 @@ inputs = ["clear"]
     after, _, ids_after = scene.renderer(pile.placed()).ground_truth(cam)
     gone = 1 + [o.name for o in scene.objects].index(first["removed"])
     assert (ids_before == gone).sum() > 50 and not (ids_after == gone).any()
+    if later:  # the depth the next step planned on sees past where the object stood
+        planned_on = np.load(out / "steps" / f"{later[0]['step']:02d}_depth.npy")
+        assert planned_on.shape == before.shape
+        where = ids_before == gone
+        farther = planned_on[where] - before[where]
+        # (a vessel's inside bottom stands 4-6 mm over the table; its walls and rim far more)
+        assert np.nanmedian(farther) > 0.003 and np.nanpercentile(farther, 75) > 0.02, farther
 
     assert (project.root / "outputs" / "t.rrd").stat().st_size > 0
     report = (project.root / "outputs" / "t" / "report" / "report.md").read_text()

@@ -15,11 +15,11 @@ def render_views(renderer, cameras: list, render: dict, seed: int):
     """The views (pipeline/nerf/trainer.Views) of `cameras`, 8-bit sRGB as a capture gives them,
     at the scene's training spp; `seed` fixes the render noise."""
     from pipeline.nerf.trainer import Views
-    from pipeline.scenes.renderer import srgb8
+    from pipeline.scenes.renderer import srgb8, view_seed
 
     def one(i: int) -> np.ndarray:
         linear = renderer.render(cameras[i], render["spp"], render["max_bounces"],
-                                 light_samples=render["light_samples"], seed=_seed(seed, i))
+                                 light_samples=render["light_samples"], seed=view_seed(seed, i))
         return srgb8(linear, render["exposure"])
 
     # Warp's CPU kernels run on one core and release the GIL: one thread per core.
@@ -34,12 +34,10 @@ def camera_depth(renderer, camera, kind: str, sensor_model, seed: int) -> np.nda
     """(h, w) float32 z-depth of the depth camera, NaN holes: the structured-light sensor's
     (`sensor`) or the true first surface (`truth`)."""
     if kind == "sensor":
-        return renderer.sensor(camera, sensor_model, seed=_seed(seed, 10**6)).astype(np.float32)
+        from pipeline.scenes.renderer import view_seed
+
+        return renderer.sensor(camera, sensor_model, seed=view_seed(seed, 10**6)).astype(np.float32)
     if kind == "truth":
         first, _, _ = renderer.ground_truth(camera)
         return first.astype(np.float32)
     raise ValueError(f"depth camera kind {kind!r}: expected sensor or truth")
-
-
-def _seed(seed: int, view: int) -> int:
-    return (seed * 1_000_003 + view * 7919 + 17) % (2**31 - 1)

@@ -107,10 +107,10 @@ def run_round(pile: Pile, nerf: PileNerf | None, camera, rig: list, first_views:
             return steps, "clear"
         seconds: dict[str, float] = {}
         t = time.perf_counter()
-        renderer = pile.scene.renderer(pile.placed(), s.device)
         nerf_steps, views = 0, 0
         if s.method in NERF_METHODS:
             if k > 0:
+                renderer = pile.scene.renderer(pile.placed(), s.device)
                 captured = render_views(renderer, rig, pile.scene.render, seed=_seed(s.seed, "capture", k))
                 views = len(rig)
                 seconds["simulation"] = time.perf_counter() - t
@@ -124,6 +124,7 @@ def run_round(pile: Pile, nerf: PileNerf | None, camera, rig: list, first_views:
             depth = nerf.depth(camera, s.method, s.threshold)
             seconds["depth"] = time.perf_counter() - t
         else:
+            renderer = pile.scene.renderer(pile.placed(), s.device)
             depth = camera_depth(renderer, camera, s.method, pile.scene.sensor_model(), _seed(s.seed, "sensor", k))
             seconds["simulation"] = time.perf_counter() - t
             seconds["capture"] = s.capture_seconds_per_view

@@ -70,6 +70,12 @@ def srgb8(linear: np.ndarray, exposure: float = 1.0) -> np.ndarray:
     return np.round(s * 255.0).astype(np.uint8)
 
 
+def view_seed(seed: int, view: int) -> int:
+    """The render-noise seed of one view of a scene whose seed is `seed`: the scene stage and a
+    capture of the same pile again draw the same noise for the same view."""
+    return (seed * 1_000_003 + view * 7919 + 17) % (2**31 - 1)
+
+
 class SceneRenderer:
     def __init__(self, objects: list[PlacedObject], board: Board, lights: list[Panel], table_half: float = 1.5,
                  env_scale: float = 0.25, device: str = "cpu"):

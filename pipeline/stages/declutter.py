@@ -9,7 +9,8 @@ again and the NeRF is updated, warm-started from the previous field (Evo-NeRF) o
 scratch. The sensor and truth methods take the depth camera's own view of the pile at each step.
 Writes round.json (every step: the objects on the table, the grasp executed, its outcome, what
 was taken away; the round's counts), times.json (each step's seconds by phase), steps/NN.png
-(each step's depth with the executed grasp drawn) and metrics.json. In Rerun: each step's depth
+(each step's depth with the executed grasp drawn), steps/NN_depth.npy (the depth it planned on)
+and metrics.json. In Rerun: each step's depth
 and grasp on the `step` timeline, and the robot's trial on `sim_time`.
 """
 
@@ -74,7 +75,8 @@ OUTPUTS = Outputs(
                    "round's counts (grasps, lifted, cleared, why it ended)", read=read_json),
     times=Artifact("times.json", "each step's seconds: capture (the rig's), training, depth, planning, execution "
                    "(simulated: the robot's) and simulation (wall time of the world's stand-ins)", read=read_json),
-    steps=Artifact("steps", "each step's depth in false colour with the executed grasp drawn, NN.png"),
+    steps=Artifact("steps", "each step's depth in false colour with the executed grasp drawn, NN.png, and the "
+                   "depth camera's z-depth it planned on, NN_depth.npy (metres, NaN holes)"),
     robot=Artifact("robot/yumi.urdf", "the robot the trials ran with"),
     metrics=Artifact("metrics.json", "the round's counts and its time by phase", read=read_json),
 )
@@ -134,15 +136,16 @@ def run(ctx, p: Params) -> None:
         init_taichi(ctx.device, ctx.seed, "declutter")
     device = "cpu" if ctx.device in ("cpu", "auto") else ctx.device
     urdf = write_urdf(OUTPUTS.path(ctx.out, "robot"))
-    ik = IkSolver(urdf, robot_base_pose(p.sim), p.ik)
+    base = robot_base_pose(p.sim)
+    ik = IkSolver(urdf, base, p.ik)
     pile = Pile.of(recorded, workspace=float(recorded.render["board"]["half"]))
     n_objects = len(recorded.objects)
     settings = RoundSettings(p.method, p.threshold, p.update_steps if p.warm_start else None, p.max_failures,
                              p.min_quality, p.capture_seconds_per_view, p.plan, p.trial, p.sim, ctx.seed, device,
                              p.log_every)
     (ctx.out / "steps").mkdir()
-    viewer = TrialViewer(ctx, pile.sim_objects(), robot_base_pose(p.sim)) if ctx.log.enabled else None
-    base_inv = np.linalg.inv(robot_base_pose(p.sim))
+    viewer = TrialViewer(ctx, pile.sim_objects(), base) if ctx.log.enabled else None
+    base_inv = np.linalg.inv(base)
     cleared = []
     with ctx.progress(n_objects, f"clearing {n_objects} objects ({p.method})") as bar:
         def on_step(step) -> None:
@@ -180,20 +183,17 @@ def _picture(ctx, step, camera, p: Params) -> None:
     """steps/NN.png: the step's depth in false colour, the executed grasp's jaws drawn white."""
     import cv2
 
+    from pipeline.grasp.jaw_lines import draw_jaws
     from pipeline.scenes.contact_sheet import colorize_depth
 
     rgb = np.ascontiguousarray(colorize_depth(step.depth))
     g = step.grasp
     if g is not None:
-        u, v, angle, z = g["image"]["u"], g["image"]["v"], g["image"]["angle"], g["image"]["depth"]
-        half = p.plan.sampler.gripper_width / 2 * camera.fx / z
-        du, dv = np.cos(angle) * half, np.sin(angle) * half
-        a, b = (int(u - du), int(v - dv)), (int(u + du), int(v + dv))
-        cv2.line(rgb, a, b, (255, 255, 255), 2, cv2.LINE_AA)
-        for end in (a, b):
-            cv2.line(rgb, (int(end[0] - dv / 4), int(end[1] + du / 4)), (int(end[0] + dv / 4), int(end[1] - du / 4)),
-                     (255, 255, 255), 2, cv2.LINE_AA)
+        im = g["image"]
+        draw_jaws(rgb, im["u"], im["v"], im["angle"], p.plan.sampler.gripper_width / 2 * camera.fx / im["depth"],
+                  (255, 255, 255), 2)
     cv2.imwrite(str(ctx.out / "steps" / f"{step.step:02d}.png"), rgb[..., ::-1])
+    np.save(ctx.out / "steps" / f"{step.step:02d}_depth.npy", step.depth.astype(np.float32))
 
 
 def _log_step(ctx, viewer, step, camera, recorded) -> None:

@@ -198,8 +198,7 @@ def _checked_depth(depth: np.ndarray, shown: str, camera, camera_shown: str) -> 
 def _picture(depth: np.ndarray, planned, camera, p: Params) -> np.ndarray:
     """(h, w, 3) uint8 RGB: the depth in false colour with the best collision-free grasps as
     jaw lines at their full opening."""
-    import cv2
-
+    from pipeline.grasp.jaw_lines import draw_jaws
     from pipeline.scenes.contact_sheet import colorize_depth
 
     rgb = np.ascontiguousarray(colorize_depth(depth))
@@ -207,14 +206,9 @@ def _picture(depth: np.ndarray, planned, camera, p: Params) -> np.ndarray:
     for rank, k in reversed(list(enumerate(best))):
         u, v = planned.image.centre[k]
         half = p.sampler.gripper_width / 2 * camera.fx / planned.image.depth[k]
-        du, dv = np.cos(planned.image.angle[k]) * half, np.sin(planned.image.angle[k]) * half
         q = float(np.clip(planned.robust_force_closure[k], 0, 1))
         color = (int(255 * (1 - q)), int(255 * q), 0) if rank else (255, 255, 255)
-        a, b = (int(u - du), int(v - dv)), (int(u + du), int(v + dv))
-        cv2.line(rgb, a, b, color, 3 if rank == 0 else 1, cv2.LINE_AA)
-        for end in (a, b):  # the jaws, across the closing line
-            cv2.line(rgb, (int(end[0] - dv / 4), int(end[1] + du / 4)), (int(end[0] + dv / 4), int(end[1] - du / 4)),
-                     color, 3 if rank == 0 else 1, cv2.LINE_AA)
+        draw_jaws(rgb, u, v, planned.image.angle[k], half, color, 3 if rank == 0 else 1)
     return rgb
 
 

@@ -289,7 +289,7 @@ def run(ctx, p: Params) -> None:
     from pipeline.formats.transforms import write_transforms
     from pipeline.scenes import board as B, lights as L, rigs
     from pipeline.scenes.contact_sheet import colorize_depth, contact_sheet
-    from pipeline.scenes.renderer import SceneRenderer, SensorModel, srgb8
+    from pipeline.scenes.renderer import SceneRenderer, SensorModel, srgb8, view_seed
 
     _check(p)
     rng = ctx.rng() if p.layout_seed is None else np.random.default_rng([ctx.seed, p.layout_seed])
@@ -312,7 +312,7 @@ def run(ctx, p: Params) -> None:
 
     def render(i: int) -> np.ndarray:
         return renderer.render(cameras[i], p.test_spp if i in test else p.spp, p.max_bounces,
-                               light_samples=p.light_samples, seed=_view_seed(ctx.seed, i))
+                               light_samples=p.light_samples, seed=view_seed(ctx.seed, i))
 
     # Warp's CPU kernels run on one core and release the GIL: one thread per core renders
     # views side by side (bit-identical to rendering them in turn).
@@ -340,10 +340,10 @@ def run(ctx, p: Params) -> None:
         cam = phoxi_s().with_pose(look_at(s.eye, s.target))
         model = SensorModel(projector_baseline=s.projector_baseline, grazing_deg=s.grazing_deg,
                             highlight_radiance=s.highlight_radiance, noise_sigma=s.noise_sigma)
-        depth = renderer.sensor(cam, model, seed=_view_seed(ctx.seed, 10**6))
+        depth = renderer.sensor(cam, model, seed=view_seed(ctx.seed, 10**6))
         first, opaque, ids = renderer.ground_truth(cam)
         rgb = srgb8(renderer.render(cam, p.spp, p.max_bounces, light_samples=p.light_samples,
-                                    seed=_view_seed(ctx.seed, 10**6 + 1)), p.exposure)
+                                    seed=view_seed(ctx.seed, 10**6 + 1)), p.exposure)
         np.save(OUTPUTS.path(out, "sensor"), depth)
         np.save(OUTPUTS.path(out, "truth"), first)
         np.save(OUTPUTS.path(out, "truth_opaque"), opaque)
@@ -466,10 +466,6 @@ def _render_record(p: Params) -> dict:
             "sensor": {"enabled": s.enabled, "eye": list(s.eye), "target": list(s.target),
                        "projector_baseline": s.projector_baseline, "grazing_deg": s.grazing_deg,
                        "highlight_radiance": s.highlight_radiance, "noise_sigma": s.noise_sigma}}
-
-
-def _view_seed(seed: int, view: int) -> int:
-    return (seed * 1_000_003 + view * 7919 + 17) % (2**31 - 1)
 
 
 def _scene_aabb(objects, table_half: float) -> list[list[float]]:
