@@ -227,7 +227,11 @@ def train_config(args):
 
 def choose_mlp(trainer, args):
     """--mlp: the field's networks layer by layer or per sample."""
-    if args.mlp:
+    if args.mlp == "shared":
+        from benchmarks.shared_networks import use_shared_networks
+
+        use_shared_networks(trainer.field)
+    elif args.mlp:
         trainer.field.fused = args.mlp == "fused"
     return trainer
 
@@ -563,8 +567,9 @@ def main() -> None:
     ap.add_argument("--no-startup", action="store_true", help="skip the first-run and warm-start measurement")
     ap.add_argument("--no-ceilings", action="store_true")
     ap.add_argument("--scale", action="store_true", help="only the table of step time against views and resolution")
-    ap.add_argument("--mlp", choices=("layers", "fused"), help="the networks layer by layer (mlp.py) or per sample "
-                    "(mlp_fused.py); default: the field's own choice for the device")
+    ap.add_argument("--mlp", choices=("layers", "fused", "shared"),
+                    help="the networks layer by layer (mlp.py), per sample (mlp_fused.py) or per sample with "
+                         "the weights in shared memory (mlp_shared.py, CUDA); default: the field's own choice")
     ap.add_argument("--tile-rows", type=int, help="samples per register tile of the layers (mlp.TILE_ROWS)")
     ap.add_argument("--layer-sweep", action="store_true", help="time the layer kernel with 4 and 8 samples a tile")
     ap.add_argument("--startup", action="store_true", help=argparse.SUPPRESS)

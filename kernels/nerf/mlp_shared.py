@@ -1,0 +1,306 @@
+"""The field's two networks per sample with every weight in the block's shared memory, for CUDA:
+one forward kernel, and one backward kernel that runs the input-gradient chain and sums each
+block's weight gradients there, in the spirit of tiny-cuda-nn's fully fused MLP.
+
+Networks (as kernels/nerf/mlp_fused.py): enc -> relu(W1 .) -> W2 . = geo (16), sigma =
+exp(geo[0]); color_in = [geo, SH(dir)] -> relu(C1 .) -> relu(C2 .) -> C3 . -> sigmoid = rgb.
+
+A block is BLOCK threads, one sample each. Both kernels first copy the five matrices (3168
+values at hidden 32) into shared memory, where every thread of a warp reads the same weight at
+the same time (a broadcast, no bank conflicts). The backward then, layer by layer from the
+colour output down: each thread computes its sample's gradient at the layer's output, the block
+puts those gradients and the layer's inputs in shared memory, and each thread sums a few of the
+layer's J x K weight gradients over the block's samples (dW[j, k] = sum_i g[i, j] x[i, k]), one
+partial per block in `partials` (blocks, weights). reduce_partials adds the blocks' partials
+into the gradients in a fixed order (two passes, PARTS blocks apart), so a step's gradients
+repeat exactly, as the layer-by-layer path's do. The weight gradients thus never leave the card
+as per-sample rows: only g_enc, which the hash encoding's backward needs, is written out.
+
+Flat weight order, row-major each: W1 (hidden, width), W2 (16, hidden), C1 (hidden, 32),
+C2 (hidden, hidden), C3 (3, hidden). Needs Taichi's CUDA backend (block shared memory).
+"""
+
+import taichi as ti
+
+from kernels.launch import kernel
+from kernels.nerf.sh import sh_basis
+
+BLOCK = 128
+"""Threads (samples) per block."""
+GEO = 16
+COLOR_IN = 32
+PARTS = 32
+"""Partial sums per weight in the first pass of reduce_partials."""
+
+
+def weight_count(width: int, hidden: int) -> int:
+    """Values in the five matrices."""
+    return hidden * width + GEO * hidden + hidden * COLOR_IN + hidden * hidden + 3 * hidden
+
+
+def blocks(n: int, block: int = BLOCK) -> int:
+    return (n + block - 1) // block
+
+
+@ti.func
+def _stage(sw: ti.template(), w: ti.template(), offset: ti.template(), rows: ti.template(), cols: ti.template(),
+           t: ti.i32, block: ti.template()):
+    """Copy matrix w (rows, cols) into sw[offset:], the block's threads side by side."""
+    for r in range((rows * cols + block - 1) // block):
+        e = r * block + t
+        if e < rows * cols:
+            sw[offset + e] = w[e // cols, e % cols]
+
+
+@ti.func
+def _stage_all(sw: ti.template(), w1: ti.template(), w2: ti.template(), c1: ti.template(), c2: ti.template(),
+               c3: ti.template(), width: ti.template(), hidden: ti.template(), t: ti.i32, block: ti.template()):
+    _stage(sw, w1, 0, hidden, width, t, block)
+    _stage(sw, w2, hidden * width, GEO, hidden, t, block)
+    _stage(sw, c1, hidden * width + GEO * hidden, hidden, COLOR_IN, t, block)
+    _stage(sw, c2, hidden * width + GEO * hidden + hidden * COLOR_IN, hidden, hidden, t, block)
+    _stage(sw, c3, hidden * width + GEO * hidden + hidden * COLOR_IN + hidden * hidden, 3, hidden, t, block)
+
+
+@ti.func
+def _dense(sw: ti.template(), offset: ti.template(), x, ins: ti.template(), outs: ti.template(),
+           relu: ti.template()):
+    """y = W x (then ReLU), W (outs, ins) at sw[offset:]."""
+    y = ti.Vector.zero(ti.f32, outs)
+    for j in range(outs):
+        s = 0.0
+        for k in range(ins):
+            s += sw[offset + j * ins + k] * x[k]
+        if ti.static(relu):
+            s = ti.max(s, 0.0)
+        y[j] = s
+    return y
+
+
+@ti.func
+def _dense_transposed(sw: ti.template(), offset: ti.template(), g, outs: ti.template(), ins: ti.template()):
+    """x = W^T g, W (outs, ins) at sw[offset:]."""
+    x = ti.Vector.zero(ti.f32, ins)
+    for j in range(outs):
+        gj = g[j]
+        for k in range(ins):
+            x[k] += sw[offset + j * ins + k] * gj
+    return x
+
+
+@kernel
+def forward(enc: ti.types.ndarray(), dirs: ti.types.ndarray(), w1: ti.types.ndarray(), w2: ti.types.ndarray(),
+            c1: ti.types.ndarray(), c2: ti.types.ndarray(), c3: ti.types.ndarray(), d_hidden: ti.types.ndarray(),
+            geo: ti.types.ndarray(), color_in: ti.types.ndarray(), c_hidden1: ti.types.ndarray(),
+            c_hidden2: ti.types.ndarray(), sigma: ti.types.ndarray(), rgb: ti.types.ndarray(), n: ti.i32,
+            width: ti.template(), hidden: ti.template(), block: ti.template()):
+    """The outputs and every activation the backward reads, as mlp_fused.forward writes them;
+    `block`: threads a block (BLOCK unless timing others)."""
+    o_w2 = ti.static(hidden * width)
+    o_c1 = ti.static(o_w2 + GEO * hidden)
+    o_c2 = ti.static(o_c1 + hidden * COLOR_IN)
+    o_c3 = ti.static(o_c2 + hidden * hidden)
+    ti.loop_config(block_dim=block)
+    for i in range((n + block - 1) // block * block):
+        t = i % block
+        sw = ti.simt.block.SharedArray((o_c3 + 3 * hidden,), ti.f32)
+        _stage_all(sw, w1, w2, c1, c2, c3, width, hidden, t, block)
+        ti.simt.block.sync()
+        if i < n:
+            x = ti.Vector.zero(ti.f32, width)
+            for k in range(width):
+                x[k] = enc[i, k]
+            a = _dense(sw, 0, x, width, hidden, True)
+            for k in range(hidden):
+                d_hidden[i, k] = a[k]
+            g = _dense(sw, o_w2, a, hidden, GEO, False)
+            sigma[i] = ti.exp(g[0])
+            basis = sh_basis(dirs[i, 0], dirs[i, 1], dirs[i, 2])
+            ci = ti.Vector.zero(ti.f32, COLOR_IN)
+            for k in range(GEO):
+                ci[k] = g[k]
+                geo[i, k] = g[k]
+            for k in ti.static(range(16)):
+                ci[GEO + k] = basis[k]
+            for k in range(COLOR_IN):
+                color_in[i, k] = ci[k]
+            p = _dense(sw, o_c1, ci, COLOR_IN, hidden, True)
+            for k in range(hidden):
+                c_hidden1[i, k] = p[k]
+            q = _dense(sw, o_c2, p, hidden, hidden, True)
+            for k in range(hidden):
+                c_hidden2[i, k] = q[k]
+            r = _dense(sw, o_c3, q, hidden, 3, False)
+            for k in range(3):
+                rgb[i, k] = 1.0 / (1.0 + ti.exp(-r[k]))
+
+
+@ti.func
+def _block_weight_grad(sg: ti.template(), sx: ti.template(), partials: ti.template(), b: ti.i32,
+                       offset: ti.template(), outs: ti.template(), ins: ti.template(), t: ti.i32,
+                       block: ti.template()):
+    """Each of the layer's outs x ins weight gradients summed over the block's samples, the
+    gradients at its output in sg (block, COLOR_IN) and its inputs in sx, into partials[b]."""
+    for r in range((outs * ins + block - 1) // block):
+        e = r * block + t
+        if e < outs * ins:
+            j = e // ins
+            k = e % ins
+            s = 0.0
+            for m in range(block):
+                s += sg[m * COLOR_IN + j] * sx[m * COLOR_IN + k]
+            partials[b, offset + e] = s
+
+
+@kernel
+def backward(rgb: ti.types.ndarray(), grad_rgb: ti.types.ndarray(), geo: ti.types.ndarray(),
+             grad_sigma: ti.types.ndarray(), enc: ti.types.ndarray(), d_hidden: ti.types.ndarray(),
+             color_in: ti.types.ndarray(), c_hidden1: ti.types.ndarray(), c_hidden2: ti.types.ndarray(),
+             w1: ti.types.ndarray(), w2: ti.types.ndarray(), c1: ti.types.ndarray(), c2: ti.types.ndarray(),
+             c3: ti.types.ndarray(), g_enc: ti.types.ndarray(), partials: ti.types.ndarray(), n: ti.i32,
+             clamp: ti.f32, width: ti.template(), hidden: ti.template(), block: ti.template()):
+    """g_enc (n, width), the gradient at the encoding, and each block's weight gradients in
+    partials (blocks(n), weight_count) for reduce_partials. The ReLUs' backward gates each hidden
+    gradient where its forward output was clamped; the density's is grad_sigma exp(min(raw,
+    clamp)) (activations.density_and_color_input_backward)."""
+    o_w2 = ti.static(hidden * width)
+    o_c1 = ti.static(o_w2 + GEO * hidden)
+    o_c2 = ti.static(o_c1 + hidden * COLOR_IN)
+    o_c3 = ti.static(o_c2 + hidden * hidden)
+    ti.loop_config(block_dim=block)
+    for i in range((n + block - 1) // block * block):
+        t = i % block
+        b = i // block
+        live = i < n
+        sw = ti.simt.block.SharedArray((o_c3 + 3 * hidden,), ti.f32)
+        sg = ti.simt.block.SharedArray((block * COLOR_IN,), ti.f32)
+        sx = ti.simt.block.SharedArray((block * COLOR_IN,), ti.f32)
+        _stage_all(sw, w1, w2, c1, c2, c3, width, hidden, t, block)
+        # C3: the colour output's gradient, against the second hidden layer.
+        g3 = ti.Vector.zero(ti.f32, 3)
+        h2 = ti.Vector.zero(ti.f32, hidden)
+        if live:
+            for c in range(3):
+                v = rgb[i, c]
+                g3[c] = grad_rgb[i, c] * v * (1.0 - v)
+            for k in range(hidden):
+                h2[k] = c_hidden2[i, k]
+        for c in range(3):
+            sg[t * COLOR_IN + c] = g3[c]
+        for k in range(hidden):
+            sx[t * COLOR_IN + k] = h2[k]
+        ti.simt.block.sync()
+        _block_weight_grad(sg, sx, partials, b, o_c3, 3, hidden, t, block)
+        gq = _dense_transposed(sw, o_c3, g3, 3, hidden)
+        for k in range(hidden):
+            if h2[k] <= 0.0:
+                gq[k] = 0.0
+        h1 = ti.Vector.zero(ti.f32, hidden)
+        if live:
+            for k in range(hidden):
+                h1[k] = c_hidden1[i, k]
+        ti.simt.block.sync()
+        # C2
+        for k in range(hidden):
+            sg[t * COLOR_IN + k] = gq[k]
+            sx[t * COLOR_IN + k] = h1[k]
+        ti.simt.block.sync()
+        _block_weight_grad(sg, sx, partials, b, o_c2, hidden, hidden, t, block)
+        gp = _dense_transposed(sw, o_c2, gq, hidden, hidden)
+        for k in range(hidden):
+            if h1[k] <= 0.0:
+                gp[k] = 0.0
+        ci = ti.Vector.zero(ti.f32, COLOR_IN)
+        if live:
+            for k in range(COLOR_IN):
+                ci[k] = color_in[i, k]
+        ti.simt.block.sync()
+        # C1 (its input's gradient only in the geo half: the SH half is not a parameter's)
+        for k in range(hidden):
+            sg[t * COLOR_IN + k] = gp[k]
+        for k in range(COLOR_IN):
+            sx[t * COLOR_IN + k] = ci[k]
+        ti.simt.block.sync()
+        _block_weight_grad(sg, sx, partials, b, o_c1, hidden, COLOR_IN, t, block)
+        gg = ti.Vector.zero(ti.f32, GEO)
+        for j in range(hidden):
+            gj = gp[j]
+            for k in range(GEO):
+                gg[k] += sw[o_c1 + j * COLOR_IN + k] * gj
+        dh = ti.Vector.zero(ti.f32, hidden)
+        if live:
+            gg[0] += grad_sigma[i] * ti.exp(ti.min(geo[i, 0], clamp))
+            for k in range(hidden):
+                dh[k] = d_hidden[i, k]
+        ti.simt.block.sync()
+        # W2
+        for k in range(GEO):
+            sg[t * COLOR_IN + k] = gg[k]
+        for k in range(hidden):
+            sx[t * COLOR_IN + k] = dh[k]
+        ti.simt.block.sync()
+        _block_weight_grad(sg, sx, partials, b, o_w2, GEO, hidden, t, block)
+        ga = _dense_transposed(sw, o_w2, gg, GEO, hidden)
+        for k in range(hidden):
+            if dh[k] <= 0.0:
+                ga[k] = 0.0
+        x = ti.Vector.zero(ti.f32, width)
+        if live:
+            for k in range(width):
+                x[k] = enc[i, k]
+        ti.simt.block.sync()
+        # W1
+        for k in range(hidden):
+            sg[t * COLOR_IN + k] = ga[k]
+        for k in range(width):
+            sx[t * COLOR_IN + k] = x[k]
+        ti.simt.block.sync()
+        _block_weight_grad(sg, sx, partials, b, 0, hidden, width, t, block)
+        gx = _dense_transposed(sw, 0, ga, hidden, width)
+        if live:
+            for k in range(width):
+                g_enc[i, k] = gx[k]
+
+
+@kernel
+def _sum_parts(partials: ti.types.ndarray(), parts: ti.types.ndarray(), count: ti.i32):
+    """parts[p, w] = sum of partials[b, w] over the blocks b = p, p + PARTS, ... < count."""
+    for p, w in ti.ndrange(PARTS, partials.shape[1]):
+        s = 0.0
+        b = p
+        while b < count:
+            s += partials[b, w]
+            b += PARTS
+        parts[p, w] = s
+
+
+@ti.func
+def _add_into(parts: ti.template(), grad: ti.template(), offset: ti.i32, e: ti.i32):
+    rows, cols = grad.shape[0], grad.shape[1]
+    if e >= offset and e < offset + rows * cols:
+        s = 0.0
+        for p in range(PARTS):
+            s += parts[p, e]
+        grad[(e - offset) // cols, (e - offset) % cols] += s
+
+
+@kernel
+def _add_parts(parts: ti.types.ndarray(), g_w1: ti.types.ndarray(), g_w2: ti.types.ndarray(),
+               g_c1: ti.types.ndarray(), g_c2: ti.types.ndarray(), g_c3: ti.types.ndarray()):
+    o_w2 = g_w1.shape[0] * g_w1.shape[1]
+    o_c1 = o_w2 + g_w2.shape[0] * g_w2.shape[1]
+    o_c2 = o_c1 + g_c1.shape[0] * g_c1.shape[1]
+    o_c3 = o_c2 + g_c2.shape[0] * g_c2.shape[1]
+    for e in range(parts.shape[1]):
+        _add_into(parts, g_w1, 0, e)
+        _add_into(parts, g_w2, o_w2, e)
+        _add_into(parts, g_c1, o_c1, e)
+        _add_into(parts, g_c2, o_c2, e)
+        _add_into(parts, g_c3, o_c3, e)
+
+
+def reduce_partials(partials, parts, n: int, g_w1, g_w2, g_c1, g_c2, g_c3, block: int = BLOCK) -> None:
+    """Add the first blocks(n, block) rows of partials (blocks, weights) into the five
+    gradients; parts: (PARTS, weights) scratch."""
+    _sum_parts(partials, parts, blocks(n, block))
+    _add_parts(parts, g_w1, g_w2, g_c1, g_c2, g_c3)
