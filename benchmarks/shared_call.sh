@@ -14,8 +14,9 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv | tee -a "$L
 echo "=== mlp_shared_check ($(date +%T))" | tee -a "$LOG"
 timeout 240 python3 benchmarks/mlp_shared_check.py --arch cuda 2>&1 | quiet | tee -a "$LOG"
 ok=${PIPESTATUS[0]}
-[ "$ok" = 0 ] || { echo "checks failed ($ok): no training runs" | tee -a "$LOG"; exit 0; }
-for mlp in layers shared; do
+mlps="layers shared"
+[ "$ok" = 0 ] || { echo "checks failed ($ok): training with the layers only" | tee -a "$LOG"; mlps=layers; }
+for mlp in $mlps; do
   echo "=== gpu.py --mlp $mlp ($(date +%T))" | tee -a "$LOG"
   timeout 120 python3 benchmarks/gpu.py .gpudata/scene.npz --field small --mlp $mlp --seconds ${SECONDS_EACH:-10} \
     --eval-every 2 --train-views 0 --no-startup --no-ceilings --depth-repeats 0 2>&1 | quiet | tee -a "$LOG"

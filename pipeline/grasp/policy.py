@@ -34,18 +34,30 @@ class PlanConfig:
     """The grasp-quality metrics and their perturbations."""
     collision: CollisionConfig = field(default_factory=CollisionConfig)
     """The approach sweep of the gripper against the point cloud and the table."""
+    attempts: Annotated[int, Range(1, 100)] = 5
+    """Plannings of the depth at most: when one ends with no collision-free grasp that has some
+    robust force closure, the planner samples afresh and plans again, up to this many times in
+    all, and keeps the first that has one (else the last). The cross-entropy method can settle
+    on a family of grasps that are collision-free but never in force closure when none of its
+    seeds scored: on a NeRF's ragged vessel rims a round's last step went from 193 such grasps
+    to 91 good ones on the third planning."""
 
 
 def plan(depth: np.ndarray, camera, cfg: PlanConfig, rng: np.random.Generator, mask: np.ndarray | None = None,
          device: str = "cpu") -> tuple[PlannedGrasps, np.ndarray, int]:
-    """The grasps planned on an (h, w) z-depth (metres, NaN holes) of `camera`, ranked; the depth
-    they were planned on (speckles taken out) and how many speckle pixels were taken out.
-    ValueError when nothing but speckles is left."""
+    """The grasps planned on an (h, w) z-depth (metres, NaN holes) of `camera`, ranked (planned
+    again from fresh samples, up to `cfg.attempts` times, while none is collision-free with some
+    force closure); the depth they were planned on (speckles taken out) and how many speckle
+    pixels were taken out. ValueError when nothing but speckles is left."""
     from pipeline.grasp.speckles import remove_speckles
 
     cleaned, speckles = remove_speckles(depth, cfg.speckle_px)
     if not np.isfinite(cleaned).any():
         raise ValueError(f"the depth holds nothing but speckles of at most {cfg.speckle_px} pixels")
-    planned = plan_grasps(cleaned, camera, cfg.candidates, rng, cfg.sampler, cfg.quality, cfg.collision, mask, device,
-                          cem=cfg.cem if cfg.policy == "cem" else None, obstacles=depth if speckles else None)
+    for _ in range(cfg.attempts):
+        planned = plan_grasps(cleaned, camera, cfg.candidates, rng, cfg.sampler, cfg.quality, cfg.collision, mask,
+                              device, cem=cfg.cem if cfg.policy == "cem" else None,
+                              obstacles=depth if speckles else None)
+        if np.any(~planned.colliding & (planned.robust_force_closure > 0)):
+            break
     return planned, cleaned, speckles
