@@ -152,6 +152,40 @@ def _block_weight_grad(sg: ti.template(), sx: ti.template(), partials: ti.templa
             partials[b, offset + e] = s
 
 
+@ti.func
+def _row(a: ti.template(), i: ti.i32, count: ti.template(), live: ti.i32):
+    """Row i of a as a vector of `count`, zeros for a padding thread (live false)."""
+    v = ti.Vector.zero(ti.f32, count)
+    if live:
+        for k in range(count):
+            v[k] = a[i, k]
+    return v
+
+
+@ti.func
+def _gated(g, relu_out, width: ti.template()):
+    """The ReLU's backward: g zeroed where the forward's output was clamped."""
+    for k in range(width):
+        if relu_out[k] <= 0.0:
+            g[k] = 0.0
+    return g
+
+
+@ti.func
+def _layer_weight_grad(sg: ti.template(), sx: ti.template(), g, x, outs: ti.template(), ins: ti.template(),
+                       partials: ti.template(), b: ti.i32, offset: ti.template(), t: ti.i32, block: ti.template()):
+    """One layer's weight gradients summed over the block: this thread's gradient at the layer's
+    output (g, outs) and input (x, ins) into shared memory (once every thread is done with what
+    was there), then each thread's share of the sums (_block_weight_grad)."""
+    ti.simt.block.sync()
+    for k in range(outs):
+        sg[t * COLOR_IN + k] = g[k]
+    for k in range(ins):
+        sx[t * COLOR_IN + k] = x[k]
+    ti.simt.block.sync()
+    _block_weight_grad(sg, sx, partials, b, offset, outs, ins, t, block)
+
+
 @kernel
 def backward(rgb: ti.types.ndarray(), grad_rgb: ti.types.ndarray(), geo: ti.types.ndarray(),
              grad_sigma: ti.types.ndarray(), enc: ti.types.ndarray(), d_hidden: ti.types.ndarray(),
@@ -176,86 +210,36 @@ def backward(rgb: ti.types.ndarray(), grad_rgb: ti.types.ndarray(), geo: ti.type
         sg = ti.simt.block.SharedArray((block * COLOR_IN,), ti.f32)
         sx = ti.simt.block.SharedArray((block * COLOR_IN,), ti.f32)
         _stage_all(sw, w1, w2, c1, c2, c3, width, hidden, t, block)
-        # C3: the colour output's gradient, against the second hidden layer.
+        # C3: the colour output's gradient, against the second hidden layer's output.
         g3 = ti.Vector.zero(ti.f32, 3)
-        h2 = ti.Vector.zero(ti.f32, hidden)
         if live:
             for c in range(3):
                 v = rgb[i, c]
                 g3[c] = grad_rgb[i, c] * v * (1.0 - v)
-            for k in range(hidden):
-                h2[k] = c_hidden2[i, k]
-        for c in range(3):
-            sg[t * COLOR_IN + c] = g3[c]
-        for k in range(hidden):
-            sx[t * COLOR_IN + k] = h2[k]
-        ti.simt.block.sync()
-        _block_weight_grad(sg, sx, partials, b, o_c3, 3, hidden, t, block)
-        gq = _dense_transposed(sw, o_c3, g3, 3, hidden)
-        for k in range(hidden):
-            if h2[k] <= 0.0:
-                gq[k] = 0.0
-        h1 = ti.Vector.zero(ti.f32, hidden)
-        if live:
-            for k in range(hidden):
-                h1[k] = c_hidden1[i, k]
-        ti.simt.block.sync()
+        h2 = _row(c_hidden2, i, hidden, live)
+        _layer_weight_grad(sg, sx, g3, h2, 3, hidden, partials, b, o_c3, t, block)
+        gq = _gated(_dense_transposed(sw, o_c3, g3, 3, hidden), h2, hidden)
         # C2
-        for k in range(hidden):
-            sg[t * COLOR_IN + k] = gq[k]
-            sx[t * COLOR_IN + k] = h1[k]
-        ti.simt.block.sync()
-        _block_weight_grad(sg, sx, partials, b, o_c2, hidden, hidden, t, block)
-        gp = _dense_transposed(sw, o_c2, gq, hidden, hidden)
-        for k in range(hidden):
-            if h1[k] <= 0.0:
-                gp[k] = 0.0
-        ci = ti.Vector.zero(ti.f32, COLOR_IN)
-        if live:
-            for k in range(COLOR_IN):
-                ci[k] = color_in[i, k]
-        ti.simt.block.sync()
+        h1 = _row(c_hidden1, i, hidden, live)
+        _layer_weight_grad(sg, sx, gq, h1, hidden, hidden, partials, b, o_c2, t, block)
+        gp = _gated(_dense_transposed(sw, o_c2, gq, hidden, hidden), h1, hidden)
         # C1 (its input's gradient only in the geo half: the SH half is not a parameter's)
-        for k in range(hidden):
-            sg[t * COLOR_IN + k] = gp[k]
-        for k in range(COLOR_IN):
-            sx[t * COLOR_IN + k] = ci[k]
-        ti.simt.block.sync()
-        _block_weight_grad(sg, sx, partials, b, o_c1, hidden, COLOR_IN, t, block)
+        ci = _row(color_in, i, COLOR_IN, live)
+        _layer_weight_grad(sg, sx, gp, ci, hidden, COLOR_IN, partials, b, o_c1, t, block)
         gg = ti.Vector.zero(ti.f32, GEO)
         for j in range(hidden):
             gj = gp[j]
             for k in range(GEO):
                 gg[k] += sw[o_c1 + j * COLOR_IN + k] * gj
-        dh = ti.Vector.zero(ti.f32, hidden)
         if live:
             gg[0] += grad_sigma[i] * ti.exp(ti.min(geo[i, 0], clamp))
-            for k in range(hidden):
-                dh[k] = d_hidden[i, k]
-        ti.simt.block.sync()
         # W2
-        for k in range(GEO):
-            sg[t * COLOR_IN + k] = gg[k]
-        for k in range(hidden):
-            sx[t * COLOR_IN + k] = dh[k]
-        ti.simt.block.sync()
-        _block_weight_grad(sg, sx, partials, b, o_w2, GEO, hidden, t, block)
-        ga = _dense_transposed(sw, o_w2, gg, GEO, hidden)
-        for k in range(hidden):
-            if dh[k] <= 0.0:
-                ga[k] = 0.0
-        x = ti.Vector.zero(ti.f32, width)
-        if live:
-            for k in range(width):
-                x[k] = enc[i, k]
-        ti.simt.block.sync()
+        dh = _row(d_hidden, i, hidden, live)
+        _layer_weight_grad(sg, sx, gg, dh, GEO, hidden, partials, b, o_w2, t, block)
+        ga = _gated(_dense_transposed(sw, o_w2, gg, GEO, hidden), dh, hidden)
         # W1
-        for k in range(hidden):
-            sg[t * COLOR_IN + k] = ga[k]
-        for k in range(width):
-            sx[t * COLOR_IN + k] = x[k]
-        ti.simt.block.sync()
-        _block_weight_grad(sg, sx, partials, b, 0, hidden, width, t, block)
+        x = _row(enc, i, width, live)
+        _layer_weight_grad(sg, sx, ga, x, hidden, width, partials, b, 0, t, block)
         gx = _dense_transposed(sw, 0, ga, hidden, width)
         if live:
             for k in range(width):
