@@ -10,8 +10,8 @@ scratch. The sensor and truth methods take the depth camera's own view of the pi
 Writes round.json (every step: the objects on the table, the grasp executed, its outcome, what
 was taken away; the round's counts), times.json (each step's seconds by phase), steps/NN.png
 (each step's depth with the executed grasp drawn), steps/NN_depth.npy (the depth it planned on)
-and metrics.json. In Rerun: each step's depth
-and grasp on the `step` timeline, and the robot's trial on `sim_time`.
+and metrics.json. In Rerun: each step's depth and grasp on the `step` timeline, and the robot's
+trial on `sim_time`.
 """
 
 from __future__ import annotations
