@@ -71,7 +71,7 @@ inputs = ["clear"]
         assert r["cleared"] + r["lost"] == 2
     out = project.root / "outputs" / "t" / "clear"
     assert sorted(p.name for p in (out / "steps").iterdir()) == sorted(
-        f"{s['step']:02d}{end}" for s in steps for end in (".png", "_depth.npy"))
+        f"{s['step']:02d}{end}" for s in steps for end in (".png", ".npy"))
     times = json.loads((out / "times.json").read_text())["steps"]
     assert len(times) == len(steps) and all({"capture", "planning"} <= t.keys() for t in times)
 
@@ -91,7 +91,7 @@ inputs = ["clear"]
     gone = 1 + [o.name for o in scene.objects].index(first["removed"])
     assert (ids_before == gone).sum() > 50 and not (ids_after == gone).any()
     if later:  # the depth the next step planned on sees past where the object stood
-        planned_on = np.load(out / "steps" / f"{later[0]['step']:02d}_depth.npy")
+        planned_on = np.load(out / "steps" / f"{later[0]['step']:02d}.npy")
         assert planned_on.shape == before.shape
         where = ids_before == gone
         farther = planned_on[where] - before[where]

@@ -9,7 +9,7 @@ again and the NeRF is updated, warm-started from the previous field (Evo-NeRF) o
 scratch. The sensor and truth methods take the depth camera's own view of the pile at each step.
 Writes round.json (every step: the objects on the table, the grasp executed, its outcome, what
 was taken away; the round's counts), times.json (each step's seconds by phase), steps/NN.png
-(each step's depth with the executed grasp drawn), steps/NN_depth.npy (the depth it planned on)
+(each step's depth with the executed grasp drawn), steps/NN.npy (the depth it planned on)
 and metrics.json. In Rerun: each step's depth and grasp on the `step` timeline, and the robot's
 trial on `sim_time`.
 """
@@ -76,7 +76,7 @@ OUTPUTS = Outputs(
     times=Artifact("times.json", "each step's seconds: capture (the rig's), training, depth, planning, execution "
                    "(simulated: the robot's) and simulation (wall time of the world's stand-ins)", read=read_json),
     steps=Artifact("steps", "each step's depth in false colour with the executed grasp drawn, NN.png, and the "
-                   "depth camera's z-depth it planned on, NN_depth.npy (metres, NaN holes)"),
+                   "depth camera's z-depth it planned on, NN.npy (metres, NaN holes)"),
     robot=Artifact("robot/yumi.urdf", "the robot the trials ran with"),
     metrics=Artifact("metrics.json", "the round's counts and its time by phase", read=read_json),
 )
@@ -193,7 +193,7 @@ def _picture(ctx, step, camera, p: Params) -> None:
         draw_jaws(rgb, im["u"], im["v"], im["angle"], p.plan.sampler.gripper_width / 2 * camera.fx / im["depth"],
                   (255, 255, 255), 2)
     cv2.imwrite(str(ctx.out / "steps" / f"{step.step:02d}.png"), rgb[..., ::-1])
-    np.save(ctx.out / "steps" / f"{step.step:02d}_depth.npy", step.depth.astype(np.float32))
+    np.save(ctx.out / "steps" / f"{step.step:02d}.npy", step.depth.astype(np.float32))
 
 
 def _log_step(ctx, viewer, step, camera, recorded) -> None:
