@@ -33,9 +33,18 @@ PARTS = 32
 """Partial sums per weight in the first pass of reduce_partials."""
 
 
+def offsets(width: int, hidden: int) -> tuple[int, int, int, int, int, int]:
+    """Where W1, W2, C1, C2 and C3 start in the flat weight order, and where it ends."""
+    sizes = (hidden * width, GEO * hidden, hidden * COLOR_IN, hidden * hidden, 3 * hidden)
+    starts = [0]
+    for size in sizes:
+        starts.append(starts[-1] + size)
+    return tuple(starts)
+
+
 def weight_count(width: int, hidden: int) -> int:
     """Values in the five matrices."""
-    return hidden * width + GEO * hidden + hidden * COLOR_IN + hidden * hidden + 3 * hidden
+    return offsets(width, hidden)[-1]
 
 
 def blocks(n: int, block: int = BLOCK) -> int:
@@ -55,11 +64,12 @@ def _stage(sw: ti.template(), w: ti.template(), offset: ti.template(), rows: ti.
 @ti.func
 def _stage_all(sw: ti.template(), w1: ti.template(), w2: ti.template(), c1: ti.template(), c2: ti.template(),
                c3: ti.template(), width: ti.template(), hidden: ti.template(), t: ti.i32, block: ti.template()):
+    o_w2, o_c1, o_c2, o_c3 = ti.static(*offsets(width, hidden)[1:5])
     _stage(sw, w1, 0, hidden, width, t, block)
-    _stage(sw, w2, hidden * width, GEO, hidden, t, block)
-    _stage(sw, c1, hidden * width + GEO * hidden, hidden, COLOR_IN, t, block)
-    _stage(sw, c2, hidden * width + GEO * hidden + hidden * COLOR_IN, hidden, hidden, t, block)
-    _stage(sw, c3, hidden * width + GEO * hidden + hidden * COLOR_IN + hidden * hidden, 3, hidden, t, block)
+    _stage(sw, w2, o_w2, GEO, hidden, t, block)
+    _stage(sw, c1, o_c1, hidden, COLOR_IN, t, block)
+    _stage(sw, c2, o_c2, hidden, hidden, t, block)
+    _stage(sw, c3, o_c3, 3, hidden, t, block)
 
 
 @ti.func
@@ -96,14 +106,11 @@ def forward(enc: ti.types.ndarray(), dirs: ti.types.ndarray(), w1: ti.types.ndar
             width: ti.template(), hidden: ti.template(), block: ti.template()):
     """The outputs and every activation the backward reads, as mlp_fused.forward writes them;
     `block`: threads a block (BLOCK unless timing others)."""
-    o_w2 = ti.static(hidden * width)
-    o_c1 = ti.static(o_w2 + GEO * hidden)
-    o_c2 = ti.static(o_c1 + hidden * COLOR_IN)
-    o_c3 = ti.static(o_c2 + hidden * hidden)
+    o_w2, o_c1, o_c2, o_c3, total = ti.static(*offsets(width, hidden)[1:])
     ti.loop_config(block_dim=block)
     for i in range((n + block - 1) // block * block):
         t = i % block
-        sw = ti.simt.block.SharedArray((o_c3 + 3 * hidden,), ti.f32)
+        sw = ti.simt.block.SharedArray((total,), ti.f32)
         _stage_all(sw, w1, w2, c1, c2, c3, width, hidden, t, block)
         ti.simt.block.sync()
         if i < n:
@@ -197,16 +204,13 @@ def backward(rgb: ti.types.ndarray(), grad_rgb: ti.types.ndarray(), geo: ti.type
     partials (blocks(n), weight_count) for reduce_partials. The ReLUs' backward gates each hidden
     gradient where its forward output was clamped; the density's is grad_sigma exp(min(raw,
     clamp)) (activations.density_and_color_input_backward)."""
-    o_w2 = ti.static(hidden * width)
-    o_c1 = ti.static(o_w2 + GEO * hidden)
-    o_c2 = ti.static(o_c1 + hidden * COLOR_IN)
-    o_c3 = ti.static(o_c2 + hidden * hidden)
+    o_w2, o_c1, o_c2, o_c3, total = ti.static(*offsets(width, hidden)[1:])
     ti.loop_config(block_dim=block)
     for i in range((n + block - 1) // block * block):
         t = i % block
         b = i // block
         live = i < n
-        sw = ti.simt.block.SharedArray((o_c3 + 3 * hidden,), ti.f32)
+        sw = ti.simt.block.SharedArray((total,), ti.f32)
         sg = ti.simt.block.SharedArray((block * COLOR_IN,), ti.f32)
         sx = ti.simt.block.SharedArray((block * COLOR_IN,), ti.f32)
         _stage_all(sw, w1, w2, c1, c2, c3, width, hidden, t, block)
