@@ -225,8 +225,12 @@ def train_config(args):
                        shuffle=not args.no_shuffle, env_height=args.env[0], env_width=args.env[1], **settings)
 
 
-def choose_mlp(trainer, args):
-    """--mlp: the field's networks layer by layer or per sample."""
+def choose_paths(trainer, args):
+    """--mlp: the field's networks layer by layer or per sample; --distortion-pieces."""
+    if args.distortion_pieces:
+        from benchmarks.pieces_distortion import use_pieces_distortion
+
+        use_pieces_distortion(trainer)
     if args.mlp == "shared":
         from benchmarks.shared_networks import use_shared_networks
 
@@ -239,7 +243,7 @@ def choose_mlp(trainer, args):
 def passed_on(args) -> list[str]:
     """The options a child process must share with its parent."""
     return ["--arch", args.arch, "--field", args.field, "--samples", str(args.samples)] + \
-        (["--mlp", args.mlp] if args.mlp else [])
+        (["--mlp", args.mlp] if args.mlp else []) + (["--distortion-pieces"] if args.distortion_pieces else [])
 
 
 def start_taichi(args, cache: str | None = None):
@@ -438,7 +442,7 @@ def startup(args) -> None:
 
     d = np.load(args.data)
     t = time.perf_counter()
-    trainer = choose_mlp(Trainer(field_config(args, d["aabb"]), train_config(args), views(d), d["aabb"]), args)
+    trainer = choose_paths(Trainer(field_config(args, d["aabb"]), train_config(args), views(d), d["aabb"]), args)
     ti.sync()
     t_setup = time.perf_counter() - t
     t = time.perf_counter()
@@ -474,7 +478,7 @@ def scale_one(args) -> None:
 
     n, w, h = args.scale_one
     d = np.load(args.data)
-    trainer = choose_mlp(Trainer(field_config(args, d["aabb"]), train_config(args), views(d, n, (w, h)), d["aabb"]), args)
+    trainer = choose_paths(Trainer(field_config(args, d["aabb"]), train_config(args), views(d, n, (w, h)), d["aabb"]), args)
     for _ in range(trainer.cfg.occupancy_warmup + 50):  # past the warm-up, the occupancy grid settled
         trainer.step(want_loss=False)
     ti.sync()
@@ -498,7 +502,7 @@ def device_times(args) -> None:
     from pipeline.nerf.trainer import Trainer
 
     d = np.load(args.data)
-    trainer = choose_mlp(Trainer(field_config(args, d["aabb"]), train_config(args), views(d), d["aabb"]), args)
+    trainer = choose_paths(Trainer(field_config(args, d["aabb"]), train_config(args), views(d), d["aabb"]), args)
     for _ in range(trainer.cfg.occupancy_warmup + 50):
         trainer.step(want_loss=False)
     ti.sync()
@@ -570,6 +574,8 @@ def main() -> None:
     ap.add_argument("--mlp", choices=("layers", "fused", "shared"),
                     help="the networks layer by layer (mlp.py), per sample (mlp_fused.py) or per sample with "
                          "the weights in shared memory (mlp_shared.py, CUDA); default: the field's own choice")
+    ap.add_argument("--distortion-pieces", action="store_true",
+                    help="the capped distortion loss a ray over many threads (capped_distortion_pieces.py)")
     ap.add_argument("--tile-rows", type=int, help="samples per register tile of the layers (mlp.TILE_ROWS)")
     ap.add_argument("--layer-sweep", action="store_true", help="time the layer kernel with 4 and 8 samples a tile")
     ap.add_argument("--startup", action="store_true", help=argparse.SUPPRESS)
@@ -604,7 +610,7 @@ def main() -> None:
     test_images = d["test_images"].astype(np.float32) / 255
     fcfg = field_config(args, d["aabb"])
     t = time.perf_counter()
-    trainer = choose_mlp(Trainer(fcfg, train_config(args), train, d["aabb"]), args)
+    trainer = choose_paths(Trainer(fcfg, train_config(args), train, d["aabb"]), args)
     ti.sync()
     print(f"field {asdict(fcfg)}, networks {'per sample' if trainer.field.fused else 'layer by layer'}: {trainer.field.n_params / 1e6:.2f} M parameters; "
           f"set-up {time.perf_counter() - t:.2f} s;"

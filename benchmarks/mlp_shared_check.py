@@ -49,14 +49,17 @@ def sh16(d: np.ndarray) -> np.ndarray:
 def model(enc, sh, W):
     """Forward in float64: every activation."""
     w1, w2, c1, c2, c3 = W
-    a = np.maximum(enc @ w1.T, 0)
+    za = enc @ w1.T
+    a = np.maximum(za, 0)
     g = a @ w2.T
     ci = np.concatenate([g, sh], 1)
-    p = np.maximum(ci @ c1.T, 0)
-    q = np.maximum(p @ c2.T, 0)
+    zp = ci @ c1.T
+    p = np.maximum(zp, 0)
+    zq = p @ c2.T
+    q = np.maximum(zq, 0)
     r = q @ c3.T
     return dict(d_hidden=a, geo=g, color_in=ci, c_hidden1=p, c_hidden2=q, sigma=np.exp(g[:, 0]),
-                rgb=1 / (1 + np.exp(-r)))
+                rgb=1 / (1 + np.exp(-r)), near_zero=np.min(np.abs(np.concatenate([za, zp, zq], 1)), 1))
 
 
 def model_backward(acts, enc, W, grad_rgb, grad_sigma):
@@ -167,16 +170,18 @@ def main() -> int:
         enc32 = enc.astype(np.float32).astype(np.float64)
         sh = sh16(dirs)
         ref = model(enc32, sh, W32)
+        # Samples with a ReLU input within 1e-5 of zero get no output gradient: float32 may put
+        # them on the other side of the ReLU than float64 does, and gate them otherwise.
+        near = ref["near_zero"] < 1e-5
+        grad_rgb[near], grad_sigma[near] = 0, 0
         gx_ref, grads_ref = model_backward(ref, enc32, W32, grad_rgb.astype(np.float32), grad_sigma.astype(np.float32))
+        print(f"    n={n}: {int(near.sum())} samples near a ReLU's kink left without output gradient", flush=True)
         t_enc, t_dirs = nd(enc), nd(dirs)
         t_W = [nd(w) for w in W]
-        out = {k: zeros(n, s) for k, s in (("d_hidden", HIDDEN), ("geo", GEO), ("color_in", COLOR_IN),
-                                          ("c_hidden1", HIDDEN), ("c_hidden2", HIDDEN), ("rgb", 3))}
-        out["sigma"] = zeros(n)
+        out = {"sigma": zeros(n), "rgb": zeros(n, 3)}
 
         def fwd(block=mlp_shared.BLOCK):
-            mlp_shared.forward(t_enc, t_dirs, *t_W, out["d_hidden"], out["geo"], out["color_in"], out["c_hidden1"],
-                               out["c_hidden2"], out["sigma"], out["rgb"], n, WIDTH, HIDDEN, block)
+            mlp_shared.forward(t_enc, t_dirs, *t_W, out["sigma"], out["rgb"], n, WIDTH, HIDDEN, block)
 
         t_grgb, t_gsig = nd(grad_rgb), nd(grad_sigma)
         g_enc = zeros(n, WIDTH)
@@ -185,18 +190,22 @@ def main() -> int:
         g_W = [zeros(*w.shape) for w in W]
 
         def bwd(block=mlp_shared.BLOCK):
-            mlp_shared.backward(out["rgb"], t_grgb, out["geo"], t_gsig, t_enc, out["d_hidden"], out["color_in"],
-                                out["c_hidden1"], out["c_hidden2"], *t_W, g_enc, partials, n, CLAMP, WIDTH, HIDDEN,
-                                block)
+            mlp_shared.backward(t_grgb, t_gsig, t_enc, t_dirs, *t_W, g_enc, partials, n, CLAMP, WIDTH, HIDDEN, block)
             mlp_shared.reduce_partials(partials, parts, n, *g_W, block=block)
 
         for block in BLOCKS:
+            t0 = time.perf_counter()
             fwd(block); ti.sync()
-            for k in ("d_hidden", "geo", "c_hidden2", "rgb", "sigma"):
+            first_fwd = time.perf_counter() - t0
+            for k in ("rgb", "sigma"):
                 ok &= check(f"n={n} block {block} forward {k}", out[k].to_numpy(), ref[k], 1e-4)
             for g in g_W:
                 g.fill(0)
+            t0 = time.perf_counter()
             bwd(block); ti.sync()
+            if n == args.samples - 37:
+                print(f"    block {block}: first forward {first_fwd:.2f} s, first backward "
+                      f"{time.perf_counter() - t0:.2f} s (compiling, or loading the offline cache)", flush=True)
             ok &= check(f"n={n} block {block} backward g_enc", g_enc.to_numpy(), gx_ref, 1e-4)
             for name, g, want in zip(("W1", "W2", "C1", "C2", "C3"), g_W, grads_ref):
                 ok &= check(f"n={n} block {block} backward {name} gradient", g.to_numpy(), want, 1e-4)
@@ -214,6 +223,8 @@ def main() -> int:
     n = args.samples
     shared = {block: (timed(lambda: fwd(block), args.repeats), timed(lambda: bwd(block), args.repeats))
               for block in BLOCKS}
+    out.update({k: zeros(n, s) for k, s in (("d_hidden", HIDDEN), ("geo", GEO), ("color_in", COLOR_IN),
+                                           ("c_hidden1", HIDDEN), ("c_hidden2", HIDDEN))})  # mlp_fused's activations
     fused_args = (out["rgb"], t_grgb, out["geo"], t_gsig, out["d_hidden"], out["c_hidden1"], out["c_hidden2"], *t_W)
     g_buf = {k: zeros(n, s) for k, s in (("g_raw3", 3), ("g_h2", HIDDEN), ("g_h1", HIDDEN), ("g_geo", GEO),
                                         ("g_dh", HIDDEN), ("g_enc", WIDTH))}
@@ -226,7 +237,8 @@ def main() -> int:
     layered_fwd, layered_bwd = _layered_times(n, enc, dirs, W, grad_rgb, grad_sigma, args.repeats)
     flop = 2 * n * (HIDDEN * WIDTH + GEO * HIDDEN + HIDDEN * COLOR_IN + HIDDEN * HIDDEN + 3 * HIDDEN)
     back_flop = flop + 2 * n * (3 * HIDDEN + HIDDEN * HIDDEN + HIDDEN * GEO + GEO * HIDDEN + HIDDEN * WIDTH)
-    print(f"networks at {n} samples, ms (TFLOP/s):")
+    print(f"networks at {n} samples, ms (TFLOP/s of the networks' own arithmetic; the shared backward also "
+          "evaluates the forward again):")
     rows = [(f"shared, {block} a block", f, b) for block, (f, b) in shared.items()]
     rows += [("layer by layer (the default)", layered_fwd, layered_bwd),
              ("per-sample mlp_fused (input chain only)", fused_fwd, fused_bwd)]

@@ -479,6 +479,42 @@ def test_capped_distortion_backward(t_stop, cap):
 
 
 @pytest.mark.parametrize("t_stop", [0.0, 1e-3])
+@pytest.mark.parametrize("cap", [0.12, 10.0])
+def test_capped_distortion_backward_pieces(t_stop, cap):
+    """The GPU's capped distortion (a ray's work over many threads, after composite_train_pieces)
+    against the one-thread-a-ray kernel, and its gradient against finite differences; a ray of
+    150 samples has several samples in each of its FINE pieces."""
+    from kernels.nerf import capped_distortion, capped_distortion_pieces, render
+
+    starts, counts, sigma, delta, per_ray = _packed_rays(7, [8, 0, 1, 11, 150], t_stop)
+    s, r = len(sigma), len(counts)
+    t = np.cumsum(delta)
+    rng = np.random.default_rng(4)
+    fixed = [nd(delta), nd(t), nd(starts), nd(counts)]
+    colour = [nd(rng.uniform(0, 1, (s, 3))), nd(delta), nd(starts), nd(counts), nd(rng.uniform(0, 1, (r, 3))),
+              nd(rng.uniform(0, 1, (r, 3)))]
+    weight = 0.625
+
+    def loss(sig, grad=None):
+        pieces = zeros((r, render.PIECES + 2, 4))
+        render.composite_train_pieces(nd(sig), *colour, zeros((s,)), zeros((s, 3)), zeros((r, 3)), zeros((r,)),
+                                      pieces, r, t_stop)
+        sums = zeros((r, render.PIECES + 1, 2))
+        capped_distortion_pieces.capped_distortion_backward_pieces(
+            nd(sig), *fixed, pieces, grad if grad is not None else zeros((s,)), zeros((s,)), zeros((s,)), sums, r,
+            weight, cap)
+        return capped_distortion_pieces.loss(sums, r, weight)
+
+    one_thread = zeros((s,))
+    want = capped_distortion.capped_distortion_backward(nd(sigma), *fixed, one_thread, zeros((s,)), zeros((s,)), r,
+                                                        t_stop, weight, cap)
+    got = zeros((s,))
+    assert loss(sigma, got) == pytest.approx(want, rel=1e-9)
+    assert rel_error(got.to_numpy(), one_thread.to_numpy()) < 1e-9
+    _check_sigma_gradient(loss, sigma, t_stop)
+
+
+@pytest.mark.parametrize("t_stop", [0.0, 1e-3])
 def test_opacity_prior_backward(t_stop):
     from kernels.nerf import opacity_prior
 
