@@ -55,8 +55,12 @@ def time_depth(model, camera, truth: dict | None = None, repeats: int = 20, thre
         out = renderer.render(camera)
         whole.append(time.perf_counter() - t)
     only_out = renderer.render(camera, threshold_only=True)["threshold"]
-    same = np.array_equal(np.isnan(only_out), np.isnan(out["threshold"])) and \
-        float(np.nanmax(np.abs(only_out - out["threshold"]), initial=0.0)) < 1e-6
+    holes_differ = int(np.sum(np.isnan(only_out) != np.isnan(out["threshold"])))
+    both = ~np.isnan(only_out) & ~np.isnan(out["threshold"])
+    moved = np.abs(only_out[both] - out["threshold"][both])
+    same = holes_differ == 0 and float(moved.max(initial=0.0)) < 1e-6
+    differ = "" if same else (f": {holes_differ} pixels a hole in one only, {int(np.sum(moved >= 1e-6))} moved, "
+                              f"by up to {1000 * float(moved.max(initial=0.0)):.2f} mm")
     res = {"occupancy_grid_s": grid, "first_render_s": first, "kernel_s_median": float(np.median(kernel)),
            "kernel_s_min": float(np.min(kernel)), "threshold_only_s_median": float(np.median(only)),
            "threshold_only_s_min": float(np.min(only)), "render_s_median": float(np.median(whole)),
@@ -66,7 +70,7 @@ def time_depth(model, camera, truth: dict | None = None, repeats: int = 20, thre
           f"occupied), first render {first:.2f} s, kernel (all three depths) {1000 * res['kernel_s_median']:.2f} ms "
           f"median ({1000 * res['kernel_s_min']:.2f} min), threshold only "
           f"{1000 * res['threshold_only_s_median']:.2f} ms ({1000 * res['threshold_only_s_min']:.2f} min; "
-          f"{'the same' if same else 'NOT the same'} threshold depth), all three with the copy back "
+          f"{'the same' if same else 'NOT the same'} threshold depth{differ}), all three with the copy back "
           f"{1000 * res['render_s_median']:.2f} ms", flush=True)
     if truth is not None:
         for method in ("vanilla", "threshold", "median"):

@@ -226,24 +226,20 @@ def train_config(args):
 
 
 def choose_paths(trainer, args):
-    """--mlp: the field's networks layer by layer or per sample; --distortion-pieces."""
-    if args.distortion_pieces:
-        from benchmarks.pieces_distortion import use_pieces_distortion
-
-        use_pieces_distortion(trainer)
-    if args.mlp == "shared":
-        from benchmarks.shared_networks import use_shared_networks
-
-        use_shared_networks(trainer.field)
-    elif args.mlp:
+    """--mlp: the field's networks layer by layer, per sample, or per sample with the weights in
+    shared memory (the field's own choice on CUDA where the sizes fit)."""
+    if args.mlp:
         trainer.field.fused = args.mlp == "fused"
+        if args.mlp == "shared" and not trainer.field.shared:
+            raise SystemExit("--mlp shared: the shared-memory networks need CUDA and sizes that fit (mlp_shared.fits)")
+        trainer.field.shared = args.mlp == "shared"
     return trainer
 
 
 def passed_on(args) -> list[str]:
     """The options a child process must share with its parent."""
     return ["--arch", args.arch, "--field", args.field, "--samples", str(args.samples)] + \
-        (["--mlp", args.mlp] if args.mlp else []) + (["--distortion-pieces"] if args.distortion_pieces else [])
+        (["--mlp", args.mlp] if args.mlp else [])
 
 
 def start_taichi(args, cache: str | None = None):
@@ -299,6 +295,8 @@ KERNEL_CATEGORY = {
     "render.composite_train": "render forward and backward",
     "render.composite_train_pieces": "render forward and backward",
     "render.distortion_backward": "render forward and backward",
+    "capped_distortion.capped_distortion_backward": "render forward and backward",
+    "capped_distortion_pieces.capped_distortion_backward_pieces": "render forward and backward",
     "envmap.env_forward": "render forward and backward", "envmap.env_backward": "render forward and backward",
     "rays.composite_target": "render forward and backward",
     "adam._adam_any": "Adam", "adam._adam_table": "Adam", "adam._adam_five": "Adam",
@@ -340,14 +338,16 @@ def profile(trainer, steps: int, fc, ceil: dict) -> dict:
     syncs cost a little; their sum is set beside the step's own time)."""
     import taichi as ti
 
-    from kernels.nerf import activations, adam, envmap, hashgrid, march, mlp, mlp_fused, occupancy, rays, render, sh
+    from kernels.nerf import (activations, adam, capped_distortion, capped_distortion_pieces, envmap, hashgrid, march,
+                              mlp, mlp_fused, mlp_shared, occupancy, rays, render, sh)
 
     spent: dict[str, float] = {}
     kernels: dict[str, float] = {}
     launches = [0]
     phase = ["forward"]
     originals = []
-    for mod in (activations, adam, envmap, hashgrid, march, mlp, mlp_fused, occupancy, rays, render, sh):
+    for mod in (activations, adam, capped_distortion, capped_distortion_pieces, envmap, hashgrid, march, mlp, mlp_fused,
+                mlp_shared, occupancy, rays, render, sh):
         for name in dir(mod):
             f = getattr(mod, name)
             if hasattr(f, "_primal"):  # a Taichi kernel
@@ -574,8 +574,6 @@ def main() -> None:
     ap.add_argument("--mlp", choices=("layers", "fused", "shared"),
                     help="the networks layer by layer (mlp.py), per sample (mlp_fused.py) or per sample with "
                          "the weights in shared memory (mlp_shared.py, CUDA); default: the field's own choice")
-    ap.add_argument("--distortion-pieces", action="store_true",
-                    help="the capped distortion loss a ray over many threads (capped_distortion_pieces.py)")
     ap.add_argument("--tile-rows", type=int, help="samples per register tile of the layers (mlp.TILE_ROWS)")
     ap.add_argument("--layer-sweep", action="store_true", help="time the layer kernel with 4 and 8 samples a tile")
     ap.add_argument("--startup", action="store_true", help=argparse.SUPPRESS)
@@ -612,7 +610,7 @@ def main() -> None:
     t = time.perf_counter()
     trainer = choose_paths(Trainer(fcfg, train_config(args), train, d["aabb"]), args)
     ti.sync()
-    print(f"field {asdict(fcfg)}, networks {'per sample' if trainer.field.fused else 'layer by layer'}: {trainer.field.n_params / 1e6:.2f} M parameters; "
+    print(f"field {asdict(fcfg)}, networks {'per sample' if trainer.field.fused else 'shared-memory' if trainer.field.shared else 'layer by layer'}: {trainer.field.n_params / 1e6:.2f} M parameters; "
           f"set-up {time.perf_counter() - t:.2f} s;"
           f" {len(train.images)} views of {train.images.shape[2]} x {train.images.shape[1]}", flush=True)
     trainer.step()

@@ -8,7 +8,7 @@
 #                  mkdir -p .gpudata/baseREV && git archive REV benchmarks/gpu.py benchmarks/depth_render.py \
 #                    kernels/__init__.py kernels/launch.py kernels/taichi_frontend.py kernels/nerf \
 #                    pipeline/__init__.py pipeline/cameras.py pipeline/engine/__init__.py pipeline/engine/errors.py pipeline/nerf | tar -x -C .gpudata/baseREV
-# Usage: bash benchmarks/gpu_call.sh [quick|least|launch]   (quick: the layer and per-sample networks only;
+# Usage: bash benchmarks/gpu_call.sh [targets|quick|least|launch]   (quick: the layer and per-sample networks only;
 #   least: this tree's step, start-up and depth after 5 s, the older trees' steps, in about 100 s;
 #   launch: this tree, the older ones, the card's own times and Taichi's launch path, about 200 s)
 # Then, back on the CPU: python benchmarks/gpu_depth_grasps.py FILES_AT/small_depth_5s_threshold.npy
@@ -40,6 +40,17 @@ base() {  # base SECONDS: each carried older tree's training steps (the A/B of t
        | grep -v -i "unroll\|^\s*$\|warn\|static(range\|compile time" | tee -a "$LOG")
   done
 }
+if [ "${1:-}" = targets ]; then  # issue 33's figures on one card (~200 s): start-up, 10 s of training with the
+  # depth camera's threshold depth at 0.5-5 s (for gpu_depth_grasps.py on the CPU), the depth render, the card's
+  # time per kernel, and the layer-by-layer networks' steps beside the default's
+  run 150 small --field small --seconds 10 --eval-every 1 --train-views 0 --no-ceilings --depth-at 0.5 1 1.5 2 3 5 \
+    --depth-dir /tmp/small_depth
+  for s in 0.5 1 1.5 2 3 5; do cp /tmp/small_depth/depth_${s}s_threshold.npy "$OUT/" 2>/dev/null; done
+  run 60 device_times --field small --device-times
+  run 75 small_layers --field small --mlp layers --no-startup --no-ceilings --seconds 10 --eval-every 2 \
+    --train-views 0 --depth-repeats 0
+  exit 0
+fi
 if [ "${1:-}" = least ]; then  # with little device time left: the step, start-up and 5-s depth (~60 s)
   run 75 small --field small --seconds 5 --eval-every 5 --train-views 0 --no-ceilings --depth-at 5 \
     --depth-dir /tmp/small_depth

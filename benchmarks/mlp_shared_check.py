@@ -256,6 +256,7 @@ def _layered_field(n, enc, dirs, W, grad_rgb, grad_sigma):
     import pipeline.nerf.field as F
 
     field = F.NerfField(F.FieldConfig(levels=8, features=2, hidden=HIDDEN), n)
+    field.shared = False  # the layer-by-layer path, which CUDA otherwise leaves for mlp_shared
     for name, w in zip(F.PARAM_NAMES[1:], W):
         field.params[name].from_numpy(w.astype(np.float32))
     field.enc.from_numpy(enc.astype(np.float32))

@@ -84,8 +84,10 @@ def main() -> int:
         print(f"\n{ptx.name}: target {arch.group(1) if arch else '?'}; entries {wanted}")
         if not ptxas:
             continue
-        cubin = ptx.with_suffix(".cubin")
-        out = subprocess.run([ptxas, "-v", f"-arch={arch.group(1) if arch else 'sm_80'}", str(ptx), "-o", str(cubin)],
+        cubin, clean = ptx.with_suffix(".cubin"), ptx.with_suffix(".clean.ptx")
+        clean.write_text(text.replace("\x00", ""))  # Taichi writes the C string's terminator too
+        # -c: the shared arrays are declared extern, resolved when Taichi links the module
+        out = subprocess.run([ptxas, "-c", "-v", "-arch=sm_90", str(clean), "-o", str(cubin)],
                              capture_output=True, text=True)
         lines = (out.stdout + out.stderr).splitlines()
         if out.returncode != 0:

@@ -52,6 +52,15 @@ def weight_count(width: int, hidden: int) -> int:
     return offsets(width, hidden)[-1]
 
 
+def fits(width: int, hidden: int, color_in: int) -> bool:
+    """Whether networks of these sizes fit these kernels: the colour network's input as here,
+    every layer's inputs a divisor of the block, and the weights with two (block, COLOR_IN)
+    tiles within 48 KiB of shared memory."""
+    shared_bytes = 4 * (weight_count(width, hidden) + 2 * BLOCK * COLOR_IN)
+    return (color_in == COLOR_IN and width <= COLOR_IN and hidden <= COLOR_IN and BLOCK % width == 0
+            and BLOCK % hidden == 0 and shared_bytes <= 48 * 1024)
+
+
 def blocks(n: int, block: int = BLOCK) -> int:
     return (n + block - 1) // block
 

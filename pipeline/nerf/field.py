@@ -18,7 +18,7 @@ import numpy as np
 import taichi as ti
 
 from kernels.nerf import activations as act
-from kernels.nerf import hashgrid, level_weights, mlp, mlp_fused
+from kernels.nerf import hashgrid, level_weights, mlp, mlp_fused, mlp_shared
 from kernels.nerf.device import on_cpu
 
 GEO_FEATURES = 16
@@ -86,6 +86,14 @@ class NerfField:
         self.fused = False
         """Both networks per sample in one kernel each way (kernels/nerf/mlp_fused.py) instead
         of layer by layer; the weight gradients are the same kernels either way."""
+        self.shared = (ti.lang.impl.current_cfg().arch == ti.cuda and dtype == ti.f32
+                       and mlp_shared.fits(enc, h, GEO_FEATURES + SH_COEFFS))
+        """Both networks per sample with their weights in the block's shared memory
+        (kernels/nerf/mlp_shared.py), the default on CUDA where the sizes fit: the forward keeps
+        no activations, the backward evaluates the networks again and sums the weight gradients
+        block by block (unless `fused`)."""
+        self._dirs: ti.Ndarray | None = None
+        """The directions of the latest forward, which the shared networks' backward reads again."""
         for name, shape in shapes.items():
             if name == "table":
                 init = rng.uniform(-1e-4, 1e-4, shape)
@@ -129,6 +137,9 @@ class NerfField:
         widest = max(enc, GEO_FEATURES + SH_COEFFS, h)
         weights = sum(int(np.prod(shape)) for name, shape in shapes.items() if name != "table")
         self.scratch = self._array(((max(h, GEO_FEATURES) * widest if on_cpu() else weights) * self.chunks,))
+        if self.shared:  # each block's weight gradients, and their sums in PARTS groups
+            self.partials = ti.ndarray(ti.f32, shape=(mlp_shared.blocks(n), weights))
+            self.parts = ti.ndarray(ti.f32, shape=(mlp_shared.PARTS, weights))
 
     def _array(self, shape, values: np.ndarray | None = None) -> ti.Ndarray:
         a = ti.ndarray(self.dtype, shape=shape)
@@ -164,6 +175,17 @@ class NerfField:
     def forward(self, points: ti.Ndarray, dirs: ti.Ndarray, n: int) -> tuple[ti.Ndarray, ti.Ndarray]:
         """sigma (n,) and rgb (n, 3) of n samples; keeps what the backward needs."""
         self._encode(points, n)
+        self._dirs = dirs
+        if self.shared and not self.fused:
+            p = self.params
+            mlp_shared.forward(self.enc, dirs, p["density_w1"], p["density_w2"], p["color_w1"], p["color_w2"],
+                               p["color_w3"], self.sigma, self.rgb, n, self.enc.shape[1], self.cfg.hidden,
+                               mlp_shared.BLOCK)
+            return self.sigma, self.rgb
+        return self._networks_forward(dirs, n)
+
+    def _networks_forward(self, dirs: ti.Ndarray, n: int) -> tuple[ti.Ndarray, ti.Ndarray]:
+        """Both networks on self.enc, layer by layer or per sample (fused), every activation kept."""
         if self.fused:
             p = self.params
             mlp_fused.forward(self.enc, dirs, p["density_w1"], p["density_w2"], p["color_w1"], p["color_w2"],
@@ -208,6 +230,11 @@ class NerfField:
         fitting cameras to a frozen field, and self.grads untouched. With `grad_points` (n, 3)
         and `grad_points_levels` (levels, n, 3, scratch) it also writes the gradient at the
         box-normalised sample positions (hashgrid.encode_backward)."""
+        if self.shared and not self.fused:
+            if not inputs_only:
+                self._shared_backward(points, grad_sigma, grad_rgb, n, density_clamp, grad_points, grad_points_levels)
+                return
+            self._networks_forward(self._dirs, n)  # the activations the input gradients below read
         if self.fused:
             p = self.params
             mlp_fused.backward_inputs(self.rgb, grad_rgb, self.geo, grad_sigma, self.d_hidden, self.c_hidden1,
@@ -240,6 +267,21 @@ class NerfField:
                 mlp.linear_backward_weight(grad_y, x, grad_w, self.scratch, n, chunks)
         else:  # a GPU: the five layers' tiles in one launch
             mlp.linear_backward_weights(layers, self.scratch, n, chunks)
+        hashgrid.encode_backward(points, self.g_enc, self.resolution, self.grads["table"], n,
+                                 table=self.params["table"], grad_points=grad_points,
+                                 grad_points_levels=grad_points_levels)
+
+    def _shared_backward(self, points, grad_sigma, grad_rgb, n, density_clamp, grad_points, grad_points_levels):
+        """backward() through the shared-memory networks: g_enc and the weight gradients in one
+        kernel (from this forward's encodings and directions), then the encoding's backward."""
+        p, g = self.params, self.grads
+        mlp_shared.backward(grad_rgb, grad_sigma, self.enc, self._dirs, p["density_w1"], p["density_w2"],
+                            p["color_w1"], p["color_w2"], p["color_w3"], self.g_enc, self.partials, n, density_clamp,
+                            self.enc.shape[1], self.cfg.hidden, mlp_shared.BLOCK)
+        mlp_shared.reduce_partials(self.partials, self.parts, n, g["density_w1"], g["density_w2"], g["color_w1"],
+                                   g["color_w2"], g["color_w3"])
+        if self.level_weights is not None:
+            level_weights.scale_levels(self.g_enc, self.level_weights, n, self.cfg.features)
         hashgrid.encode_backward(points, self.g_enc, self.resolution, self.grads["table"], n,
                                  table=self.params["table"], grad_points=grad_points,
                                  grad_points_levels=grad_points_levels)

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from kernels.nerf import (adam, capped_distortion, envmap, gradient_scaling, hashgrid, march, occupancy, opacity_prior,
-                          pose_gradient, rays, render, sh, view_ramp)
+from kernels.nerf import (adam, capped_distortion, capped_distortion_pieces, envmap, gradient_scaling, hashgrid,
+                          march, occupancy, opacity_prior, pose_gradient, rays, render, sh, view_ramp)
 from kernels.nerf.device import on_cpu
 from pipeline.cameras import pixel_directions
 from pipeline.nerf.field import GEO_FEATURES, FieldConfig, NerfField
@@ -238,10 +238,13 @@ class Trainer:
         self.near_plane = cfg.near_plane * camera_distance
         """World distance from its camera at which a ray's samples start."""
         self.step_count = 0
-        self.last_distortion = 0.0
-        """The distortion term of the latest step (weighted), for logging."""
+        self._last_distortion = 0.0
         self._capped_buffers = None
-        """The capped distortion loss's per-sample weights and gradients, made at its first step."""
+        """The capped distortion loss's per-sample weights and gradients (and on a GPU its
+        per-ray sums), made at its first step."""
+        self._distortion_on_card: tuple[int, float] | None = None
+        """(rays, weight) of the latest step's capped distortion loss while its sums are on the
+        card (a GPU), summed when last_distortion is read."""
         total = train.images.shape[0] * self.n_pixels
         if total > MAX_PIXELS:
             raise OverflowError(f"{total} training pixels: more than a 32-bit index holds")
@@ -264,6 +267,21 @@ class Trainer:
         self.ray_loss = _nd(np.zeros(r, np.float32))
         self.g_bg = _nd(np.zeros((r, 3), np.float32))
         self.ray_pieces = _nd(np.zeros((r, render.PIECES + 2, 4), np.float32))
+
+    @property
+    def last_distortion(self) -> float:
+        """The distortion term of the latest step that had one (weighted), for logging; on a GPU
+        reading it waits for the card."""
+        if self._distortion_on_card is not None:
+            n_rays, weight = self._distortion_on_card
+            self._last_distortion = capped_distortion_pieces.loss(self._capped_buffers[2], n_rays, weight)
+            self._distortion_on_card = None
+        return self._last_distortion
+
+    @last_distortion.setter
+    def last_distortion(self, value: float) -> None:
+        self._last_distortion = value
+        self._distortion_on_card = None
 
     # -- training ---------------------------------------------------------------------------
 
@@ -340,9 +358,17 @@ class Trainer:
         if weight > 0 and cfg.distortion_cap > 0:
             if self._capped_buffers is None:
                 self._capped_buffers = (ti.ndarray(ti.f32, shape=self.capacity), ti.ndarray(ti.f32, shape=self.capacity))
-            self.last_distortion = capped_distortion.capped_distortion_backward(
-                sigma, self.delta, self.ts, self.starts, self.counts, self.g_sigma, *self._capped_buffers, n_rays,
-                cfg.t_stop, weight, cfg.distortion_cap)
+                if not on_cpu():
+                    self._capped_buffers += (_nd(np.zeros((cfg.max_rays, render.PIECES + 1, 2), np.float32)),)
+            if on_cpu():
+                self.last_distortion = capped_distortion.capped_distortion_backward(
+                    sigma, self.delta, self.ts, self.starts, self.counts, self.g_sigma, *self._capped_buffers, n_rays,
+                    cfg.t_stop, weight, cfg.distortion_cap)
+            else:  # a ray's work over many threads, after composite_train_pieces; no wait for the loss
+                capped_distortion_pieces.capped_distortion_backward_pieces(
+                    sigma, self.delta, self.ts, self.starts, self.counts, self.ray_pieces, self.g_sigma,
+                    *self._capped_buffers, n_rays, weight, cfg.distortion_cap)
+                self._distortion_on_card = (n_rays, weight)
         elif weight > 0:
             self.last_distortion = render.distortion_backward(sigma, self.delta, self.ts, self.starts, self.counts,
                                                               self.g_sigma, n_rays, cfg.t_stop, weight)
