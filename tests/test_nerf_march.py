@@ -238,12 +238,13 @@ def test_a_ray_keeps_its_first_max_per_ray_steps(ordered):
                                atol=1e-5)
 
 
-@pytest.mark.parametrize("whole", [False, True])
-def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch, whole):
+@pytest.mark.parametrize("whole,distortion", [(False, False), (True, False), (False, True)])
+def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch, whole, distortion):
     """The trainer's GPU path for marching and rendering (march_samples in pieces, an atomic
     counter; composite_train_pieces), run on the CPU, gives the CPU path's samples and losses;
     `whole`: the field's GPU path too (input-major layers, the tiled weight gradient summed in
-    parts, the encoding's scatter in runs)."""
+    parts, the encoding's scatter in runs); `distortion`: with the capped distortion loss, a ray
+    over many threads (capped_distortion_pieces, its loss read from the card when asked)."""
     import kernels.nerf.hashgrid as hashgrid_module
     import kernels.nerf.mlp as mlp_module
     import pipeline.nerf.field as field_module
@@ -259,15 +260,22 @@ def test_the_gpus_march_and_rendering_train_as_the_cpus_do(monkeypatch, whole):
     intr = np.tile(np.float32([16.0, 16.0, 8.0, 6.0]), (n, 1))
     images = rng.uniform(size=(n, 12, 16, 3)).astype(np.float32)
     box = np.array([[-1, -1, -1], [1, 1, 1]], np.float64)
+    extras = dict(distortion=0.05, distortion_cap=0.3) if distortion else {}
     cfg = TrainConfig(target_samples=4096, max_rays=256, step_size=0.02, occupancy_cell=0.1, occupancy_every=2,
-                      **dict(PLAIN_TRAINING, occupancy_warmup=4))
+                      **dict(PLAIN_TRAINING, occupancy_warmup=4, **extras))
     field = FieldConfig(levels=2, log2_table=8, max_resolution=32, hidden=8)
-    runs = {}
+    runs, distortions = {}, {}
     for gpu in (False, True):
         for module in (trainer_module,) + ((field_module, mlp_module, hashgrid_module) if whole else ()):
             monkeypatch.setattr(module, "on_cpu", lambda gpu=gpu: not gpu)
         t = Trainer(field, cfg, Views(images, c2w, intr), box)
-        runs[gpu] = [t.step() for _ in range(8)]
+        runs[gpu], distortions[gpu] = [], []
+        for _ in range(8):
+            runs[gpu].append(t.step())
+            distortions[gpu].append(t.last_distortion)
+    if distortion:
+        assert distortions[False][0] > 0
+        assert np.allclose(distortions[True], distortions[False], rtol=1e-3)
     cpu, gpu = np.array(runs[False]), np.array(runs[True])
     assert cpu[0, 1] > 1000 and np.array_equal(cpu[:, 1], gpu[:, 1])  # the same samples every step
     assert gpu[0, 0] == pytest.approx(cpu[0, 0], rel=1e-6)
