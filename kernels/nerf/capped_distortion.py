@@ -22,6 +22,39 @@ import taichi as ti
 from kernels.launch import kernel
 
 
+@ti.func
+def capped_pairs(k, start, end, w: ti.template(), t: ti.template(), w_all, cap):
+    """sum_j w_j min(|t_k - t_j|, cap) over the ray's other weighted samples [start, end), the
+    neighbours within the cap one by one and the rest (total weight w_all) at the cap."""
+    pairs = 0.0
+    w_near = 0.0
+    j = k - 1
+    while j >= start and t[k] - t[j] < cap:
+        pairs += w[j] * (t[k] - t[j])
+        w_near += w[j]
+        j -= 1
+    j = k + 1
+    while j < end and t[j] - t[k] < cap:
+        pairs += w[j] * (t[j] - t[k])
+        w_near += w[j]
+        j += 1
+    return pairs + cap * ti.max(w_all - w_near - w[k], 0.0)
+
+
+@ti.func
+def add_sigma_gradient(a, b, trans, wg_before, wg_all, sigma: ti.template(), delta: ti.template(), w: ti.template(),
+                       g: ti.template(), grad_sigma: ti.template(), scale):
+    """dL/dsigma_s = delta_s (T_{s+1} g_s - sum_{k>s} w_k g_k), scaled, added for the samples
+    [a, b) of a ray: `trans` the transmittance before a, `wg_before` the sum of w g before it,
+    `wg_all` the ray's."""
+    for s in range(a, b):
+        alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
+        after = trans * (1.0 - alpha)
+        wg_before += w[s] * g[s]
+        grad_sigma[s] += scale * delta[s] * (after * g[s] - (wg_all - wg_before))
+        trans = after
+
+
 @kernel
 def capped_distortion_backward(sigma: ti.types.ndarray(), delta: ti.types.ndarray(), t: ti.types.ndarray(),
                                ray_start: ti.types.ndarray(), ray_count: ti.types.ndarray(),
@@ -48,31 +81,12 @@ def capped_distortion_backward(sigma: ti.types.ndarray(), delta: ti.types.ndarra
         loss = 0.0
         wg_all = 0.0
         for k in range(start, end):
-            pairs = 0.0
-            w_near = 0.0
-            j = k - 1
-            while j >= start and t[k] - t[j] < cap:
-                pairs += w[j] * (t[k] - t[j])
-                w_near += w[j]
-                j -= 1
-            j = k + 1
-            while j < end and t[j] - t[k] < cap:
-                pairs += w[j] * (t[j] - t[k])
-                w_near += w[j]
-                j += 1
-            pairs += cap * ti.max(w_all - w_near - w[k], 0.0)
+            pairs = capped_pairs(k, start, end, w, t, w_all, cap)
             own = w[k] * w[k] * delta[k]
             loss += w[k] * pairs + own / 3.0
             g[k] = 2.0 * pairs + 2.0 / 3.0 * w[k] * delta[k]
             wg_all += w[k] * g[k]
         total += ti.f64(scale * loss)
         # Pass 3: the gradient, front to back.
-        trans = 1.0
-        wg_before = 0.0
-        for s in range(start, end):
-            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
-            after = trans * (1.0 - alpha)
-            wg_before += w[s] * g[s]
-            grad_sigma[s] += scale * delta[s] * (after * g[s] - (wg_all - wg_before))
-            trans = after
+        add_sigma_gradient(start, end, 1.0, 0.0, wg_all, sigma, delta, w, g, grad_sigma, scale)
     return total

@@ -24,17 +24,13 @@ import numpy as np
 import taichi as ti
 
 from kernels.launch import kernel
-from kernels.nerf.render import PIECES, piece_range
+from kernels.nerf.capped_distortion import add_sigma_gradient, capped_pairs
+from kernels.nerf.render import PIECES, piece_range, split_range
 
 FINE = 64
 """Pieces a ray is cut into for the pairs' sums (step 3)."""
 
 
-@ti.func
-def _fine_range(start, count, q):
-    length = (count + FINE - 1) // FINE
-    a = start + ti.min(q * length, count)
-    return a, start + ti.min((q + 1) * length, count)
 
 
 @kernel
@@ -69,23 +65,10 @@ def capped_distortion_backward_pieces(sigma: ti.types.ndarray(), delta: ti.types
     for r, q in ti.ndrange(n_rays, FINE):
         start = ray_start[r]
         end = start + ti.cast(pieces[r, PIECES, 3], ti.i32)
-        a, b = _fine_range(start, ray_count[r], q)
+        a, b = split_range(start, ray_count[r], q, FINE)
         w_all = sums[r, PIECES, 0]
         for k in range(a, ti.min(b, end)):
-            pairs = 0.0
-            w_near = 0.0
-            j = k - 1
-            while j >= start and t[k] - t[j] < cap:
-                pairs += w[j] * (t[k] - t[j])
-                w_near += w[j]
-                j -= 1
-            j = k + 1
-            while j < end and t[j] - t[k] < cap:
-                pairs += w[j] * (t[j] - t[k])
-                w_near += w[j]
-                j += 1
-            pairs += cap * ti.max(w_all - w_near - w[k], 0.0)
-            g[k] = 2.0 * pairs + 2.0 / 3.0 * w[k] * delta[k]
+            g[k] = 2.0 * capped_pairs(k, start, end, w, t, w_all, cap) + 2.0 / 3.0 * w[k] * delta[k]
     for r, p in ti.ndrange(n_rays, PIECES):
         start = ray_start[r]
         a, b = piece_range(start, ray_count[r], p)
@@ -105,15 +88,8 @@ def capped_distortion_backward_pieces(sigma: ti.types.ndarray(), delta: ti.types
         start = ray_start[r]
         a, b = piece_range(start, ray_count[r], p)
         end = ti.min(b, start + ti.cast(pieces[r, PIECES, 3], ti.i32))
-        trans = pieces[r, p, 0]
-        wg_before = sums[r, p, 1]
-        wg_all = sums[r, PIECES, 1]
-        for s in range(a, end):
-            alpha = 1.0 - ti.exp(-sigma[s] * delta[s])
-            after = trans * (1.0 - alpha)
-            wg_before += w[s] * g[s]
-            grad_sigma[s] += scale * delta[s] * (after * g[s] - (wg_all - wg_before))
-            trans = after
+        add_sigma_gradient(a, end, pieces[r, p, 0], sums[r, p, 1], sums[r, PIECES, 1], sigma, delta, w, g, grad_sigma,
+                           scale)
 
 
 def loss(sums, n_rays: int, weight: float) -> float:

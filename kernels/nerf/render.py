@@ -124,7 +124,13 @@ PIECES = 8
 @ti.func
 def piece_range(start, count, p):
     """Samples [a, b) of piece p of a ray's count samples from start: equal pieces."""
-    length = (count + PIECES - 1) // PIECES
+    return split_range(start, count, p, PIECES)
+
+
+@ti.func
+def split_range(start, count, p, parts: ti.template()):
+    """Samples [a, b) of part p of `parts` equal parts of a ray's count samples from start."""
+    length = (count + parts - 1) // parts
     a = start + ti.min(p * length, count)
     return a, start + ti.min((p + 1) * length, count)
 
