@@ -39,3 +39,15 @@ def test_plain_mode_reports_a_long_inner_loop_now_and_then(capsys, monkeypatch):
     assert lines and all(l.startswith("  training: ") for l in lines)
     assert len(lines) == 2  # one line per 30 s of the 80 s, not one per step
     assert lines[0] == "  training: 3/8 (38 %), 30 s"
+
+
+def test_process_seconds_counts_from_the_process_start():
+    """A stage's line gives the time since the process started: a process that slept half a
+    second before importing the engine reports at least that."""
+    import subprocess
+    import sys
+
+    code = ("import time; time.sleep(0.5); from pipeline.engine.progress import process_seconds; "
+            "print(process_seconds())")
+    seconds = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert 0.5 <= seconds < 30

@@ -15,7 +15,7 @@ FILES = sorted([ROOT / "stages.toml", *(ROOT / "experiments").glob("*.toml"), *(
 def test_the_experiments_are_all_here():
     names = {f.stem for f in FILES if f.parent.name == "experiments"}
     assert names == {"table1", "singulated", "threshold", "camera_grid", "lights", "seeds", "own_meshes", "calibrated",
-                     "calibrated_default", "declutter"}
+                     "calibrated_default", "declutter", "photo_to_grasp"}
 
 
 @pytest.mark.parametrize("path", FILES, ids=lambda f: str(f.relative_to(ROOT)))

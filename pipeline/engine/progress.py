@@ -7,11 +7,25 @@ inner loop ("  training: 1200/5000 (24 %), 55 s").
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from typing import Any, Iterable, Iterator, TypeVar
 
 T = TypeVar("T")
+
+_IMPORTED = time.monotonic()
+
+
+def process_seconds() -> float:
+    """Seconds since this process started (Python's own start and imports included): from the
+    kernel's record of the start on Linux, else since this module was imported."""
+    try:
+        fields = open("/proc/self/stat").read().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # starttime: clock ticks after boot
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - started
+    except (OSError, ValueError, IndexError, AttributeError):
+        return time.monotonic() - _IMPORTED
 
 
 class Task:
@@ -119,7 +133,8 @@ class RunProgress:
         task = self._stage_tasks.pop(name, None)
         if self._progress is not None and task is not None:
             self._progress.remove_task(task)
-        self.say(f"[{index}/{total}] {name} {outcome} in {seconds:.1f} s")
+        self.say(f"[{index}/{total}] {name} {outcome} in {seconds:.1f} s, {process_seconds():.1f} s after the process "
+                 "started")
         return seconds
 
     def task(self, description: str, total: float | None = None) -> Task:
