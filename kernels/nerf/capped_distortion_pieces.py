@@ -31,6 +31,10 @@ FINE = 64
 """Pieces a ray is cut into for the pairs' sums (step 3)."""
 
 
+@ti.func
+def _stop(pieces: ti.template(), r, start):
+    """The first sample of ray r past its stopping point, as composite_train_pieces found it."""
+    return start + ti.cast(pieces[r, PIECES, 3], ti.i32)
 
 
 @kernel
@@ -45,7 +49,7 @@ def capped_distortion_backward_pieces(sigma: ti.types.ndarray(), delta: ti.types
     for r, p in ti.ndrange(n_rays, PIECES):
         start = ray_start[r]
         a, b = piece_range(start, ray_count[r], p)
-        stop = start + ti.cast(pieces[r, PIECES, 3], ti.i32)
+        stop = _stop(pieces, r, start)
         trans = pieces[r, p, 0]
         w_sum = 0.0
         for s in range(a, b):
@@ -64,7 +68,7 @@ def capped_distortion_backward_pieces(sigma: ti.types.ndarray(), delta: ti.types
         sums[r, PIECES, 0] = w_all
     for r, q in ti.ndrange(n_rays, FINE):
         start = ray_start[r]
-        end = start + ti.cast(pieces[r, PIECES, 3], ti.i32)
+        end = _stop(pieces, r, start)
         a, b = split_range(start, ray_count[r], q, FINE)
         w_all = sums[r, PIECES, 0]
         for k in range(a, ti.min(b, end)):
@@ -72,7 +76,7 @@ def capped_distortion_backward_pieces(sigma: ti.types.ndarray(), delta: ti.types
     for r, p in ti.ndrange(n_rays, PIECES):
         start = ray_start[r]
         a, b = piece_range(start, ray_count[r], p)
-        end = ti.min(b, start + ti.cast(pieces[r, PIECES, 3], ti.i32))
+        end = ti.min(b, _stop(pieces, r, start))
         wg = 0.0
         for s in range(a, end):
             wg += w[s] * g[s]
@@ -87,7 +91,7 @@ def capped_distortion_backward_pieces(sigma: ti.types.ndarray(), delta: ti.types
     for r, p in ti.ndrange(n_rays, PIECES):
         start = ray_start[r]
         a, b = piece_range(start, ray_count[r], p)
-        end = ti.min(b, start + ti.cast(pieces[r, PIECES, 3], ti.i32))
+        end = ti.min(b, _stop(pieces, r, start))
         add_sigma_gradient(a, end, pieces[r, p, 0], sums[r, p, 1], sums[r, PIECES, 1], sigma, delta, w, g, grad_sigma,
                            scale)
 

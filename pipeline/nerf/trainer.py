@@ -240,8 +240,10 @@ class Trainer:
         self.step_count = 0
         self._last_distortion = 0.0
         self._capped_buffers = None
-        """The capped distortion loss's per-sample weights and gradients (and on a GPU its
-        per-ray sums), made at its first step."""
+        """The capped distortion loss's per-sample weights and gradients, made at its first step."""
+        self._capped_sums = None
+        """On a GPU, the capped distortion loss's per-piece and per-ray sums
+        (capped_distortion_pieces), made at its first step."""
         self._distortion_on_card: tuple[int, float] | None = None
         """(rays, weight) of the latest step's capped distortion loss while its sums are on the
         card (a GPU), summed when last_distortion is read."""
@@ -274,7 +276,7 @@ class Trainer:
         reading it waits for the card."""
         if self._distortion_on_card is not None:
             n_rays, weight = self._distortion_on_card
-            self._last_distortion = capped_distortion_pieces.loss(self._capped_buffers[2], n_rays, weight)
+            self._last_distortion = capped_distortion_pieces.loss(self._capped_sums, n_rays, weight)
             self._distortion_on_card = None
         return self._last_distortion
 
@@ -359,7 +361,7 @@ class Trainer:
             if self._capped_buffers is None:
                 self._capped_buffers = (ti.ndarray(ti.f32, shape=self.capacity), ti.ndarray(ti.f32, shape=self.capacity))
                 if not on_cpu():
-                    self._capped_buffers += (_nd(np.zeros((cfg.max_rays, render.PIECES + 1, 2), np.float32)),)
+                    self._capped_sums = _nd(np.zeros((cfg.max_rays, render.PIECES + 1, 2), np.float32))
             if on_cpu():
                 self.last_distortion = capped_distortion.capped_distortion_backward(
                     sigma, self.delta, self.ts, self.starts, self.counts, self.g_sigma, *self._capped_buffers, n_rays,
@@ -367,7 +369,7 @@ class Trainer:
             else:  # a ray's work over many threads, after composite_train_pieces; no wait for the loss
                 capped_distortion_pieces.capped_distortion_backward_pieces(
                     sigma, self.delta, self.ts, self.starts, self.counts, self.ray_pieces, self.g_sigma,
-                    *self._capped_buffers, n_rays, weight, cfg.distortion_cap)
+                    *self._capped_buffers, self._capped_sums, n_rays, weight, cfg.distortion_cap)
                 self._distortion_on_card = (n_rays, weight)
         elif weight > 0:
             self.last_distortion = render.distortion_backward(sigma, self.delta, self.ts, self.starts, self.counts,
